@@ -1,0 +1,4 @@
+//! truthsim — Monte Carlo engine for linear stochastic (Gauss–Markov) truth models.
+pub mod discrete;
+pub mod error;
+pub mod model;

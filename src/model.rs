@@ -1,0 +1,643 @@
+//! The validated continuous-time model (SPEC §1.1, Farrell eqn 4.57) and its time grid.
+//!
+//! Owns the nouns every later stage consumes: [`LinearModel`] (F(t), G, Q, H, R, μ0, P0, a known
+//! input, named states with units), [`Profile`] (a scalar function of time that drives a
+//! time-varying F entry or a known input) and [`TimeGrid`] (SPEC §3.4's step/duration rules).
+//!
+//! A `LinearModel` is built only through [`LinearModel::new`], which checks dimensions,
+//! finiteness, symmetry and positive semi-definiteness and reports the offending key; once a
+//! value exists nothing downstream re-checks it. This module does no discretization, no
+//! sampling and no I/O.
+
+use faer::Mat;
+
+use crate::error::InputError;
+
+/// A named state with its unit (e.g. `dp` in `m`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct StateInfo {
+    pub name: String,
+    pub unit: String,
+}
+
+/// A scalar function of time, in the unit of whatever it drives.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Profile {
+    /// `c` for all t.
+    Constant(f64),
+    /// `offset + amplitude · sin(2π · frequency_hz · t + phase_rad)`.
+    Sinusoid {
+        amplitude: f64,
+        frequency_hz: f64,
+        phase_rad: f64,
+        offset: f64,
+    },
+    /// Piecewise-linear interpolation through `(t_s[i], value[i])`, `t_s` strictly increasing,
+    /// held at the end values outside `[t_s[0], t_s[last]]`.
+    Table { t_s: Vec<f64>, value: Vec<f64> },
+}
+
+impl Profile {
+    /// Value at time `t` (seconds).
+    pub fn eval(&self, t: f64) -> f64 {
+        match self {
+            Profile::Constant(c) => *c,
+            Profile::Sinusoid {
+                amplitude,
+                frequency_hz,
+                phase_rad,
+                offset,
+            } => offset + amplitude * (std::f64::consts::TAU * frequency_hz * t + phase_rad).sin(),
+            Profile::Table { t_s, value } => {
+                let last = t_s.len() - 1;
+                if t <= t_s[0] {
+                    return value[0];
+                }
+                if t >= t_s[last] {
+                    return value[last];
+                }
+                // First index with t_s[i] > t; t_s[i-1] <= t < t_s[i].
+                let i = t_s.partition_point(|&ti| ti <= t);
+                let (t0, t1) = (t_s[i - 1], t_s[i]);
+                let (v0, v1) = (value[i - 1], value[i]);
+                v0 + (v1 - v0) * ((t - t0) / (t1 - t0))
+            }
+        }
+    }
+
+    /// Checks finiteness and, for tables, at least one point and strictly increasing times.
+    pub fn validate(&self) -> Result<(), InputError> {
+        match self {
+            Profile::Constant(c) => finite_scalar("value", *c),
+            Profile::Sinusoid {
+                amplitude,
+                frequency_hz,
+                phase_rad,
+                offset,
+            } => {
+                finite_scalar("amplitude", *amplitude)?;
+                finite_scalar("frequency_hz", *frequency_hz)?;
+                finite_scalar("phase_rad", *phase_rad)?;
+                finite_scalar("offset", *offset)
+            }
+            Profile::Table { t_s, value } => {
+                if t_s.is_empty() {
+                    return Err(InputError::at("t_s", "a table needs at least one point"));
+                }
+                if t_s.len() != value.len() {
+                    return Err(InputError::at(
+                        "value",
+                        format!("has {} entries but t_s has {}", value.len(), t_s.len()),
+                    ));
+                }
+                for (i, (&t, &v)) in t_s.iter().zip(value).enumerate() {
+                    finite_scalar(&format!("t_s[{i}]"), t)?;
+                    finite_scalar(&format!("value[{i}]"), v)?;
+                    if i > 0 && t <= t_s[i - 1] {
+                        return Err(InputError::at(
+                            format!("t_s[{i}]"),
+                            format!(
+                                "times must be strictly increasing, got {t} after {}",
+                                t_s[i - 1]
+                            ),
+                        ));
+                    }
+                }
+                Ok(())
+            }
+        }
+    }
+}
+
+/// `F[row][col](t) = F0[row][col] + scale · profile(t)`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VaryingEntry {
+    pub row: usize,
+    pub col: usize,
+    pub scale: f64,
+    pub profile: Profile,
+}
+
+/// A known deterministic input (SPEC §1.1, section 4.8): ẋ gains `B u(t)`; it moves the mean only.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KnownInput {
+    /// n × l input matrix.
+    pub b: Mat<f64>,
+    /// One profile per input channel (length l).
+    pub u: Vec<Profile>,
+    /// Names of the input channels (length l).
+    pub names: Vec<String>,
+}
+
+/// Where a time-varying F is evaluated within each (sub-)step (SPEC §3.4).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Evaluate {
+    /// F held at F(t_k) over [t_k, t_k + h) — first-order accurate in h.
+    Left,
+    /// F held at F(t_k + h/2) — second-order accurate in h.
+    Midpoint,
+}
+
+impl Evaluate {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Evaluate::Left => "left",
+            Evaluate::Midpoint => "midpoint",
+        }
+    }
+}
+
+/// The time grid of SPEC §3.4: K = round(duration/dt) steps, t_k = k·dt, dt a whole number of ns.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TimeGrid {
+    dt_s: f64,
+    dt_ns: u64,
+    steps: usize,
+    evaluate: Evaluate,
+    substeps: usize,
+}
+
+impl TimeGrid {
+    /// Validates dt > 0, dt a whole number of nanoseconds, K·dt = duration within 1e-9 relative,
+    /// K ≥ 1, substeps ≥ 1. Keys are reported under `time`.
+    pub fn new(
+        dt_s: f64,
+        duration_s: f64,
+        evaluate: Evaluate,
+        substeps: usize,
+    ) -> Result<Self, InputError> {
+        if !dt_s.is_finite() || dt_s <= 0.0 {
+            return Err(InputError::at(
+                "time.dt_s",
+                format!("must be > 0, got {dt_s}"),
+            ));
+        }
+        if !duration_s.is_finite() || duration_s <= 0.0 {
+            return Err(InputError::at(
+                "time.duration_s",
+                format!("must be > 0, got {duration_s}"),
+            ));
+        }
+        let ns = dt_s * 1e9;
+        let dt_ns = ns.round();
+        if dt_ns < 1.0 || (ns - dt_ns).abs() > 1e-6 * dt_ns.max(1.0) {
+            return Err(InputError::at(
+                "time.dt_s",
+                format!("must be a whole number of nanoseconds, got {dt_s} s"),
+            ));
+        }
+        let k = (duration_s / dt_s).round();
+        if k < 1.0 {
+            return Err(InputError::at(
+                "time.duration_s",
+                format!("must be at least one step (dt_s = {dt_s}), got {duration_s}"),
+            ));
+        }
+        if k > 1e9 {
+            return Err(InputError::at(
+                "time.duration_s",
+                format!("{k} steps is more than the supported 1e9"),
+            ));
+        }
+        if (k * dt_s - duration_s).abs() > 1e-9 * duration_s {
+            return Err(InputError::at(
+                "time.duration_s",
+                format!(
+                    "must be a whole number of steps of dt_s = {dt_s}: {duration_s} / {dt_s} = {}",
+                    duration_s / dt_s
+                ),
+            ));
+        }
+        if substeps == 0 {
+            return Err(InputError::at("time.substeps", "must be >= 1, got 0"));
+        }
+        Ok(TimeGrid {
+            dt_s,
+            dt_ns: dt_ns as u64,
+            steps: k as usize,
+            evaluate,
+            substeps,
+        })
+    }
+
+    pub fn dt_s(&self) -> f64 {
+        self.dt_s
+    }
+    pub fn dt_ns(&self) -> u64 {
+        self.dt_ns
+    }
+    /// Number of steps K; epochs are 0..=K.
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+    pub fn evaluate(&self) -> Evaluate {
+        self.evaluate
+    }
+    pub fn substeps(&self) -> usize {
+        self.substeps
+    }
+    /// t_k = k·dt (seconds).
+    pub fn time(&self, k: usize) -> f64 {
+        k as f64 * self.dt_s
+    }
+    /// log_time of epoch k: k·dt_ns exactly.
+    pub fn time_ns(&self, k: usize) -> u64 {
+        k as u64 * self.dt_ns
+    }
+    pub fn duration_s(&self) -> f64 {
+        self.time(self.steps)
+    }
+    /// The same grid with another number of steps (for `--duration` overrides).
+    pub fn with_duration(&self, duration_s: f64) -> Result<Self, InputError> {
+        TimeGrid::new(self.dt_s, duration_s, self.evaluate, self.substeps)
+    }
+}
+
+/// The unvalidated parts of a model; [`LinearModel::new`] checks them.
+#[derive(Debug, Clone)]
+pub struct ModelParts {
+    pub states: Vec<StateInfo>,
+    /// Names of the process-noise channels (length p = columns of G).
+    pub noise_names: Vec<String>,
+    /// Names of the measurement channels (length m = rows of H), empty without a measurement.
+    pub measurement_names: Vec<String>,
+    /// F0, n × n (the time-independent part of F).
+    pub f: Mat<f64>,
+    /// Time-varying entries added to F0.
+    pub f_varying: Vec<VaryingEntry>,
+    /// n × p.
+    pub g: Mat<f64>,
+    /// p × p PSD of w (two-sided, (unit)²·s).
+    pub q: Mat<f64>,
+    /// m × n, or None without a measurement model.
+    pub h: Option<Mat<f64>>,
+    /// m × m measurement-noise covariance; required with `h`.
+    pub r: Option<Mat<f64>>,
+    /// n × n initial covariance.
+    pub p0: Mat<f64>,
+    /// Initial mean (length n).
+    pub x0_mean: Vec<f64>,
+    pub input: Option<KnownInput>,
+}
+
+/// A validated continuous-time linear Gauss–Markov model, ẋ = F(t)x + Gw + Bu, y = Hx + v.
+#[derive(Debug, Clone)]
+pub struct LinearModel {
+    parts: ModelParts,
+}
+
+impl LinearModel {
+    /// Validates and builds. Errors name the key under `model` (e.g. `model.Q`).
+    pub fn new(mut parts: ModelParts) -> Result<Self, InputError> {
+        let n = parts.states.len();
+        if n == 0 {
+            return Err(InputError::at("model.states", "needs at least one state"));
+        }
+        for (i, s) in parts.states.iter().enumerate() {
+            if s.name.trim().is_empty() {
+                return Err(InputError::at(
+                    format!("model.states[{i}]"),
+                    "empty state name",
+                ));
+            }
+            if parts.states[..i].iter().any(|o| o.name == s.name) {
+                return Err(InputError::at(
+                    format!("model.states[{i}]"),
+                    format!("duplicate state name {:?}", s.name),
+                ));
+            }
+        }
+        check_shape("model.F", &parts.f, n, n)?;
+        check_finite("model.F", &parts.f)?;
+        let p = parts.g.ncols();
+        check_shape("model.G", &parts.g, n, p)?;
+        check_finite("model.G", &parts.g)?;
+        check_shape("model.Q", &parts.q, p, p)?;
+        check_sym_psd("model.Q", &mut parts.q)?;
+        if parts.noise_names.len() != p {
+            return Err(InputError::at(
+                "model.noise",
+                format!(
+                    "{} noise names for {p} noise channels",
+                    parts.noise_names.len()
+                ),
+            ));
+        }
+        check_shape("model.P0", &parts.p0, n, n)?;
+        check_sym_psd("model.P0", &mut parts.p0)?;
+        if parts.x0_mean.len() != n {
+            return Err(InputError::at(
+                "model.x0_mean",
+                format!(
+                    "has {} entries, expected {n} (one per state)",
+                    parts.x0_mean.len()
+                ),
+            ));
+        }
+        for (i, v) in parts.x0_mean.iter().enumerate() {
+            finite_scalar(&format!("model.x0_mean[{i}]"), *v)?;
+        }
+        match (&parts.h, &mut parts.r) {
+            (None, None) => {
+                if !parts.measurement_names.is_empty() {
+                    return Err(InputError::at("model.H", "measurement names without H"));
+                }
+            }
+            (Some(_), None) => {
+                return Err(InputError::at("model.R", "H is given but R is missing"));
+            }
+            (None, Some(_)) => {
+                return Err(InputError::at("model.H", "R is given but H is missing"));
+            }
+            (Some(h), Some(r)) => {
+                let m = h.nrows();
+                if m == 0 {
+                    return Err(InputError::at("model.H", "needs at least one row"));
+                }
+                check_shape("model.H", h, m, n)?;
+                check_finite("model.H", h)?;
+                check_shape("model.R", r, m, m)?;
+                check_sym_psd("model.R", r)?;
+                if parts.measurement_names.len() != m {
+                    return Err(InputError::at(
+                        "model.H",
+                        format!(
+                            "{} measurement names for {m} rows of H",
+                            parts.measurement_names.len()
+                        ),
+                    ));
+                }
+            }
+        }
+        for (i, e) in parts.f_varying.iter().enumerate() {
+            let key = format!("model.F_varying[{i}]");
+            if e.row >= n || e.col >= n {
+                return Err(InputError::at(
+                    key,
+                    format!("entry ({}, {}) is outside the {n}×{n} F", e.row, e.col),
+                ));
+            }
+            finite_scalar(&format!("{key}.scale"), e.scale)?;
+            e.profile
+                .validate()
+                .map_err(|err| err.under(&format!("{key}.profile")))?;
+        }
+        if let Some(inp) = &parts.input {
+            let l = inp.b.ncols();
+            check_shape("model.input.B", &inp.b, n, l)?;
+            check_finite("model.input.B", &inp.b)?;
+            if inp.u.len() != l || inp.names.len() != l {
+                return Err(InputError::at(
+                    "model.input.u",
+                    format!(
+                        "{} profiles and {} names for {l} input columns",
+                        inp.u.len(),
+                        inp.names.len()
+                    ),
+                ));
+            }
+            for (i, u) in inp.u.iter().enumerate() {
+                u.validate()
+                    .map_err(|err| err.under(&format!("model.input.u[{i}]")))?;
+            }
+        }
+        Ok(LinearModel { parts })
+    }
+
+    /// Number of states n.
+    pub fn n(&self) -> usize {
+        self.parts.states.len()
+    }
+    /// Number of process-noise channels p.
+    pub fn p(&self) -> usize {
+        self.parts.g.ncols()
+    }
+    /// Number of measurement channels m (0 without a measurement model).
+    pub fn m(&self) -> usize {
+        self.parts.h.as_ref().map_or(0, |h| h.nrows())
+    }
+    pub fn states(&self) -> &[StateInfo] {
+        &self.parts.states
+    }
+    pub fn state_names(&self) -> Vec<String> {
+        self.parts.states.iter().map(|s| s.name.clone()).collect()
+    }
+    pub fn noise_names(&self) -> &[String] {
+        &self.parts.noise_names
+    }
+    pub fn measurement_names(&self) -> &[String] {
+        &self.parts.measurement_names
+    }
+    /// F0, the time-independent part of F.
+    pub fn f0(&self) -> &Mat<f64> {
+        &self.parts.f
+    }
+    pub fn f_varying(&self) -> &[VaryingEntry] {
+        &self.parts.f_varying
+    }
+    pub fn is_time_varying(&self) -> bool {
+        !self.parts.f_varying.is_empty()
+    }
+    /// F(t) = F0 + Σ scale·profile(t) at the varying entries.
+    pub fn f_at(&self, t: f64) -> Mat<f64> {
+        let mut f = self.parts.f.clone();
+        for e in &self.parts.f_varying {
+            f[(e.row, e.col)] += e.scale * e.profile.eval(t);
+        }
+        f
+    }
+    pub fn g(&self) -> &Mat<f64> {
+        &self.parts.g
+    }
+    pub fn q(&self) -> &Mat<f64> {
+        &self.parts.q
+    }
+    /// G Q Gᵀ (symmetrized).
+    pub fn gqgt(&self) -> Mat<f64> {
+        let w = &self.parts.g * &self.parts.q * self.parts.g.transpose();
+        symmetrized(&w)
+    }
+    pub fn h(&self) -> Option<&Mat<f64>> {
+        self.parts.h.as_ref()
+    }
+    pub fn r(&self) -> Option<&Mat<f64>> {
+        self.parts.r.as_ref()
+    }
+    pub fn p0(&self) -> &Mat<f64> {
+        &self.parts.p0
+    }
+    pub fn x0_mean(&self) -> &[f64] {
+        &self.parts.x0_mean
+    }
+    pub fn input(&self) -> Option<&KnownInput> {
+        self.parts.input.as_ref()
+    }
+    /// u(t), empty without a known input.
+    pub fn u_at(&self, t: f64) -> Vec<f64> {
+        self.parts
+            .input
+            .as_ref()
+            .map_or_else(Vec::new, |inp| inp.u.iter().map(|p| p.eval(t)).collect())
+    }
+    pub fn parts(&self) -> &ModelParts {
+        &self.parts
+    }
+    /// Replace P0 and re-validate (used by mutations and tests).
+    pub fn with_parts(&self, edit: impl FnOnce(&mut ModelParts)) -> Result<Self, InputError> {
+        let mut parts = self.parts.clone();
+        edit(&mut parts);
+        LinearModel::new(parts)
+    }
+}
+
+/// (A + Aᵀ)/2.
+pub fn symmetrized(a: &Mat<f64>) -> Mat<f64> {
+    Mat::from_fn(a.nrows(), a.ncols(), |i, j| 0.5 * (a[(i, j)] + a[(j, i)]))
+}
+
+fn finite_scalar(key: &str, v: f64) -> Result<(), InputError> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(InputError::at(
+            key,
+            format!("must be a finite number, got {v}"),
+        ))
+    }
+}
+
+fn check_shape(key: &str, a: &Mat<f64>, rows: usize, cols: usize) -> Result<(), InputError> {
+    if a.nrows() != rows || a.ncols() != cols {
+        return Err(InputError::at(
+            key,
+            format!("must be {rows}×{cols}, got {}×{}", a.nrows(), a.ncols()),
+        ));
+    }
+    Ok(())
+}
+
+fn check_finite(key: &str, a: &Mat<f64>) -> Result<(), InputError> {
+    for i in 0..a.nrows() {
+        for j in 0..a.ncols() {
+            let v = a[(i, j)];
+            if !v.is_finite() {
+                return Err(InputError::at(
+                    format!("{key}[{i}][{j}]"),
+                    format!("must be a finite number, got {v}"),
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Checks that `a` is finite, symmetric (to 1e-12 relative) and positive semi-definite (smallest
+/// eigenvalue ≥ −1e-12·largest), then makes it exactly symmetric.
+fn check_sym_psd(key: &str, a: &mut Mat<f64>) -> Result<(), InputError> {
+    check_finite(key, a)?;
+    let n = a.nrows();
+    for i in 0..n {
+        if a[(i, i)] < 0.0 {
+            return Err(InputError::at(
+                format!("{key}[{i}][{i}]"),
+                format!("a variance or PSD must be >= 0, got {}", a[(i, i)]),
+            ));
+        }
+    }
+    for i in 0..n {
+        for j in 0..i {
+            let (x, y) = (a[(i, j)], a[(j, i)]);
+            let scale = (a[(i, i)] * a[(j, j)]).sqrt().max(x.abs()).max(y.abs());
+            if (x - y).abs() > 1e-12 * scale {
+                return Err(InputError::at(
+                    format!("{key}[{i}][{j}]"),
+                    format!("must be symmetric: [{i}][{j}] = {x} but [{j}][{i}] = {y}"),
+                ));
+            }
+        }
+    }
+    *a = symmetrized(a);
+    if n == 0 {
+        return Ok(());
+    }
+    // Correlation-scale before the eigenvalue test so badly scaled covariances (1e6 m² next to
+    // 1e-6 rad²) are judged by their correlation structure, not by their units.
+    let d: Vec<f64> = (0..n)
+        .map(|i| {
+            if a[(i, i)] > 0.0 {
+                a[(i, i)].sqrt()
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    for i in 0..n {
+        for j in 0..n {
+            if a[(i, i)] == 0.0 && a[(i, j)] != 0.0 {
+                return Err(InputError::at(
+                    format!("{key}[{i}][{j}]"),
+                    format!(
+                        "is not positive semi-definite: row {i} has zero variance but a nonzero covariance {}",
+                        a[(i, j)]
+                    ),
+                ));
+            }
+        }
+    }
+    let c = Mat::from_fn(n, n, |i, j| a[(i, j)] / (d[i] * d[j]));
+    let ev = c
+        .self_adjoint_eigenvalues(faer::Side::Lower)
+        .map_err(|_| InputError::at(key, "eigenvalue computation failed"))?;
+    let max = ev.iter().cloned().fold(0.0_f64, f64::max);
+    let min = ev.iter().cloned().fold(f64::INFINITY, f64::min);
+    if min < -1e-10 * max.max(1.0) {
+        return Err(InputError::at(
+            key,
+            format!(
+                "must be positive semi-definite: its correlation matrix has eigenvalue {min:.3e}"
+            ),
+        ));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn table_profile_interpolates_and_holds() {
+        let p = Profile::Table {
+            t_s: vec![0.0, 1.0, 3.0],
+            value: vec![0.0, 2.0, 0.0],
+        };
+        assert_eq!(p.eval(-1.0), 0.0);
+        assert_eq!(p.eval(0.5), 1.0);
+        assert_eq!(p.eval(1.0), 2.0);
+        assert_eq!(p.eval(2.0), 1.0);
+        assert_eq!(p.eval(10.0), 0.0);
+    }
+
+    #[test]
+    fn time_grid_rules() {
+        let g = TimeGrid::new(0.01, 100.0, Evaluate::Left, 1).unwrap();
+        assert_eq!(g.steps(), 10_000);
+        assert_eq!(g.dt_ns(), 10_000_000);
+        assert_eq!(g.time_ns(3), 30_000_000);
+        assert!(TimeGrid::new(0.3, 1.0, Evaluate::Left, 1).is_err());
+        assert!(TimeGrid::new(0.0, 1.0, Evaluate::Left, 1).is_err());
+        assert!(TimeGrid::new(1e-10, 1.0, Evaluate::Left, 1).is_err());
+        let e = TimeGrid::new(-1.0, 1.0, Evaluate::Left, 1).unwrap_err();
+        assert_eq!(e.key, "time.dt_s");
+    }
+
+    #[test]
+    fn psd_check_is_scale_free_and_catches_indefinite() {
+        let mut ok = Mat::from_fn(2, 2, |i, j| [[1e6, 0.5], [0.5, 1e-6]][i][j]);
+        assert!(check_sym_psd("P0", &mut ok).is_ok());
+        let mut bad = Mat::from_fn(2, 2, |i, j| [[1.0, 2.0], [2.0, 1.0]][i][j]);
+        assert!(check_sym_psd("P0", &mut bad).is_err());
+        let mut asym = Mat::from_fn(2, 2, |i, j| [[1.0, 0.1], [0.2, 1.0]][i][j]);
+        assert_eq!(check_sym_psd("P0", &mut asym).unwrap_err().key, "P0[1][0]");
+    }
+}
