@@ -1,0 +1,141 @@
+//! Command-line flags (SPEC §3.1) and the terminal progress bar.
+//!
+//! Owns the low-level argument structs (they mirror the flags; validation into domain values
+//! happens in the commands) and the only code that knows about terminals: the indicatif progress
+//! bar, shown on a TTY and silent otherwise or with `--quiet`. Exit codes are chosen in `main.rs`.
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+/// Monte Carlo engine for linear stochastic (Gauss–Markov) truth models.
+#[derive(Debug, Parser)]
+#[command(name = "truthsim", version, about, long_about = None)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Simulate an ensemble, compare it with the analytic covariance, log everything to MCAP.
+    Run(RunArgs),
+    /// Re-run the acceptance tests on a finished log, or on another simulator's samples.
+    Check(CheckArgs),
+    /// Print the discretization and the analytic mean and covariance of a scenario.
+    Analytic(AnalyticArgs),
+    /// Summarize an MCAP log: run config, topics, message counts, status, verdicts.
+    Inspect(InspectArgs),
+    /// Render an SVG report of a log: sample vs analytic σ(t) with acceptance bands.
+    Plot(PlotArgs),
+    /// List the built-in scenarios.
+    Scenarios,
+}
+
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    /// A scenario TOML file or the name of a built-in scenario (default: Example 4.18).
+    pub scenario: Option<String>,
+    /// Number of Monte Carlo runs (overrides `[ensemble] runs`; at least 2).
+    #[arg(long)]
+    pub runs: Option<u64>,
+    /// Master seed (overrides `[ensemble] seed`).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Simulated duration in seconds (overrides `[time] duration_s`; a whole number of steps).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Output MCAP log (default: `<scenario>.mcap` in the current folder).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Keep the trajectories of runs 0 … M−1 in the log.
+    #[arg(long = "keep-runs")]
+    pub keep_runs: Option<usize>,
+    /// Family-wise significance level of the acceptance tests.
+    #[arg(long)]
+    pub alpha: Option<f64>,
+    /// No progress bar and no summary table (errors still go to stderr).
+    #[arg(long)]
+    pub quiet: bool,
+    /// Replay run I alone and print its trajectory as CSV (no ensemble, no log).
+    #[arg(long = "replay-run")]
+    pub replay_run: Option<u64>,
+}
+
+#[derive(Debug, Args)]
+pub struct CheckArgs {
+    /// The MCAP log to check (omit with --samples).
+    pub log: Option<PathBuf>,
+    /// Check against this scenario instead of the one attached to the log.
+    #[arg(long)]
+    pub against: Option<String>,
+    /// Another simulator's runs: CSV `run,step,<state names…>` or an MCAP with /runs/<i>/state.
+    #[arg(long)]
+    pub samples: Option<PathBuf>,
+    /// Family-wise significance level.
+    #[arg(long)]
+    pub alpha: Option<f64>,
+    /// Print the report as one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct AnalyticArgs {
+    /// A scenario TOML file or the name of a built-in scenario.
+    pub scenario: String,
+    /// Print the SPEC §3.2 JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Qd method: exact (default), taylor (4.119) or first-order (4.111).
+    #[arg(long, default_value = "exact")]
+    pub qd: String,
+}
+
+#[derive(Debug, Args)]
+pub struct InspectArgs {
+    pub log: PathBuf,
+}
+
+#[derive(Debug, Args)]
+pub struct PlotArgs {
+    pub log: PathBuf,
+    /// Output SVG (default: the log's name with `.svg`).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// A progress bar over runs, drawn on stderr only when it is a terminal and not `quiet`.
+pub struct Progress {
+    bar: ProgressBar,
+}
+
+impl Progress {
+    pub fn new(total_runs: u64, quiet: bool) -> Self {
+        let visible = !quiet && std::io::stderr().is_terminal();
+        let bar = if visible {
+            ProgressBar::with_draw_target(Some(total_runs), ProgressDrawTarget::stderr())
+        } else {
+            ProgressBar::hidden()
+        };
+        if let Ok(style) = ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} runs ({per_sec}, ETA {eta})",
+        ) {
+            bar.set_style(style);
+        }
+        Progress { bar }
+    }
+
+    pub fn set(&self, runs_done: u64) {
+        self.bar.set_position(runs_done);
+    }
+
+    pub fn finish(&self) {
+        self.bar.finish_and_clear();
+    }
+}
