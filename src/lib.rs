@@ -1,4 +1,5 @@
 //! truthsim — Monte Carlo engine for linear stochastic (Gauss–Markov) truth models.
 pub mod discrete;
 pub mod error;
+pub mod linalg;
 pub mod model;

@@ -1,0 +1,2 @@
+//! The one integration-test binary; each module says what it holds.
+mod discretization;
