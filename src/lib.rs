@@ -2,3 +2,6 @@
 pub mod discrete;
 pub mod error;
 pub mod model;
+pub mod blocks;
+pub mod scenario;
+pub mod units;

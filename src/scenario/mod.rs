@@ -1,0 +1,408 @@
+//! Scenario files: TOML → raw scenario (serde, mirrors the file) → validated [`Scenario`].
+//!
+//! Owns the scenario format (`docs/scenario-format.md`): loading a file or a built-in scenario,
+//! reporting every problem as an [`InputError`] with the file and the key path
+//! (`model.blocks[2].tau_s: must be > 0, got -1`), assembling building blocks into a
+//! [`LinearModel`], and keeping the exact source text plus every file it references so a log can
+//! carry them and `check` can rebuild the scenario from a log alone.
+//!
+//! It must not discretize, simulate or test: a `Scenario` is data. It never panics on input
+//! (fuzzed in `tests/scenarios.rs`).
+//!
+//! Submodules: `raw` (serde structs, unknown keys denied), `build` (validation and unit
+//! conversion), `keypath` (byte span of a TOML error → key path).
+
+mod build;
+mod keypath;
+mod raw;
+
+use std::path::Path;
+
+use serde::Deserialize;
+use crate::discrete::QdMethod;
+use crate::error::InputError;
+use crate::model::{LinearModel, TimeGrid};
+
+pub use build::{default_record_every, parse_csv};
+
+/// Ensemble settings (`[ensemble]`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct EnsembleConfig {
+    /// Number of runs N (≥ 2).
+    pub runs: u64,
+    /// Master seed of every random stream.
+    pub seed: u64,
+    /// Runs 0 … keep_runs−1 keep their trajectories (≤ runs).
+    pub keep_runs: usize,
+}
+
+/// Acceptance-test settings (`[acceptance]`). Epochs are step indices k (t_k = k·dt).
+#[derive(Debug, Clone, PartialEq)]
+pub struct AcceptanceConfig {
+    /// Family-wise false-alarm rate, 0 < α < 1 (default 0.01).
+    pub alpha: f64,
+    /// Checkpoint steps, strictly increasing, within 0..=steps; `None`: the acceptance module's
+    /// default spread.
+    pub checkpoints: Option<Vec<usize>>,
+    /// Steps of the joint-in-time covariance test (≥ 2, a subset of `checkpoints` when those are
+    /// given); `None`: the acceptance module's default.
+    pub joint: Option<Vec<usize>>,
+    /// Steps of the normality test (a subset of `checkpoints` when given); `None`: default
+    /// (the first checkpoints).
+    pub normality: Option<Vec<usize>>,
+}
+
+impl Default for AcceptanceConfig {
+    fn default() -> Self {
+        AcceptanceConfig {
+            alpha: 0.01,
+            checkpoints: None,
+            joint: None,
+            normality: None,
+        }
+    }
+}
+
+/// Distribution of the simulated unit noise draws (a mutation may swap it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NoiseDistribution {
+    /// N(0, 1): the correct model.
+    Normal,
+    /// Uniform on [−√3, √3] (unit variance, not Gaussian): a must-fail variant for the normality
+    /// test.
+    Uniform,
+}
+
+/// `[mutation]`: deliberate errors applied to the *simulated* side only (the analytic side and
+/// the acceptance tests keep the scenario's correct model), for must-fail variants.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mutation {
+    pub description: String,
+    /// Simulate with this Qd method instead of the exact one.
+    pub qd_method: Option<QdMethod>,
+    /// Multiply every simulated Qd by this factor (> 0; 1 = unchanged).
+    pub qd_scale: f64,
+    /// Drop the off-diagonal terms of the simulated Qd (the "missing cross-covariance" bug).
+    pub qd_diagonal: bool,
+    /// Apply a white-noise density as a per-sample σ (σ_k = √Q instead of √(Q·dt) scaling):
+    /// the "wrong dt scaling" bug.
+    pub noise_per_sample: bool,
+    pub distribution: NoiseDistribution,
+}
+
+impl Mutation {
+    /// True when the mutation would change nothing.
+    pub fn is_identity(&self) -> bool {
+        matches!(self.qd_method, None | Some(QdMethod::Exact))
+            && self.qd_scale == 1.0
+            && !self.qd_diagonal
+            && !self.noise_per_sample
+            && self.distribution == NoiseDistribution::Normal
+    }
+}
+
+/// Where a scenario came from, with everything needed to rebuild it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScenarioSource {
+    /// The exact text of the scenario file.
+    pub text: String,
+    /// The path as given, or `builtin:<name>`.
+    pub origin: String,
+    /// Every file the scenario references (CSV profiles), by the name written in the scenario.
+    pub attachments: Vec<(String, Vec<u8>)>,
+}
+
+/// A validated scenario: the model, its time grid and the run settings.
+#[derive(Debug, Clone)]
+pub struct Scenario {
+    pub name: String,
+    pub description: String,
+    pub model: LinearModel,
+    pub grid: TimeGrid,
+    /// Moments are recorded every `record_every` steps (checkpoints always).
+    pub record_every: usize,
+    /// Steps between measurements (1 = every step).
+    pub measurement_every: usize,
+    pub ensemble: EnsembleConfig,
+    pub acceptance: AcceptanceConfig,
+    pub mutation: Option<Mutation>,
+    /// The value of one g used by unit conversions (m/s²).
+    pub g_mps2: f64,
+    /// Every unit conversion and derived value, one line each, e.g.
+    /// `model.blocks[1].density = 4 deg/sqrt(hr) → 0.066667 deg/√s → PSD Q = 0.004444 deg²/s`.
+    pub notes: Vec<String>,
+    pub source: ScenarioSource,
+    record_every_explicit: bool,
+}
+
+/// The built-in scenarios, compiled in so the binary works from any folder.
+const BUILTINS: &[(&str, &str)] = &[
+    (
+        "random_constant",
+        include_str!("../../scenarios/random_constant.toml"),
+    ),
+    ("random_walk", include_str!("../../scenarios/random_walk.toml")),
+    (
+        "gauss_markov",
+        include_str!("../../scenarios/gauss_markov.toml"),
+    ),
+    (
+        "gauss_markov2",
+        include_str!("../../scenarios/gauss_markov2.toml"),
+    ),
+    (
+        "double_integrator",
+        include_str!("../../scenarios/double_integrator.toml"),
+    ),
+    ("schuler", include_str!("../../scenarios/schuler.toml")),
+    (
+        "ex4_16_accel_bias",
+        include_str!("../../scenarios/ex4_16_accel_bias.toml"),
+    ),
+    (
+        "ex4_17_rw_bias",
+        include_str!("../../scenarios/ex4_17_rw_bias.toml"),
+    ),
+    (
+        "ex4_18_ins_1d",
+        include_str!("../../scenarios/ex4_18_ins_1d.toml"),
+    ),
+    (
+        "ex4_18_raw",
+        include_str!("../../scenarios/ex4_18_raw.toml"),
+    ),
+    (
+        "known_input",
+        include_str!("../../scenarios/known_input.toml"),
+    ),
+    (
+        "ex4_20_block_triangular",
+        include_str!("../../scenarios/ex4_20_block_triangular.toml"),
+    ),
+];
+
+/// Files the built-in scenarios reference, by the name written in them.
+const BUILTIN_FILES: &[(&str, &[u8])] = &[(
+    "known_input_command.csv",
+    include_bytes!("../../scenarios/known_input_command.csv"),
+)];
+
+const DEFAULT_SCENARIO: &str = "ex4_18_ins_1d";
+
+/// Names and one-line descriptions of the built-in scenarios.
+pub fn builtin_names() -> Vec<(String, String)> {
+    BUILTINS
+        .iter()
+        .map(|(name, text)| {
+            let d = toml::from_str::<toml::Table>(text)
+                .ok()
+                .and_then(|t| t.get("description")?.as_str().map(str::to_string))
+                .unwrap_or_default();
+            (name.to_string(), d)
+        })
+        .collect()
+}
+
+/// The exact text of a built-in scenario.
+pub fn builtin_text(name: &str) -> Option<&'static str> {
+    BUILTINS.iter().find(|(n, _)| *n == name).map(|(_, t)| *t)
+}
+
+fn builtin_file(name: &str) -> Result<Vec<u8>, String> {
+    BUILTIN_FILES
+        .iter()
+        .find(|(n, _)| *n == name)
+        .map(|(_, b)| b.to_vec())
+        .ok_or_else(|| format!("built-in file {name:?} does not exist"))
+}
+
+impl Scenario {
+    /// The name of the default scenario (Example 4.18, the 1-D INS).
+    pub fn default_name() -> &'static str {
+        DEFAULT_SCENARIO
+    }
+
+    /// Loads `arg`: a path to a TOML file, or the name of a built-in scenario. An existing file
+    /// wins over a built-in of the same name.
+    pub fn load(arg: &str) -> Result<Scenario, InputError> {
+        let path = Path::new(arg);
+        if path.is_file() {
+            return Scenario::from_file(path);
+        }
+        if let Some(text) = builtin_text(arg) {
+            return Scenario::from_str(text, &format!("builtin:{arg}"), &builtin_file);
+        }
+        let looks_like_path = arg.ends_with(".toml") || arg.contains('/') || arg.contains('\\');
+        let names: Vec<&str> = BUILTINS.iter().map(|(n, _)| *n).collect();
+        Err(InputError {
+            file: arg.to_string(),
+            key: String::new(),
+            reason: if looks_like_path {
+                "no such scenario file".to_string()
+            } else {
+                format!(
+                    "no scenario file or built-in scenario of this name (built-ins: {})",
+                    names.join(", ")
+                )
+            },
+        })
+    }
+
+    /// Reads a scenario file; referenced files are resolved relative to its folder.
+    pub fn from_file(path: &Path) -> Result<Scenario, InputError> {
+        let origin = path.display().to_string();
+        let bytes = std::fs::read(path).map_err(|e| InputError {
+            file: origin.clone(),
+            key: String::new(),
+            reason: format!("cannot read the scenario file: {e}"),
+        })?;
+        let text = String::from_utf8(bytes).map_err(|_| InputError {
+            file: origin.clone(),
+            key: String::new(),
+            reason: "the scenario file is not UTF-8 text".into(),
+        })?;
+        let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        let resolve = |name: &str| -> Result<Vec<u8>, String> {
+            std::fs::read(base.join(name)).map_err(|e| format!("cannot read {name:?}: {e}"))
+        };
+        Scenario::from_str(&text, &origin, &resolve)
+    }
+
+    /// Parses and validates scenario text. `origin` names it in errors (a path, or
+    /// `builtin:<name>`); `resolve` reads a referenced file by the name written in the scenario.
+    pub fn from_str(
+        text: &str,
+        origin: &str,
+        resolve: &dyn Fn(&str) -> Result<Vec<u8>, String>,
+    ) -> Result<Scenario, InputError> {
+        let raw = parse_raw(text).map_err(|e| e.in_file(origin))?;
+        let b = build::build(raw, resolve).map_err(|e| e.in_file(origin))?;
+        let record_every_explicit = b.record_every.is_some();
+        let record_every = b
+            .record_every
+            .unwrap_or_else(|| default_record_every(b.grid.steps()));
+        Ok(Scenario {
+            name: b.name,
+            description: b.description,
+            model: b.model,
+            grid: b.grid,
+            record_every,
+            measurement_every: b.measurement_every,
+            ensemble: b.ensemble,
+            acceptance: b.acceptance,
+            mutation: b.mutation,
+            g_mps2: b.g_mps2,
+            notes: b.notes,
+            source: ScenarioSource {
+                text: text.to_string(),
+                origin: origin.to_string(),
+                attachments: b.attachments,
+            },
+            record_every_explicit,
+        })
+    }
+
+    /// Rebuilds a scenario from its text and the files attached with it (e.g. from an MCAP log:
+    /// `scenario.toml` plus its CSV profiles).
+    pub fn parse_with_attachments(
+        text: &str,
+        origin: &str,
+        attachments: &[(String, Vec<u8>)],
+    ) -> Result<Scenario, InputError> {
+        let resolve = |name: &str| -> Result<Vec<u8>, String> {
+            attachments
+                .iter()
+                .find(|(n, _)| n == name)
+                .map(|(_, b)| b.clone())
+                .ok_or_else(|| format!("the referenced file {name:?} is not attached"))
+        };
+        Scenario::from_str(text, origin, &resolve)
+    }
+
+    /// The same scenario over another duration (`--duration`): the grid is rebuilt (same dt,
+    /// evaluation rule and substeps), a default `record_every` is recomputed, and acceptance
+    /// epochs beyond the new last step are dropped (each drop is noted).
+    pub fn with_duration(&self, duration_s: f64) -> Result<Scenario, InputError> {
+        let grid = self
+            .grid
+            .with_duration(duration_s)
+            .map_err(|e| InputError {
+                key: String::new(),
+                reason: format!("--duration {duration_s}: {}", e.reason),
+                ..e
+            })?;
+        let steps = grid.steps();
+        let mut s = self.clone();
+        let mut notes = Vec::new();
+        let mut clip = |name: &str, v: &mut Option<Vec<usize>>, min_len: usize| {
+            if let Some(list) = v {
+                let before = list.len();
+                list.retain(|&k| k <= steps);
+                if list.len() != before {
+                    notes.push(format!(
+                        "--duration {duration_s}: dropped {} acceptance.{name} epochs beyond step {steps}",
+                        before - list.len()
+                    ));
+                }
+                if list.len() < min_len {
+                    *v = None;
+                }
+            }
+        };
+        clip("checkpoints", &mut s.acceptance.checkpoints, 1);
+        clip("joint", &mut s.acceptance.joint, 2);
+        clip("normality", &mut s.acceptance.normality, 1);
+        s.notes.extend(notes);
+        if !s.record_every_explicit {
+            s.record_every = default_record_every(steps);
+        }
+        s.grid = grid;
+        Ok(s)
+    }
+
+    /// Whether `record_every` was set in the file (otherwise it is the default for the grid).
+    pub fn record_every_is_explicit(&self) -> bool {
+        self.record_every_explicit
+    }
+}
+
+/// TOML text → raw scenario, with syntax errors located by line/column and serde errors by key.
+fn parse_raw(text: &str) -> Result<raw::RawScenario, InputError> {
+    let root = toml::de::DeTable::parse(text).map_err(|e| {
+        let at = e
+            .span()
+            .map(|s| {
+                let (l, c) = keypath::line_col(text, s.start);
+                format!(" at line {l}, column {c}")
+            })
+            .unwrap_or_default();
+        InputError::at("", format!("TOML syntax error{at}: {}", e.message().trim()))
+    })?;
+    let tree = root.clone();
+    raw::RawScenario::deserialize(toml::de::Deserializer::from(root)).map_err(|e| {
+        let msg = e.message().trim().to_string();
+        let Some(span) = e.span() else {
+            return InputError::at("", msg);
+        };
+        let (l, c) = keypath::line_col(text, span.start);
+        let key = match missing_field(&msg) {
+            // The span of a "missing field" error is the table that lacks it.
+            Some(field) => {
+                let table = keypath::table_path_with_span(tree.get_ref(), &span);
+                if table.is_empty() {
+                    field.to_string()
+                } else {
+                    format!("{table}.{field}")
+                }
+            }
+            None => keypath::key_path_at(tree.get_ref(), span.start),
+        };
+        InputError::at(key, format!("{msg} (line {l}, column {c})"))
+    })
+}
+
+/// `missing field `dt_s`` → `dt_s`.
+fn missing_field(msg: &str) -> Option<&str> {
+    let rest = msg.strip_prefix("missing field `")?;
+    rest.split('`').next()
+}
