@@ -3,3 +3,6 @@ pub mod discrete;
 pub mod error;
 pub mod linalg;
 pub mod model;
+pub mod blocks;
+pub mod scenario;
+pub mod units;
