@@ -1,4 +1,9 @@
 //! truthsim — Monte Carlo engine for linear stochastic (Gauss–Markov) truth models.
 pub mod discrete;
+pub mod ensemble;
 pub mod error;
 pub mod model;
+pub mod normal;
+pub mod seed;
+pub mod sim;
+pub mod stats;

@@ -1,0 +1,488 @@
+//! The ensemble runner: N seeded runs in reduction blocks, scheduled serially or on a local
+//! rayon pool, merged in block order into streaming statistics.
+//!
+//! Owns policy (SPEC §2.2, ARCHITECTURE habits 5–8): validation of the ensemble settings, the
+//! cut into blocks of [`REDUCTION_BLOCK_RUNS`] runs, waves of blocks on threads, the in-order
+//! merge, progress hooks, the stop flag and the replay of one run. The arithmetic lives in
+//! [`crate::sim`] (one block) and [`crate::stats`] (moments); this module never adds floats
+//! across blocks except through [`Moments::merge_parts`] in block order.
+//!
+//! # Algorithm
+//!
+//! Block b holds runs 256·b … min(256·b + 255, N − 1). A wave of consecutive blocks is
+//! simulated in parallel (results collected by block index), then merged sequentially in block
+//! order, then the next wave starts. The wave size only trades memory for idle time: every
+//! statistic is the same left fold of block moments in block order whatever the thread count
+//! or wave size, hence bit-identical. On a raised stop flag, unfinished blocks are dropped and
+//! only the longest finished prefix of blocks is merged, so an interrupted result is exactly
+//! the result of a smaller ensemble of whole blocks.
+//!
+//! # Correctness
+//!
+//! `tests/engine.rs`: identical bits at 1, 2 and 4 threads and two wave sizes, serial ==
+//! parallel, replay == ensemble run, interrupted results are whole-block prefixes.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use rayon::prelude::*;
+
+use crate::discrete::DiscreteModel;
+use crate::error::{Error, InputError};
+use crate::model::LinearModel;
+use crate::normal::SimdPath;
+pub use crate::sim::KeptRun;
+use crate::sim::{BlockOut, BlockRequest, NO_SLOT, Recording, SimPlan, simulate_block};
+pub use crate::stats::{
+    CheckpointSample, EpochMoments, Moments, REDUCTION_BLOCK_RUNS, StackedMoments,
+};
+
+/// Default bound on the checkpoint sample (SPEC §2.2: the first min(N, 10 000) runs).
+pub const DEFAULT_SAMPLE_CAP: usize = 10_000;
+
+/// Memory the runner lets one wave of block results take before it shrinks the wave.
+const WAVE_MEMORY_BYTES: usize = 256 << 20;
+
+/// How the blocks are scheduled. Never changes a result.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Execution {
+    /// On the calling thread.
+    Serial,
+    /// On a local rayon pool of `threads` threads (0 = all cores).
+    Parallel { threads: usize },
+}
+
+impl Default for Execution {
+    fn default() -> Self {
+        Execution::Parallel { threads: 0 }
+    }
+}
+
+impl Execution {
+    /// The number of threads this mode uses on this machine.
+    pub fn threads(&self) -> usize {
+        match *self {
+            Execution::Serial => 1,
+            Execution::Parallel { threads: 0 } => {
+                std::thread::available_parallelism().map_or(1, |n| n.get())
+            }
+            Execution::Parallel { threads } => threads,
+        }
+    }
+}
+
+/// Settings of one ensemble.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EnsembleConfig {
+    /// Number of runs N (≥ 2).
+    pub runs: u64,
+    /// Master seed.
+    pub seed: u64,
+    /// Moments are recorded at epochs 0, r, 2r, … and K (r ≥ 1), plus every checkpoint.
+    pub record_every: usize,
+    /// Acceptance checkpoint steps (each ≤ K; sorted and deduplicated by the runner).
+    pub checkpoints: Vec<usize>,
+    /// Measurements are simulated at epochs k ≡ 0 (mod this), k = 0 included, when the model
+    /// has H (≥ 1).
+    pub measurement_every: usize,
+    /// Trajectories of runs 0 … keep_runs − 1 are returned.
+    pub keep_runs: usize,
+    /// Bound on the checkpoint sample (runs 0 … min(N, cap) − 1).
+    pub sample_cap: usize,
+    pub execution: Execution,
+    /// Blocks per wave (0 = automatic: 4 per thread, shrunk to bound memory). Scheduling only.
+    pub blocks_per_wave: usize,
+    /// Instruction-set copy of the kernel (None = the fastest this CPU has). Results are the
+    /// same for every path; this exists for equivalence tests and benches.
+    pub simd: Option<SimdPath>,
+}
+
+impl EnsembleConfig {
+    /// `runs` runs under `seed`, recording every step, no checkpoints, measurements every step,
+    /// nothing kept, the default sample cap, all cores.
+    pub fn new(runs: u64, seed: u64) -> Self {
+        EnsembleConfig {
+            runs,
+            seed,
+            record_every: 1,
+            checkpoints: Vec::new(),
+            measurement_every: 1,
+            keep_runs: 0,
+            sample_cap: DEFAULT_SAMPLE_CAP,
+            execution: Execution::default(),
+            blocks_per_wave: 0,
+            simd: None,
+        }
+    }
+
+    fn validate(&self, steps: usize) -> Result<Vec<usize>, InputError> {
+        if self.runs < 2 {
+            return Err(InputError::at(
+                "ensemble.runs",
+                format!(
+                    "must be at least 2 (a sample covariance needs two runs), got {}",
+                    self.runs
+                ),
+            ));
+        }
+        if self.record_every == 0 {
+            return Err(InputError::at(
+                "ensemble.record_every",
+                "must be >= 1, got 0",
+            ));
+        }
+        if self.measurement_every == 0 {
+            return Err(InputError::at(
+                "ensemble.measurement_every",
+                "must be >= 1, got 0",
+            ));
+        }
+        if self.keep_runs as u64 > self.runs {
+            return Err(InputError::at(
+                "ensemble.keep_runs",
+                format!(
+                    "cannot keep {} runs of an ensemble of {}",
+                    self.keep_runs, self.runs
+                ),
+            ));
+        }
+        if let Execution::Parallel { threads } = self.execution
+            && threads > 4096
+        {
+            return Err(InputError::at(
+                "ensemble.threads",
+                format!("{threads} threads is not a sensible thread count"),
+            ));
+        }
+        for (i, &c) in self.checkpoints.iter().enumerate() {
+            if c > steps {
+                return Err(InputError::at(
+                    format!("ensemble.checkpoints[{i}]"),
+                    format!("step {c} is past the last step {steps}"),
+                ));
+            }
+        }
+        let mut ck = self.checkpoints.clone();
+        ck.sort_unstable();
+        ck.dedup();
+        Ok(ck)
+    }
+
+    fn recording(&self, steps: usize, checkpoints: Vec<usize>, has_h: bool) -> Recording {
+        let mut epochs: Vec<usize> = (0..=steps).step_by(self.record_every).collect();
+        epochs.push(steps);
+        epochs.extend_from_slice(&checkpoints);
+        epochs.sort_unstable();
+        epochs.dedup();
+        let meas_epochs: Vec<usize> = if has_h {
+            epochs
+                .iter()
+                .copied()
+                .filter(|k| k % self.measurement_every == 0)
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let slots = |list: &[usize]| {
+            let mut v = vec![NO_SLOT; steps + 1];
+            for (i, &k) in list.iter().enumerate() {
+                v[k] = i as u32;
+            }
+            v
+        };
+        Recording {
+            epoch_slot: slots(&epochs),
+            checkpoint_slot: slots(&checkpoints),
+            meas_slot: slots(&meas_epochs),
+            epochs,
+            checkpoints,
+            meas_epochs,
+            meas_every: self.measurement_every,
+        }
+    }
+}
+
+/// Hooks the runner calls on the calling thread; every method defaults to doing nothing.
+pub trait Observer {
+    /// Before the first block, with the number of runs requested.
+    fn on_start(&mut self, _runs_total: u64) {}
+    /// After blocks were merged, with the runs merged so far.
+    fn on_progress(&mut self, _runs_completed: u64, _runs_total: u64) {}
+}
+
+impl Observer for () {}
+
+/// Everything an ensemble produced.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EnsembleResult {
+    pub runs_requested: u64,
+    /// Runs merged (a multiple of the block size unless the last block is included).
+    pub runs_completed: u64,
+    /// True when the stop flag ended the ensemble early.
+    pub interrupted: bool,
+    pub seed: u64,
+    /// Moments at the recorded epochs 0, r, 2r, …, K and every checkpoint (sorted, unique);
+    /// empty when no block finished.
+    pub epochs: Vec<EpochMoments>,
+    /// The acceptance checkpoints (sorted, unique).
+    pub checkpoint_steps: Vec<usize>,
+    /// Moments of [x(k_1); …; x(k_C)] over the checkpoints.
+    pub joint: StackedMoments,
+    /// States of the first min(N, cap) runs at the checkpoints.
+    pub sample: CheckpointSample,
+    /// Moments of y at the recorded epochs that are measurement epochs (empty without H).
+    pub measurement_epochs: Vec<EpochMoments>,
+    /// Runs 0 … keep − 1, in run order.
+    pub kept: Vec<KeptRun>,
+    /// The kernel copy that ran (does not change any bit).
+    pub simd: SimdPath,
+}
+
+/// In-order accumulation of block results.
+struct Merger {
+    n: usize,
+    m: usize,
+    epochs: Vec<Moments>,
+    meas: Vec<Moments>,
+    joint: Moments,
+    sample: Vec<f64>,
+    sample_runs: usize,
+    kept: Vec<KeptRun>,
+    runs: u64,
+}
+
+impl Merger {
+    fn new(plan: &SimPlan) -> Self {
+        let (n, m) = (plan.n, plan.m());
+        Merger {
+            n,
+            m,
+            epochs: (0..plan.rec.epochs.len())
+                .map(|_| Moments::new(n))
+                .collect(),
+            meas: (0..plan.rec.meas_epochs.len())
+                .map(|_| Moments::new(m))
+                .collect(),
+            joint: Moments::new(plan.rec.checkpoints.len() * n),
+            sample: Vec::new(),
+            sample_runs: 0,
+            kept: Vec::new(),
+            runs: 0,
+        }
+    }
+
+    fn merge(&mut self, b: BlockOut, sample_lanes: usize) {
+        let c = b.runs as u64;
+        let (n, m) = (self.n, self.m);
+        let (np, mp) = (n * (n + 1) / 2, m * (m + 1) / 2);
+        for (e, acc) in self.epochs.iter_mut().enumerate() {
+            acc.merge_parts(
+                c,
+                &b.epoch_mean[e * n..(e + 1) * n],
+                &b.epoch_m2[e * np..(e + 1) * np],
+            );
+        }
+        for (e, acc) in self.meas.iter_mut().enumerate() {
+            acc.merge_parts(
+                c,
+                &b.meas_mean[e * m..(e + 1) * m],
+                &b.meas_m2[e * mp..(e + 1) * mp],
+            );
+        }
+        if self.joint.dim() > 0 {
+            self.joint.merge_parts(c, &b.joint_mean, &b.joint_m2);
+        }
+        self.sample.extend_from_slice(&b.sample);
+        self.sample_runs += sample_lanes;
+        self.kept.extend(b.kept);
+        self.runs += c;
+    }
+}
+
+fn block_request(b: usize, cfg: &EnsembleConfig) -> BlockRequest {
+    let first = (b * REDUCTION_BLOCK_RUNS) as u64;
+    let runs = (cfg.runs - first).min(REDUCTION_BLOCK_RUNS as u64) as usize;
+    let lanes_below = |limit: u64| limit.saturating_sub(first).min(runs as u64) as usize;
+    BlockRequest {
+        first_run: first,
+        runs,
+        keep: lanes_below(cfg.keep_runs as u64),
+        sample: lanes_below(cfg.sample_cap as u64),
+        stats: true,
+    }
+}
+
+fn chosen_path(cfg: &EnsembleConfig) -> SimdPath {
+    let path = cfg.simd.unwrap_or_else(SimdPath::detect);
+    assert!(
+        path.available(),
+        "SIMD path {} is not available on this CPU",
+        path.as_str()
+    );
+    path
+}
+
+/// Runs the ensemble of `cfg` on the discrete model `dm` (the model that is *simulated*: pass a
+/// mutated one to simulate something other than the analytic side), with x(0) ~ N(μ0, P0) and
+/// the measurement model (H, R) of `model`.
+///
+/// Checks `stop` between blocks (and every 256 steps inside one); when it is raised the result
+/// holds the finished whole-block prefix and `interrupted` is true.
+pub fn run_ensemble(
+    dm: &DiscreteModel,
+    model: &LinearModel,
+    cfg: &EnsembleConfig,
+    observer: &mut dyn Observer,
+    stop: &AtomicBool,
+) -> Result<EnsembleResult, Error> {
+    let checkpoints = cfg.validate(dm.n_steps())?;
+    let rec = cfg.recording(dm.n_steps(), checkpoints, model.h().is_some());
+    let plan = SimPlan::new(dm, model, rec, cfg.seed);
+    let path = chosen_path(cfg);
+    let n_blocks = (cfg.runs as usize).div_ceil(REDUCTION_BLOCK_RUNS);
+    let mut merger = Merger::new(&plan);
+    let mut interrupted = false;
+    observer.on_start(cfg.runs);
+
+    let threads = cfg.execution.threads();
+    match cfg.execution {
+        Execution::Serial => {
+            for b in 0..n_blocks {
+                if stop.load(Ordering::Relaxed) {
+                    interrupted = true;
+                    break;
+                }
+                let req = block_request(b, cfg);
+                match simulate_block(path, &plan, req, Some(stop)) {
+                    Some(out) => merger.merge(out, req.sample),
+                    None => {
+                        interrupted = true;
+                        break;
+                    }
+                }
+                observer.on_progress(merger.runs, cfg.runs);
+            }
+        }
+        Execution::Parallel { .. } => {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .thread_name(|i| format!("truthsim-{i}"))
+                .build()
+                .map_err(|e| Error::io("building the thread pool", std::io::Error::other(e)))?;
+            let wave = if cfg.blocks_per_wave > 0 {
+                cfg.blocks_per_wave
+            } else {
+                let per_block = BlockOut::stats_bytes(&plan).max(1);
+                (4 * threads)
+                    .min(WAVE_MEMORY_BYTES / per_block)
+                    .max(threads)
+            };
+            let mut b0 = 0;
+            while b0 < n_blocks && !interrupted {
+                let b1 = (b0 + wave).min(n_blocks);
+                let outs: Vec<Option<BlockOut>> = pool.install(|| {
+                    (b0..b1)
+                        .into_par_iter()
+                        .map(|b| {
+                            if stop.load(Ordering::Relaxed) {
+                                None
+                            } else {
+                                simulate_block(path, &plan, block_request(b, cfg), Some(stop))
+                            }
+                        })
+                        .collect()
+                });
+                for (b, out) in (b0..b1).zip(outs) {
+                    match out {
+                        Some(out) => merger.merge(out, block_request(b, cfg).sample),
+                        None => {
+                            interrupted = true;
+                            break;
+                        }
+                    }
+                }
+                observer.on_progress(merger.runs, cfg.runs);
+                b0 = b1;
+            }
+        }
+    }
+
+    let n = plan.n;
+    let done = merger.runs > 0;
+    let epochs = if done {
+        plan.rec
+            .epochs
+            .iter()
+            .zip(&merger.epochs)
+            .map(|(&k, m)| m.to_epoch(k))
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let measurement_epochs = if done {
+        plan.rec
+            .meas_epochs
+            .iter()
+            .zip(&merger.meas)
+            .map(|(&k, m)| m.to_epoch(k))
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let cn = plan.rec.checkpoints.len() * n;
+    let joint = StackedMoments {
+        steps: plan.rec.checkpoints.clone(),
+        count: merger.joint.count(),
+        mean: if done {
+            merger.joint.mean().to_vec()
+        } else {
+            Vec::new()
+        },
+        cov: if done && cn > 0 {
+            merger.joint.covariance()
+        } else {
+            Vec::new()
+        },
+    };
+    Ok(EnsembleResult {
+        runs_requested: cfg.runs,
+        runs_completed: merger.runs,
+        interrupted,
+        seed: cfg.seed,
+        epochs,
+        checkpoint_steps: plan.rec.checkpoints.clone(),
+        joint,
+        sample: CheckpointSample {
+            runs: merger.sample_runs,
+            states: merger.sample,
+        },
+        measurement_epochs,
+        kept: merger.kept,
+        simd: path,
+    })
+}
+
+/// Replays run `run` alone with the ensemble's kernel: the same trajectory and measurements,
+/// bit for bit, as run `run` inside [`run_ensemble`] with the same `dm`, `model`, seed and
+/// measurement cadence (the other settings of `cfg` do not matter).
+pub fn replay_run(
+    dm: &DiscreteModel,
+    model: &LinearModel,
+    cfg: &EnsembleConfig,
+    run: u64,
+) -> Result<KeptRun, Error> {
+    if cfg.measurement_every == 0 {
+        return Err(InputError::at("ensemble.measurement_every", "must be >= 1, got 0").into());
+    }
+    let rec = cfg.recording(dm.n_steps(), Vec::new(), model.h().is_some());
+    let plan = SimPlan::new(dm, model, rec, cfg.seed);
+    let req = BlockRequest {
+        first_run: run,
+        runs: 1,
+        keep: 1,
+        sample: 0,
+        stats: false,
+    };
+    let out = simulate_block(chosen_path(cfg), &plan, req, None)
+        .expect("a block without a stop flag always finishes");
+    Ok(out.kept.into_iter().next().expect("one kept run"))
+}

@@ -1,0 +1,607 @@
+//! The simulation kernel: one block of runs (lanes = runs, structure of arrays) through every
+//! step of a [`DiscreteModel`], into buffers the caller owns.
+//!
+//! Owns the per-run recursion and what a block hands back (block moments at recorded epochs,
+//! checkpoint states, kept trajectories). It must not know about threads, scheduling, merging
+//! across blocks or I/O (that is [`crate::ensemble`]); the arithmetic of one lane never depends
+//! on the other lanes, on the block it sits in or on the instruction set, which is what makes
+//! a replayed run equal its ensemble twin bit for bit.
+//!
+//! # Algorithm
+//!
+//! Per run (Farrell 4.97 with sampled noise, SPEC §1.1–1.3):
+//!
+//! ```text
+//! x_0     = μ0 + L0 z,                 z ~ N(0, I) from the InitialState stream, L0 L0ᵀ = P0
+//! x_{k+1} = Φ_k x_k + L_k z_k + Γ_k u_k,  z_k from the ProcessNoise stream, L_k L_kᵀ = Qd_k
+//! y_k     = H x_k + L_R v_k,             v_k from the MeasurementNoise stream, at k ≡ 0 mod M
+//! ```
+//!
+//! A stream yields one normal per *nonzero column* of the factor it drives (the factor's zero
+//! columns, where Qd, P0 or R is rank deficient, draw nothing), in column order, step after
+//! step; the measurement stream advances at every measurement epoch whether or not y is needed
+//! there. Matrices are used as sparse rows (exact zeros skipped — a property of the model, so
+//! every lane and path skips the same terms) and each output row is a fused multiply-add chain
+//! over lane tiles in registers: `out_i = c_i; out_i = fma(a_ij, x_j, out_i)` for j ascending.
+//! Statistics of a block use [`crate::stats::block_moments`].
+//!
+//! # Correctness
+//!
+//! Tests in `tests/engine.rs`: replay equals the ensemble run for several blocks and lanes; all
+//! instruction-set paths agree bit for bit; sample moments agree with the analytic P_k (χ²
+//! bands) for scalar and multi-state, LTI and time-varying models; changing P0 leaves the
+//! process-noise realization unchanged.
+
+// Lane loops index several same-length arrays at once; an index is the clearest form.
+#![allow(clippy::needless_range_loop)]
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use faer::Mat;
+
+use crate::discrete::{DiscreteModel, Step};
+use crate::model::LinearModel;
+use crate::normal::{LANES, LaneNormals, multiversion};
+use crate::seed::{Purpose, StreamId};
+use crate::stats::{SUM_LANES, block_moments};
+
+/// One kept run: its whole trajectory and its measurements.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KeptRun {
+    pub run: u64,
+    /// x_0 … x_K, (K+1)·n values, epoch-major.
+    pub x: Vec<f64>,
+    /// (step, y_step) at every measurement epoch (empty without a measurement model).
+    pub y: Vec<(usize, Vec<f64>)>,
+}
+
+/// A lower-triangular factor L with L Lᵀ = A for a symmetric positive semi-definite A.
+///
+/// # Algorithm
+///
+/// Cholesky–Banachiewicz that tolerates semi-definiteness: a pivot at or below
+/// 64·ε·A_jj (or an exactly zero A_jj) makes column j zero instead of failing, so structural
+/// zeros (an undriven state, a state with zero initial variance) give exactly zero rows and
+/// columns, and a diagonal A gives a diagonal L.
+///
+/// # Correctness
+///
+/// For a PSD A the discarded pivots are rounding residue: ‖L Lᵀ − A‖ is at the level of
+/// n·ε·max A_jj (tested). A validated `LinearModel` has PSD P0 and R.
+pub fn psd_factor(a: &Mat<f64>) -> Mat<f64> {
+    let n = a.nrows();
+    assert_eq!(n, a.ncols());
+    let mut l = Mat::<f64>::zeros(n, n);
+    for j in 0..n {
+        let mut d = a[(j, j)];
+        for k in 0..j {
+            d -= l[(j, k)] * l[(j, k)];
+        }
+        let ajj = a[(j, j)];
+        if ajj <= 0.0 || d <= 64.0 * f64::EPSILON * ajj {
+            continue; // column j stays zero
+        }
+        let ljj = d.sqrt();
+        l[(j, j)] = ljj;
+        for i in j + 1..n {
+            let mut s = a[(i, j)];
+            for k in 0..j {
+                s -= l[(i, k)] * l[(j, k)];
+            }
+            l[(i, j)] = s / ljj;
+        }
+    }
+    l
+}
+
+/// A matrix as sparse rows: row i holds entries `e` in `off[i]..off[i+1]`, column `col[e]`
+/// (compacted to nonzero columns for a noise factor), value `val[e]`.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct SparseRows {
+    off: Vec<usize>,
+    col: Vec<usize>,
+    val: Vec<f64>,
+}
+
+impl SparseRows {
+    /// Rows of `m` (rows × cols given by `get`), keeping nonzero entries; `col_map[j]` renames
+    /// column j (None: column dropped, it must be all zero).
+    fn fill_from(
+        &mut self,
+        rows: usize,
+        cols: usize,
+        get: impl Fn(usize, usize) -> f64,
+        col_map: Option<&[Option<usize>]>,
+    ) {
+        self.off.clear();
+        self.col.clear();
+        self.val.clear();
+        self.off.push(0);
+        for i in 0..rows {
+            for j in 0..cols {
+                let v = get(i, j);
+                if v != 0.0 {
+                    let c = match col_map {
+                        Some(map) => map[j].expect("nonzero entry in a dropped column"),
+                        None => j,
+                    };
+                    self.col.push(c);
+                    self.val.push(v);
+                }
+            }
+            self.off.push(self.col.len());
+        }
+    }
+
+    fn empty(rows: usize) -> Self {
+        SparseRows {
+            off: vec![0; rows + 1],
+            col: Vec::new(),
+            val: Vec::new(),
+        }
+    }
+}
+
+/// A noise factor with its zero columns dropped: `rows` over `dim` compacted columns.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Factor {
+    rows: SparseRows,
+    /// Number of nonzero columns = normals drawn per use.
+    dim: usize,
+    map: Vec<Option<usize>>,
+}
+
+impl Factor {
+    fn fill_from(&mut self, n: usize, get: impl Fn(usize, usize) -> f64) {
+        self.map.clear();
+        let mut dim = 0;
+        for j in 0..n {
+            if (0..n).any(|i| get(i, j) != 0.0) {
+                self.map.push(Some(dim));
+                dim += 1;
+            } else {
+                self.map.push(None);
+            }
+        }
+        self.dim = dim;
+        let map = std::mem::take(&mut self.map);
+        self.rows.fill_from(n, n, &get, Some(&map));
+        self.map = map;
+    }
+
+    fn of(a: &Mat<f64>) -> Self {
+        let mut f = Factor::default();
+        f.fill_from(a.nrows(), |i, j| a[(i, j)]);
+        f
+    }
+}
+
+/// Φ_k and L_k of one step in kernel form (Γ_k u_k is read from the model as it is).
+#[derive(Debug, Clone, Default)]
+pub(crate) struct PackedStep {
+    phi: SparseRows,
+    factor: Factor,
+}
+
+impl PackedStep {
+    fn fill_from(&mut self, step: &Step) {
+        let n = step.phi.nrows();
+        self.phi.fill_from(n, n, |i, j| step.phi[(i, j)], None);
+        self.factor.fill_from(n, |i, j| step.factor[(i, j)]);
+    }
+}
+
+/// Marker for "not recorded" in the slot tables.
+pub(crate) const NO_SLOT: u32 = u32::MAX;
+
+/// What to record at which epoch, for a whole ensemble.
+#[derive(Debug, Clone)]
+pub(crate) struct Recording {
+    /// Per epoch 0..=K: index into the recorded epochs, or NO_SLOT.
+    pub epoch_slot: Vec<u32>,
+    /// Per epoch: index of the checkpoint, or NO_SLOT.
+    pub checkpoint_slot: Vec<u32>,
+    /// Per epoch: index into the recorded measurement epochs, or NO_SLOT.
+    pub meas_slot: Vec<u32>,
+    pub epochs: Vec<usize>,
+    pub checkpoints: Vec<usize>,
+    pub meas_epochs: Vec<usize>,
+    pub meas_every: usize,
+}
+
+/// The measurement model in kernel form.
+#[derive(Debug, Clone)]
+pub(crate) struct MeasPlan {
+    h: SparseRows,
+    r: Factor,
+    m: usize,
+}
+
+/// Everything a block needs, built once per ensemble (read-only, shared by all threads).
+#[derive(Debug)]
+pub(crate) struct SimPlan<'a> {
+    dm: &'a DiscreteModel,
+    pub n: usize,
+    pub steps: usize,
+    lti: Option<PackedStep>,
+    x0_mean: Vec<f64>,
+    p0: Factor,
+    pub meas: Option<MeasPlan>,
+    pub rec: Recording,
+    pub seed: u64,
+}
+
+impl<'a> SimPlan<'a> {
+    pub(crate) fn new(
+        dm: &'a DiscreteModel,
+        model: &LinearModel,
+        rec: Recording,
+        seed: u64,
+    ) -> Self {
+        let n = dm.n();
+        assert_eq!(
+            n,
+            model.n(),
+            "discrete model and linear model have different state counts"
+        );
+        let lti = dm.is_constant().then(|| {
+            let mut p = PackedStep::default();
+            p.fill_from(dm.step(0));
+            p
+        });
+        let meas = match (model.h(), model.r()) {
+            (Some(h), Some(r)) => {
+                assert_eq!(h.ncols(), n);
+                let mut hs = SparseRows::default();
+                hs.fill_from(h.nrows(), n, |i, j| h[(i, j)], None);
+                Some(MeasPlan {
+                    h: hs,
+                    r: Factor::of(&psd_factor(r)),
+                    m: h.nrows(),
+                })
+            }
+            _ => None,
+        };
+        SimPlan {
+            dm,
+            n,
+            steps: dm.n_steps(),
+            lti,
+            x0_mean: model.x0_mean().to_vec(),
+            p0: Factor::of(&psd_factor(model.p0())),
+            meas,
+            rec,
+            seed,
+        }
+    }
+
+    /// Measurement dimension m (0 without a measurement model).
+    pub(crate) fn m(&self) -> usize {
+        self.meas.as_ref().map_or(0, |p| p.m)
+    }
+}
+
+/// Which runs a block simulates and what it must hand back.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct BlockRequest {
+    pub first_run: u64,
+    pub runs: usize,
+    /// Lanes 0..keep are kept runs.
+    pub keep: usize,
+    /// Lanes 0..sample go into the checkpoint sample.
+    pub sample: usize,
+    /// Compute block statistics (false for a replay).
+    pub stats: bool,
+}
+
+/// What one block hands back.
+#[derive(Debug, Clone)]
+pub(crate) struct BlockOut {
+    pub runs: usize,
+    /// Recorded epochs × n means, and × n(n+1)/2 packed scatters.
+    pub epoch_mean: Vec<f64>,
+    pub epoch_m2: Vec<f64>,
+    pub meas_mean: Vec<f64>,
+    pub meas_m2: Vec<f64>,
+    pub joint_mean: Vec<f64>,
+    pub joint_m2: Vec<f64>,
+    /// `[lane][checkpoint][state]` for lanes 0..sample.
+    pub sample: Vec<f64>,
+    pub kept: Vec<KeptRun>,
+}
+
+impl BlockOut {
+    /// Bytes a block's statistics take (the runner sizes its waves with it).
+    pub(crate) fn stats_bytes(plan: &SimPlan) -> usize {
+        let (n, m) = (plan.n, plan.m());
+        let cn = plan.rec.checkpoints.len() * n;
+        8 * (plan.rec.epochs.len() * (n + n * (n + 1) / 2)
+            + plan.rec.meas_epochs.len() * (m + m * (m + 1) / 2)
+            + cn
+            + cn * (cn + 1) / 2)
+    }
+}
+
+/// `out_i = c_i + Σ_j a_ij xa_j + Σ_j b_ij xb_j` for every lane, rows × stride, in the fixed
+/// order documented in the module header.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn affine(
+    out: &mut [f64],
+    rows: usize,
+    stride: usize,
+    a: &SparseRows,
+    xa: &[f64],
+    b: &SparseRows,
+    xb: &[f64],
+    offset: Option<&[f64]>,
+) {
+    for i in 0..rows {
+        let c0 = offset.map_or(0.0, |v| v[i]);
+        let (a0, a1) = (a.off[i], a.off[i + 1]);
+        let (b0, b1) = (b.off[i], b.off[i + 1]);
+        let o = &mut out[i * stride..(i + 1) * stride];
+        for t in (0..stride).step_by(SUM_LANES) {
+            let mut acc = [c0; SUM_LANES];
+            for e in a0..a1 {
+                let c = a.val[e];
+                let src = &xa[a.col[e] * stride + t..][..SUM_LANES];
+                for l in 0..SUM_LANES {
+                    acc[l] = c.mul_add(src[l], acc[l]);
+                }
+            }
+            for e in b0..b1 {
+                let c = b.val[e];
+                let src = &xb[b.col[e] * stride + t..][..SUM_LANES];
+                for l in 0..SUM_LANES {
+                    acc[l] = c.mul_add(src[l], acc[l]);
+                }
+            }
+            o[t..t + SUM_LANES].copy_from_slice(&acc);
+        }
+    }
+}
+
+/// Lane quantum of a block: rows are padded to a multiple of this many lanes.
+pub(crate) const BLOCK_QUANTUM: usize = SUM_LANES;
+const _: () = assert!(BLOCK_QUANTUM.is_multiple_of(LANES));
+
+/// Steps between two looks at the stop flag inside a block.
+const STOP_POLL_STEPS: usize = 256;
+
+#[inline(always)]
+fn simulate_block_generic(
+    plan: &SimPlan,
+    req: BlockRequest,
+    stop: Option<&AtomicBool>,
+) -> Option<BlockOut> {
+    let n = plan.n;
+    let np = n * (n + 1) / 2;
+    let m = plan.m();
+    let mp = m * (m + 1) / 2;
+    let rec = &plan.rec;
+    let n_ck = rec.checkpoints.len();
+    let runs = req.runs;
+    assert!(runs >= 1 && req.keep <= runs && req.sample <= runs);
+    let seed = plan.seed;
+
+    let mut init = LaneNormals::new(
+        seed,
+        req.first_run,
+        runs,
+        BLOCK_QUANTUM,
+        StreamId::of(Purpose::InitialState),
+    );
+    let stride = init.stride();
+    let mut proc = LaneNormals::new(
+        seed,
+        req.first_run,
+        runs,
+        BLOCK_QUANTUM,
+        StreamId::of(Purpose::ProcessNoise),
+    );
+    let mut meas_rng = plan.meas.as_ref().map(|_| {
+        LaneNormals::new(
+            seed,
+            req.first_run,
+            runs,
+            BLOCK_QUANTUM,
+            StreamId::of(Purpose::MeasurementNoise),
+        )
+    });
+    let mask: Vec<f64> = (0..stride)
+        .map(|l| if l < runs { 1.0 } else { 0.0 })
+        .collect();
+
+    let mut x = vec![0.0; n * stride];
+    let mut xn = vec![0.0; n * stride];
+    let mut z = vec![0.0; n.max(1) * stride];
+    let dev_rows = if req.stats { n.max(m).max(n_ck * n) } else { 0 };
+    let mut dev = vec![0.0; dev_rows * stride];
+    let mut y = vec![0.0; m * stride];
+    let mut v = vec![0.0; m * stride];
+    let mut ck = vec![0.0; if req.stats { n_ck * n * stride } else { 0 }];
+
+    let n_ep = if req.stats { rec.epochs.len() } else { 0 };
+    let n_mep = if req.stats { rec.meas_epochs.len() } else { 0 };
+    let mut out = BlockOut {
+        runs,
+        epoch_mean: vec![0.0; n_ep * n],
+        epoch_m2: vec![0.0; n_ep * np],
+        meas_mean: vec![0.0; n_mep * m],
+        meas_m2: vec![0.0; n_mep * mp],
+        joint_mean: Vec::new(),
+        joint_m2: Vec::new(),
+        sample: Vec::new(),
+        kept: (0..req.keep)
+            .map(|l| KeptRun {
+                run: req.first_run + l as u64,
+                x: vec![0.0; (plan.steps + 1) * n],
+                y: Vec::new(),
+            })
+            .collect(),
+    };
+
+    // x_0 = μ0 + L0 z.
+    init.fill_inline(plan.p0.dim, &mut z);
+    let empty = SparseRows::empty(n);
+    affine(
+        &mut x,
+        n,
+        stride,
+        &plan.p0.rows,
+        &z,
+        &empty,
+        &z,
+        Some(&plan.x0_mean),
+    );
+
+    let mut packed = PackedStep::default();
+    let k_end = plan.steps;
+    let mut k = 0usize;
+    loop {
+        // Observe epoch k.
+        if req.stats {
+            let s = rec.epoch_slot[k];
+            if s != NO_SLOT {
+                let s = s as usize;
+                block_moments(
+                    &x,
+                    n,
+                    stride,
+                    &mask,
+                    runs,
+                    &mut out.epoch_mean[s * n..(s + 1) * n],
+                    &mut out.epoch_m2[s * np..(s + 1) * np],
+                    &mut dev,
+                );
+            }
+            let c = rec.checkpoint_slot[k];
+            if c != NO_SLOT {
+                let c = c as usize;
+                ck[c * n * stride..(c + 1) * n * stride].copy_from_slice(&x);
+            }
+        }
+        for (l, kr) in out.kept.iter_mut().enumerate() {
+            for i in 0..n {
+                kr.x[k * n + i] = x[i * stride + l];
+            }
+        }
+        if let (Some(mp_plan), Some(mr)) = (plan.meas.as_ref(), meas_rng.as_mut())
+            && k.is_multiple_of(rec.meas_every)
+        {
+            let slot = if req.stats { rec.meas_slot[k] } else { NO_SLOT };
+            if req.keep > 0 || slot != NO_SLOT {
+                mr.fill_inline(mp_plan.r.dim, &mut v);
+                affine(&mut y, m, stride, &mp_plan.h, &x, &mp_plan.r.rows, &v, None);
+                if slot != NO_SLOT {
+                    let s = slot as usize;
+                    block_moments(
+                        &y,
+                        m,
+                        stride,
+                        &mask,
+                        runs,
+                        &mut out.meas_mean[s * m..(s + 1) * m],
+                        &mut out.meas_m2[s * mp..(s + 1) * mp],
+                        &mut dev,
+                    );
+                }
+                for (l, kr) in out.kept.iter_mut().enumerate() {
+                    kr.y.push((k, (0..m).map(|i| y[i * stride + l]).collect()));
+                }
+            } else {
+                mr.skip_inline(mp_plan.r.dim);
+            }
+        }
+        if k == k_end {
+            break;
+        }
+        if k.is_multiple_of(STOP_POLL_STEPS)
+            && let Some(flag) = stop
+            && flag.load(Ordering::Relaxed)
+        {
+            return None;
+        }
+        // Step k → k+1.
+        let step = match &plan.lti {
+            Some(p) => p,
+            None => {
+                packed.fill_from(plan.dm.step(k));
+                &packed
+            }
+        };
+        let nz = step.factor.dim;
+        if z.len() < nz * stride {
+            z.resize(nz * stride, 0.0);
+        }
+        proc.fill_inline(nz, &mut z);
+        affine(
+            &mut xn,
+            n,
+            stride,
+            &step.phi,
+            &x,
+            &step.factor.rows,
+            &z,
+            plan.dm.input(k),
+        );
+        std::mem::swap(&mut x, &mut xn);
+        k += 1;
+    }
+
+    if req.stats && n_ck > 0 {
+        let cn = n_ck * n;
+        out.joint_mean = vec![0.0; cn];
+        out.joint_m2 = vec![0.0; cn * (cn + 1) / 2];
+        block_moments(
+            &ck,
+            cn,
+            stride,
+            &mask,
+            runs,
+            &mut out.joint_mean,
+            &mut out.joint_m2,
+            &mut dev,
+        );
+        out.sample.reserve(req.sample * cn);
+        for l in 0..req.sample {
+            for r in 0..cn {
+                out.sample.push(ck[r * stride + l]);
+            }
+        }
+    }
+    Some(out)
+}
+
+multiversion!(
+    /// Simulates one block of runs with the kernel compiled for `path`; None when `stop` was
+    /// raised before the block finished (its partial results are discarded).
+    pub(crate) fn simulate_block(plan: &SimPlan, req: BlockRequest, stop: Option<&AtomicBool>) -> Option<BlockOut> => simulate_block_generic
+);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn psd_factor_handles_semidefinite_and_structural_zeros() {
+        let a = Mat::from_fn(3, 3, |i, j| {
+            [[4.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 9.0]][i][j]
+        });
+        let l = psd_factor(&a);
+        let back = &l * l.transpose();
+        for i in 0..3 {
+            for j in 0..3 {
+                assert!((back[(i, j)] - a[(i, j)]).abs() < 1e-14);
+            }
+        }
+        // Column 1 is dependent: exactly zero.
+        assert!((0..3).all(|i| l[(i, 1)] == 0.0));
+        let d = Mat::from_fn(2, 2, |i, j| if i == j { [0.0, 2.0][i] } else { 0.0 });
+        let ld = psd_factor(&d);
+        assert_eq!(ld[(0, 0)], 0.0);
+        assert_eq!(ld[(1, 1)], 2f64.sqrt());
+        assert_eq!(ld[(1, 0)], 0.0);
+    }
+}
