@@ -1,8 +1,13 @@
 //! truthsim — Monte Carlo engine for linear stochastic (Gauss–Markov) truth models.
+pub mod blocks;
 pub mod discrete;
+pub mod ensemble;
 pub mod error;
 pub mod linalg;
 pub mod model;
-pub mod blocks;
+pub mod normal;
 pub mod scenario;
+pub mod seed;
+pub mod sim;
+pub mod stats;
 pub mod units;
