@@ -2,3 +2,5 @@
 pub mod discrete;
 pub mod error;
 pub mod model;
+pub mod log;
+pub mod plot;

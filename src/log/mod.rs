@@ -1,0 +1,45 @@
+//! The MCAP run log (SPEC §3.3): what a run writes, and how a log is read back.
+//!
+//! Owns the log contract — topic names, JSON schemas, metadata keys, attachments, log_time rules
+//! and crash safety — behind two values: [`LogWriter`] (plain data in: slices of `f64`, strings,
+//! bytes) and [`RunLog`] (plain data out). The format is documented for users in
+//! `docs/log-format.md`; this module is its single implementation.
+//!
+//! It must not know about the engine's or the acceptance tests' types, compute statistics, pick
+//! exit codes or print anything: the caller hands it finished numbers and decides what to do with
+//! the errors.
+//!
+//! Layout:
+//! - [`schema`]: topic names and the JSON schemas of every topic.
+//! - [`metadata`]: the typed metadata records ([`RunConfig`], [`AcceptanceSummary`], the status).
+//! - [`writer`]: [`LogWriter`], temp-file-and-rename writing with explicit `finish`.
+//! - [`reader`]: [`RunLog::open`] and the `inspect` summary.
+
+pub mod metadata;
+pub mod reader;
+pub mod schema;
+pub mod writer;
+
+pub use metadata::{AcceptanceSummary, FORMAT, RunConfig, Status};
+pub use reader::{
+    AttachmentData, CheckpointSample, JointMoments, KeptRun, Moments, RunLog, RunState, TopicInfo,
+};
+pub use writer::{LogOptions, LogWriter};
+
+/// One acceptance-test result, as logged on `/acceptance/results` (SPEC §3.3).
+///
+/// `state` is the state index, or −1 for a joint test (all states, or several checkpoints);
+/// `step` is the checkpoint's step (for a joint-in-time test the last of its checkpoints); the
+/// message's log_time is `step · dt_ns`. `p_adjusted` is the Holm-adjusted p-value. Every number
+/// must be finite: the writer refuses NaN and ±∞.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AcceptanceRecord {
+    pub test: String,
+    pub state: i64,
+    pub step: u64,
+    pub statistic: f64,
+    pub dof: f64,
+    pub p_value: f64,
+    pub p_adjusted: f64,
+    pub passed: bool,
+}

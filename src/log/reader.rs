@@ -1,0 +1,656 @@
+//! [`RunLog`]: reads a truthsim MCAP log back into plain data, and the `inspect` summary.
+//!
+//! Owns the read side of the log contract: it accepts only a finished (or interrupted) truthsim
+//! log and checks what it reads against the run config (lengths, log_time = step · dt_ns,
+//! t = step · dt_s, channel encodings and schema names, contiguous sample blocks). Anything else —
+//! a foreign file, a truncated file, a damaged chunk, a message that does not match — is an
+//! [`InputError`] naming the file and what is wrong; it never panics on bad bytes. It recomputes
+//! no statistics.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+use mcap::read::{Options, RawMessageStream};
+use serde::Deserialize;
+
+use super::AcceptanceRecord;
+use super::metadata::{self, AcceptanceSummary, RunConfig, Status, f64_text};
+use super::schema::{self, MESSAGE_ENCODING};
+use crate::error::InputError;
+
+/// Mean and covariance at one epoch (the payload of the moment topics).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Moments {
+    pub step: u64,
+    pub t: f64,
+    /// Runs in the sample; 0 for analytic moments.
+    pub runs: u64,
+    pub mean: Vec<f64>,
+    pub std: Vec<f64>,
+    /// Row-major, dim × dim.
+    pub cov: Vec<f64>,
+}
+
+/// One epoch of a kept run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunState {
+    pub step: u64,
+    pub t: f64,
+    pub x: Vec<f64>,
+    /// Present at measurement epochs only.
+    pub y: Option<Vec<f64>>,
+}
+
+/// A kept run: its index and its epochs in step order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KeptRun {
+    pub run: u64,
+    pub states: Vec<RunState>,
+}
+
+/// Stacked moments over a set of checkpoints (`/checkpoints/joint`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct JointMoments {
+    pub steps: Vec<u64>,
+    pub runs: u64,
+    /// C·n entries: `mean[c*n + i]` is state i at `steps[c]`.
+    pub mean: Vec<f64>,
+    /// (C·n)², row-major.
+    pub cov: Vec<f64>,
+}
+
+/// The bounded raw sample at one checkpoint, reassembled from its blocks.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CheckpointSample {
+    pub step: u64,
+    pub t: f64,
+    /// Runs 0..runs are present.
+    pub runs: u64,
+    /// runs × n, row-major: `x[r*n + i]` is state i of run r.
+    pub x: Vec<f64>,
+}
+
+/// An attachment (the scenario text, a profile it references).
+#[derive(Debug, Clone, PartialEq)]
+pub struct AttachmentData {
+    pub name: String,
+    pub media_type: String,
+    pub data: Vec<u8>,
+}
+
+/// A topic of the log, as `inspect` lists it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TopicInfo {
+    pub topic: String,
+    pub schema: String,
+    pub messages: u64,
+}
+
+/// A whole truthsim log in memory.
+#[derive(Debug, Clone)]
+pub struct RunLog {
+    /// The file it was read from (as given).
+    pub path: String,
+    pub config: RunConfig,
+    pub status: Status,
+    pub runs_completed: u64,
+    /// `None` when the run wrote no acceptance results (e.g. interrupted before the tests).
+    pub acceptance_summary: Option<AcceptanceSummary>,
+    pub analytic: Vec<Moments>,
+    pub ensemble: Vec<Moments>,
+    pub measurements: Vec<Moments>,
+    pub checkpoints: Vec<Moments>,
+    pub joint: Vec<JointMoments>,
+    pub samples: Vec<CheckpointSample>,
+    /// Kept runs in run order.
+    pub runs: Vec<KeptRun>,
+    /// In file order.
+    pub acceptance: Vec<AcceptanceRecord>,
+    pub attachments: Vec<AttachmentData>,
+    /// Every metadata record, by name (including the three truthsim ones).
+    pub metadata: BTreeMap<String, BTreeMap<String, String>>,
+    /// Topics sorted by name.
+    pub topics: Vec<TopicInfo>,
+    /// First and last message log_time [ns] (`None` without messages).
+    pub time_range_ns: Option<(u64, u64)>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MomentsMsg {
+    t: f64,
+    step: u64,
+    runs: u64,
+    mean: Vec<f64>,
+    std: Vec<f64>,
+    cov: Vec<f64>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RunStateMsg {
+    t: f64,
+    step: u64,
+    run: u64,
+    x: Vec<f64>,
+    y: Option<Vec<f64>>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct JointMsg {
+    t: f64,
+    step: u64,
+    runs: u64,
+    steps: Vec<u64>,
+    mean: Vec<f64>,
+    cov: Vec<f64>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SamplesMsg {
+    t: f64,
+    step: u64,
+    first_run: u64,
+    runs: u64,
+    x: Vec<f64>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AcceptanceMsg {
+    test: String,
+    state: i64,
+    step: u64,
+    statistic: f64,
+    dof: f64,
+    p_value: f64,
+    p_adjusted: f64,
+    passed: bool,
+}
+
+/// Parses one message body; `seq` names the message in the error.
+fn json<T: serde::de::DeserializeOwned>(topic: &str, seq: u32, data: &[u8]) -> Result<T, InputError> {
+    serde_json::from_slice(data).map_err(|e| {
+        InputError::at(format!("{topic} message {seq}"), format!("is not valid for its schema: {e}"))
+    })
+}
+
+/// Where in the log a problem is: `topic step k` (or the topic alone).
+fn at(topic: &str, step: Option<u64>) -> String {
+    match step {
+        Some(k) => format!("{topic} step {k}"),
+        None => topic.to_string(),
+    }
+}
+
+fn expect_len(key: &str, field: &str, got: usize, want: usize) -> Result<(), InputError> {
+    if got == want {
+        Ok(())
+    } else {
+        Err(InputError::at(key, format!("{field} has {got} entries, expected {want}")))
+    }
+}
+
+/// Collects the messages of a topic, then checks and orders them.
+#[derive(Default)]
+struct Collected {
+    analytic: Vec<Moments>,
+    ensemble: Vec<Moments>,
+    measurements: Vec<Moments>,
+    checkpoints: Vec<Moments>,
+    joint: Vec<JointMoments>,
+    sample_blocks: BTreeMap<u64, Vec<SamplesMsg>>,
+    runs: BTreeMap<u64, Vec<RunState>>,
+    acceptance: Vec<AcceptanceRecord>,
+}
+
+struct Context<'a> {
+    config: &'a RunConfig,
+}
+
+impl Context<'_> {
+    /// The checks every message shares: step in range, log_time = publish_time = step · dt_ns,
+    /// t = step · dt_s.
+    fn epoch(&self, topic: &str, step: u64, t: Option<f64>, log_time: u64, publish_time: u64) -> Result<(), InputError> {
+        let key = at(topic, Some(step));
+        let cfg = self.config;
+        if step > cfg.steps {
+            return Err(InputError::at(key, format!("is beyond the last step {}", cfg.steps)));
+        }
+        let want = step * cfg.dt_ns;
+        if log_time != want || publish_time != want {
+            return Err(InputError::at(
+                key,
+                format!(
+                    "log_time {log_time} / publish_time {publish_time} ns, expected step * dt_ns = {want}"
+                ),
+            ));
+        }
+        if let Some(t) = t.filter(|&t| t != cfg.time(step)) {
+            return Err(InputError::at(
+                key,
+                format!("t = {t} s, expected step * dt_s = {}", f64_text(cfg.time(step))),
+            ));
+        }
+        Ok(())
+    }
+
+    fn moments(&self, topic: &str, dim: usize, analytic: bool, m: MomentsMsg) -> Result<Moments, InputError> {
+        let key = at(topic, Some(m.step));
+        expect_len(&key, "mean", m.mean.len(), dim)?;
+        expect_len(&key, "std", m.std.len(), dim)?;
+        expect_len(&key, "cov", m.cov.len(), dim * dim)?;
+        if analytic != (m.runs == 0) {
+            return Err(InputError::at(
+                key,
+                format!("runs = {} (0 exactly for analytic moments)", m.runs),
+            ));
+        }
+        Ok(Moments {
+            step: m.step,
+            t: m.t,
+            runs: m.runs,
+            mean: m.mean,
+            std: m.std,
+            cov: m.cov,
+        })
+    }
+}
+
+/// Sorts by step and refuses two messages at one step.
+fn by_step<T>(topic: &str, mut v: Vec<T>, step: impl Fn(&T) -> u64) -> Result<Vec<T>, InputError> {
+    v.sort_by_key(&step);
+    if let Some(w) = v.windows(2).find(|w| step(&w[0]) == step(&w[1])) {
+        return Err(InputError::at(at(topic, Some(step(&w[0]))), "appears twice"));
+    }
+    Ok(v)
+}
+
+impl RunLog {
+    /// Reads and checks a truthsim log.
+    pub fn open(path: impl AsRef<Path>) -> Result<RunLog, InputError> {
+        let path = path.as_ref();
+        let shown = path.display().to_string();
+        let bytes = std::fs::read(path)
+            .map_err(|e| InputError::at("", format!("cannot read the log: {e}")).in_file(&shown))?;
+        Self::from_bytes(&bytes, &shown)
+    }
+
+    /// Reads and checks a truthsim log held in memory; `name` is used in error messages.
+    pub fn from_bytes(bytes: &[u8], name: &str) -> Result<RunLog, InputError> {
+        Self::parse(bytes, name).map_err(|e| e.in_file(name))
+    }
+
+    fn parse(bytes: &[u8], name: &str) -> Result<RunLog, InputError> {
+        let whole = |reason: String| InputError::at("", reason);
+        if !bytes.starts_with(mcap::MAGIC) {
+            return Err(whole("is not an MCAP file (it does not start with the MCAP magic bytes)".into()));
+        }
+        if bytes.len() < 2 * mcap::MAGIC.len() || !bytes.ends_with(mcap::MAGIC) {
+            return Err(whole(format!(
+                "is truncated or was never finished: an MCAP file without its end magic ({} bytes); \
+                 a killed run leaves such a file, a finished or interrupted truthsim log never does",
+                bytes.len()
+            )));
+        }
+        let summary = match mcap::Summary::read(bytes) {
+            Ok(Some(s)) => s,
+            Ok(None) => return Err(whole("has no MCAP summary section (not written by truthsim)".into())),
+            Err(e) => return Err(whole(format!("has a damaged MCAP summary section: {e}"))),
+        };
+
+        let mut metadata = BTreeMap::new();
+        for index in &summary.metadata_indexes {
+            let record = mcap::read::metadata(bytes, index)
+                .map_err(|e| whole(format!("has a damaged metadata record `{}`: {e}", index.name)))?;
+            if metadata.insert(record.name.clone(), record.metadata).is_some() {
+                return Err(InputError::at(
+                    format!("metadata.{}", record.name),
+                    "appears twice",
+                ));
+            }
+        }
+        let Some(run_config) = metadata.get(metadata::RUN_CONFIG) else {
+            return Err(whole(format!(
+                "is an MCAP file but not a truthsim log (no `{}` metadata)",
+                metadata::RUN_CONFIG
+            )));
+        };
+        let config = RunConfig::from_metadata(run_config)?;
+        let Some(status) = metadata.get(metadata::RUN_STATUS) else {
+            return Err(whole(format!(
+                "has no `{}` metadata: the run that wrote it did not finish the log",
+                metadata::RUN_STATUS
+            )));
+        };
+        let (status, runs_completed) = Status::from_metadata(status)?;
+        let acceptance_summary = metadata
+            .get(metadata::ACCEPTANCE)
+            .map(AcceptanceSummary::from_metadata)
+            .transpose()?;
+
+        let mut attachments = Vec::new();
+        for index in &summary.attachment_indexes {
+            let a = mcap::read::attachment(bytes, index)
+                .map_err(|e| whole(format!("has a damaged attachment `{}`: {e}", index.name)))?;
+            attachments.push(AttachmentData {
+                name: a.name,
+                media_type: a.media_type,
+                data: a.data.into_owned(),
+            });
+        }
+
+        let cx = Context { config: &config };
+        let (n, m) = (config.n(), config.m());
+        let mut got = Collected::default();
+        let mut counts: BTreeMap<String, (String, u64)> = BTreeMap::new();
+        let mut time_range: Option<(u64, u64)> = None;
+        let mut stream = RawMessageStream::new_with_options(bytes, Options::ValidateChunkCrcs.into())
+            .map_err(|e| whole(format!("cannot be read as MCAP: {e}")))?;
+        while let Some(next) = stream.next() {
+            let msg = next.map_err(|e| whole(format!("has a damaged record: {e}")))?;
+            let h = msg.header;
+            let channel = stream.get_channel(h.channel_id).ok_or_else(|| {
+                whole(format!("has a message on the unknown channel {}", h.channel_id))
+            })?;
+            let topic = channel.topic.as_str();
+            let schema_name = channel.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("");
+            let entry = counts
+                .entry(topic.to_string())
+                .or_insert_with(|| (schema_name.to_string(), 0));
+            entry.1 += 1;
+            time_range = Some(match time_range {
+                None => (h.log_time, h.log_time),
+                Some((a, b)) => (a.min(h.log_time), b.max(h.log_time)),
+            });
+
+            let run = schema::parse_run_topic(topic);
+            let want_schema = match topic {
+                schema::TOPIC_ANALYTIC
+                | schema::TOPIC_ENSEMBLE
+                | schema::TOPIC_MEASUREMENTS
+                | schema::TOPIC_CHECKPOINT_MOMENTS => schema::SCHEMA_MOMENTS,
+                schema::TOPIC_CHECKPOINT_JOINT => schema::SCHEMA_JOINT,
+                schema::TOPIC_CHECKPOINT_SAMPLES => schema::SCHEMA_SAMPLES,
+                schema::TOPIC_ACCEPTANCE => schema::SCHEMA_ACCEPTANCE,
+                _ if run.is_some() => schema::SCHEMA_RUN_STATE,
+                // A topic this version does not know: counted and listed, otherwise ignored.
+                _ => continue,
+            };
+            if channel.message_encoding != MESSAGE_ENCODING || schema_name != want_schema {
+                return Err(InputError::at(
+                    topic,
+                    format!(
+                        "has message encoding `{}` and schema `{schema_name}`, expected `{MESSAGE_ENCODING}` and `{want_schema}`",
+                        channel.message_encoding
+                    ),
+                ));
+            }
+            let data: &[u8] = &msg.data;
+            let (lt, pt) = (h.log_time, h.publish_time);
+            match topic {
+                schema::TOPIC_ANALYTIC | schema::TOPIC_ENSEMBLE | schema::TOPIC_CHECKPOINT_MOMENTS | schema::TOPIC_MEASUREMENTS => {
+                    let v: MomentsMsg = json(topic, h.sequence, data)?;
+                    cx.epoch(topic, v.step, Some(v.t), lt, pt)?;
+                    let (dim, list) = match topic {
+                        schema::TOPIC_ANALYTIC => (n, &mut got.analytic),
+                        schema::TOPIC_ENSEMBLE => (n, &mut got.ensemble),
+                        schema::TOPIC_CHECKPOINT_MOMENTS => (n, &mut got.checkpoints),
+                        _ => (m, &mut got.measurements),
+                    };
+                    list.push(cx.moments(topic, dim, topic == schema::TOPIC_ANALYTIC, v)?);
+                }
+                schema::TOPIC_CHECKPOINT_JOINT => {
+                    let v: JointMsg = json(topic, h.sequence, data)?;
+                    cx.epoch(topic, v.step, Some(v.t), lt, pt)?;
+                    let key = at(topic, Some(v.step));
+                    if v.steps.iter().max() != Some(&v.step) {
+                        return Err(InputError::at(key, format!("step is not the last of steps {:?}", v.steps)));
+                    }
+                    let d = v.steps.len() * n;
+                    expect_len(&key, "mean", v.mean.len(), d)?;
+                    expect_len(&key, "cov", v.cov.len(), d * d)?;
+                    got.joint.push(JointMoments { steps: v.steps, runs: v.runs, mean: v.mean, cov: v.cov });
+                }
+                schema::TOPIC_CHECKPOINT_SAMPLES => {
+                    let v: SamplesMsg = json(topic, h.sequence, data)?;
+                    cx.epoch(topic, v.step, Some(v.t), lt, pt)?;
+                    let key = at(topic, Some(v.step));
+                    expect_len(&key, "x", v.x.len(), (v.runs as usize).saturating_mul(n))?;
+                    got.sample_blocks.entry(v.step).or_default().push(v);
+                }
+                schema::TOPIC_ACCEPTANCE => {
+                    let v: AcceptanceMsg = json(topic, h.sequence, data)?;
+                    cx.epoch(topic, v.step, None, lt, pt)?;
+                    if !(-1..n as i64).contains(&v.state) {
+                        return Err(InputError::at(
+                            at(topic, Some(v.step)),
+                            format!("test `{}` has state {}, not −1 or an index < {n}", v.test, v.state),
+                        ));
+                    }
+                    got.acceptance.push(AcceptanceRecord {
+                        test: v.test,
+                        state: v.state,
+                        step: v.step,
+                        statistic: v.statistic,
+                        dof: v.dof,
+                        p_value: v.p_value,
+                        p_adjusted: v.p_adjusted,
+                        passed: v.passed,
+                    });
+                }
+                _ => {
+                    let run = run.expect("matched as a run topic above");
+                    let v: RunStateMsg = json(topic, h.sequence, data)?;
+                    cx.epoch(topic, v.step, Some(v.t), lt, pt)?;
+                    let key = at(topic, Some(v.step));
+                    if v.run != run {
+                        return Err(InputError::at(key, format!("says run {}", v.run)));
+                    }
+                    expect_len(&key, "x", v.x.len(), n)?;
+                    if let Some(y) = &v.y {
+                        expect_len(&key, "y", y.len(), m)?;
+                    }
+                    got.runs.entry(run).or_default().push(RunState { step: v.step, t: v.t, x: v.x, y: v.y });
+                }
+            }
+        }
+
+        let mut samples = Vec::new();
+        for (step, mut blocks) in got.sample_blocks {
+            let topic = schema::TOPIC_CHECKPOINT_SAMPLES;
+            blocks.sort_by_key(|b| b.first_run);
+            let mut x = Vec::new();
+            let mut next_run = 0;
+            for b in blocks {
+                if b.first_run != next_run {
+                    return Err(InputError::at(
+                        at(topic, Some(step)),
+                        format!("block starts at run {} where run {next_run} was expected", b.first_run),
+                    ));
+                }
+                next_run += b.runs;
+                x.extend_from_slice(&b.x);
+            }
+            if next_run > config.sample_runs {
+                return Err(InputError::at(
+                    at(topic, Some(step)),
+                    format!("holds {next_run} runs, more than sample_runs = {}", config.sample_runs),
+                ));
+            }
+            samples.push(CheckpointSample { step, t: config.time(step), runs: next_run, x });
+        }
+        let runs = got
+            .runs
+            .into_iter()
+            .map(|(run, states)| {
+                let states = by_step(&schema::run_topic(run), states, |s| s.step)?;
+                Ok(KeptRun { run, states })
+            })
+            .collect::<Result<Vec<_>, InputError>>()?;
+
+        Ok(RunLog {
+            path: name.to_string(),
+            status,
+            runs_completed,
+            acceptance_summary,
+            analytic: by_step(schema::TOPIC_ANALYTIC, got.analytic, |x| x.step)?,
+            ensemble: by_step(schema::TOPIC_ENSEMBLE, got.ensemble, |x| x.step)?,
+            measurements: by_step(schema::TOPIC_MEASUREMENTS, got.measurements, |x| x.step)?,
+            checkpoints: by_step(schema::TOPIC_CHECKPOINT_MOMENTS, got.checkpoints, |x| x.step)?,
+            joint: got.joint,
+            samples,
+            runs,
+            acceptance: got.acceptance,
+            attachments,
+            metadata,
+            topics: counts
+                .into_iter()
+                .map(|(topic, (schema, messages))| TopicInfo { topic, schema, messages })
+                .collect(),
+            time_range_ns: time_range,
+            config,
+        })
+    }
+
+    /// The bytes of the attachment `name`.
+    pub fn attachment(&self, name: &str) -> Option<&[u8]> {
+        self.attachments.iter().find(|a| a.name == name).map(|a| a.data.as_slice())
+    }
+
+    /// The attached scenario text (`scenario.toml`), if present and UTF-8.
+    pub fn scenario_text(&self) -> Option<&str> {
+        self.attachment("scenario.toml").and_then(|b| std::str::from_utf8(b).ok())
+    }
+
+    /// What `truthsim inspect` prints: run config, status, topics with message counts and schema
+    /// names, time range, attachments, verdict and rejected tests.
+    pub fn summary(&self) -> String {
+        let c = &self.config;
+        let mut s = String::new();
+        let _ = writeln!(s, "truthsim log {}", self.path);
+        let _ = writeln!(s, "  format        {} (written by truthsim {})", metadata::FORMAT, c.version);
+        let _ = writeln!(
+            s,
+            "  status        {} ({} of {} runs completed)",
+            self.status.as_str(),
+            self.runs_completed,
+            c.runs
+        );
+        let _ = writeln!(s, "  scenario      {}", c.scenario);
+        let _ = writeln!(s, "  seed          {}", c.seed);
+        let _ = writeln!(
+            s,
+            "  time grid     dt = {} s ({} ns), {} steps, duration {} s",
+            f64_text(c.dt_s),
+            c.dt_ns,
+            c.steps,
+            f64_text(c.duration_s())
+        );
+        let states: Vec<String> = c
+            .states
+            .iter()
+            .zip(&c.units)
+            .map(|(n, u)| if u.is_empty() { n.clone() } else { format!("{n} [{u}]") })
+            .collect();
+        let _ = writeln!(s, "  states        {}", states.join(", "));
+        if c.m() > 0 {
+            let _ = writeln!(
+                s,
+                "  measurements  {} every {} steps",
+                c.measurements.join(", "),
+                c.measurement_every
+            );
+        } else {
+            let _ = writeln!(s, "  measurements  none");
+        }
+        let _ = writeln!(s, "  qd method     {}", c.qd_method);
+        let _ = writeln!(s, "  rng           {}", c.rng);
+        let _ = writeln!(s, "  record every  {} steps", c.record_every);
+        let _ = writeln!(s, "  checkpoints   {:?}", c.checkpoints);
+        let _ = writeln!(s, "  joint sets    {:?}", c.joint_checkpoints);
+        let _ = writeln!(s, "  kept runs     {}   raw sample: first {} runs", c.keep_runs, c.sample_runs);
+        for (k, v) in &c.extra {
+            let _ = writeln!(s, "  {k:<13} {v}");
+        }
+        match &self.acceptance_summary {
+            Some(a) => {
+                let _ = writeln!(
+                    s,
+                    "  acceptance    {}: {} of {} tests rejected at family-wise alpha = {}",
+                    a.verdict,
+                    a.rejected,
+                    a.tests,
+                    f64_text(a.alpha)
+                );
+                for (k, v) in &a.extra {
+                    let _ = writeln!(s, "    {k}: {v}");
+                }
+                let rejected: Vec<&AcceptanceRecord> = self.acceptance.iter().filter(|r| !r.passed).collect();
+                const SHOWN: usize = 20;
+                for r in rejected.iter().take(SHOWN) {
+                    let state = self.state_label(r.state);
+                    let _ = writeln!(
+                        s,
+                        "    rejected: {} on {state} at step {} (t = {} s): statistic {:.4}, dof {}, p = {:.3e}, Holm p = {:.3e}",
+                        r.test,
+                        r.step,
+                        f64_text(c.time(r.step)),
+                        r.statistic,
+                        r.dof,
+                        r.p_value,
+                        r.p_adjusted
+                    );
+                }
+                if rejected.len() > SHOWN {
+                    let _ = writeln!(s, "    ... and {} more rejected", rejected.len() - SHOWN);
+                }
+            }
+            None => {
+                let _ = writeln!(s, "  acceptance    not run");
+            }
+        }
+        match self.time_range_ns {
+            Some((a, b)) => {
+                let _ = writeln!(
+                    s,
+                    "messages: log_time {} s .. {} s",
+                    f64_text(a as f64 * 1e-9),
+                    f64_text(b as f64 * 1e-9)
+                );
+            }
+            None => {
+                let _ = writeln!(s, "messages: none");
+            }
+        }
+        let width = self.topics.iter().map(|t| t.topic.len()).max().unwrap_or(0);
+        let swidth = self.topics.iter().map(|t| t.schema.len()).max().unwrap_or(0);
+        for t in &self.topics {
+            let _ = writeln!(
+                s,
+                "  {:<width$}  {:<swidth$}  {:>8} messages",
+                t.topic, t.schema, t.messages
+            );
+        }
+        let _ = writeln!(s, "attachments:");
+        if self.attachments.is_empty() {
+            let _ = writeln!(s, "  none");
+        }
+        for a in &self.attachments {
+            let _ = writeln!(s, "  {}  {}  {} bytes", a.name, a.media_type, a.data.len());
+        }
+        s
+    }
+
+    /// `dv` for a state index, `joint` for −1.
+    pub fn state_label(&self, state: i64) -> String {
+        usize::try_from(state)
+            .ok()
+            .and_then(|i| self.config.states.get(i))
+            .cloned()
+            .unwrap_or_else(|| "joint".to_string())
+    }
+}

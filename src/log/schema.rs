@@ -1,0 +1,174 @@
+//! Topic names, schema names and the JSON schemas of every topic of a truthsim log.
+//!
+//! Owns the text of the schemas (`jsonschema` encoding, top-level `"type": "object"`, every field
+//! described, `additionalProperties: false`) so the writer, the reader, the tests and
+//! `docs/log-format.md` agree on one definition. No I/O here.
+
+/// Message encoding of every channel.
+pub const MESSAGE_ENCODING: &str = "json";
+/// Schema encoding of every schema.
+pub const SCHEMA_ENCODING: &str = "jsonschema";
+
+pub const TOPIC_ANALYTIC: &str = "/analytic/moments";
+pub const TOPIC_ENSEMBLE: &str = "/ensemble/moments";
+pub const TOPIC_MEASUREMENTS: &str = "/measurements/moments";
+pub const TOPIC_CHECKPOINT_MOMENTS: &str = "/checkpoints/moments";
+pub const TOPIC_CHECKPOINT_JOINT: &str = "/checkpoints/joint";
+pub const TOPIC_CHECKPOINT_SAMPLES: &str = "/checkpoints/samples";
+pub const TOPIC_ACCEPTANCE: &str = "/acceptance/results";
+
+/// `/runs/<i>/state` for kept run `i`.
+pub fn run_topic(run: u64) -> String {
+    format!("/runs/{run}/state")
+}
+
+/// The run index of a `/runs/<i>/state` topic (`None` for any other topic).
+pub fn parse_run_topic(topic: &str) -> Option<u64> {
+    let rest = topic.strip_prefix("/runs/")?.strip_suffix("/state")?;
+    if rest.is_empty() || !rest.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    // A canonical index only ("007" is not run 7), so topic ↔ index is one-to-one.
+    if rest.len() > 1 && rest.starts_with('0') {
+        return None;
+    }
+    rest.parse().ok()
+}
+
+pub const SCHEMA_MOMENTS: &str = "truthsim.Moments";
+pub const SCHEMA_RUN_STATE: &str = "truthsim.RunState";
+pub const SCHEMA_JOINT: &str = "truthsim.JointMoments";
+pub const SCHEMA_SAMPLES: &str = "truthsim.CheckpointSample";
+pub const SCHEMA_ACCEPTANCE: &str = "truthsim.AcceptanceResult";
+
+/// `/analytic/moments`, `/ensemble/moments`, `/measurements/moments`, `/checkpoints/moments`.
+pub const MOMENTS_JSON: &str = r#"{
+  "$schema": "https://json-schema.org/draft/2020-12/schema",
+  "title": "truthsim.Moments",
+  "description": "Mean and covariance of the state (or of the measurement) at one epoch. Analytic: the propagated mu_k, P_k, runs = 0. Ensemble: the sample mean and the unbiased sample covariance about the sample mean over runs runs.",
+  "type": "object",
+  "properties": {
+    "t": { "type": "number", "description": "epoch time t_k = step * dt_s [s]" },
+    "step": { "type": "integer", "minimum": 0, "description": "epoch index k; log_time = k * dt_ns" },
+    "runs": { "type": "integer", "minimum": 0, "description": "number of runs in the sample (0 for analytic moments)" },
+    "mean": { "type": "array", "items": { "type": "number" }, "description": "mean, one entry per state, in the state's unit" },
+    "std": { "type": "array", "items": { "type": "number", "minimum": 0 }, "description": "standard deviation sqrt(diag(cov)), one entry per state, in the state's unit" },
+    "cov": { "type": "array", "items": { "type": "number" }, "description": "covariance, n*n entries, row-major: cov[i*n + j]" }
+  },
+  "required": ["t", "step", "runs", "mean", "std", "cov"],
+  "additionalProperties": false
+}"#;
+
+/// `/runs/<i>/state`.
+pub const RUN_STATE_JSON: &str = r#"{
+  "$schema": "https://json-schema.org/draft/2020-12/schema",
+  "title": "truthsim.RunState",
+  "description": "The state of one kept run at one epoch, and its simulated measurement at measurement epochs.",
+  "type": "object",
+  "properties": {
+    "t": { "type": "number", "description": "epoch time t_k = step * dt_s [s]" },
+    "step": { "type": "integer", "minimum": 0, "description": "epoch index k; log_time = k * dt_ns" },
+    "run": { "type": "integer", "minimum": 0, "description": "run index i (the same as in the topic name)" },
+    "x": { "type": "array", "items": { "type": "number" }, "description": "state, one entry per state, in the state's unit" },
+    "y": { "type": "array", "items": { "type": "number" }, "description": "measurement y_k = H x_k + v_k; present at measurement epochs only" }
+  },
+  "required": ["t", "step", "run", "x"],
+  "additionalProperties": false
+}"#;
+
+/// `/checkpoints/joint`.
+pub const JOINT_JSON: &str = r#"{
+  "$schema": "https://json-schema.org/draft/2020-12/schema",
+  "title": "truthsim.JointMoments",
+  "description": "Sample mean and unbiased sample covariance of the stacked state [x(k_1); x(k_2); ...; x(k_C)] over several checkpoints, for the joint-in-time test.",
+  "type": "object",
+  "properties": {
+    "t": { "type": "number", "description": "time of the last checkpoint of the set [s]" },
+    "step": { "type": "integer", "minimum": 0, "description": "step of the last checkpoint of the set; log_time = step * dt_ns" },
+    "runs": { "type": "integer", "minimum": 0, "description": "number of runs in the sample" },
+    "steps": { "type": "array", "items": { "type": "integer", "minimum": 0 }, "description": "the C checkpoint steps, in stacking order" },
+    "mean": { "type": "array", "items": { "type": "number" }, "description": "stacked sample mean, C*n entries: mean[c*n + i] is state i at steps[c]" },
+    "cov": { "type": "array", "items": { "type": "number" }, "description": "stacked sample covariance, (C*n)^2 entries, row-major" }
+  },
+  "required": ["t", "step", "runs", "steps", "mean", "cov"],
+  "additionalProperties": false
+}"#;
+
+/// `/checkpoints/samples`.
+pub const SAMPLES_JSON: &str = r#"{
+  "$schema": "https://json-schema.org/draft/2020-12/schema",
+  "title": "truthsim.CheckpointSample",
+  "description": "Raw (unwhitened) states of a block of consecutive runs at one checkpoint: part of the bounded sample of the first min(N, sample cap) runs that the normality test uses.",
+  "type": "object",
+  "properties": {
+    "t": { "type": "number", "description": "checkpoint time [s]" },
+    "step": { "type": "integer", "minimum": 0, "description": "checkpoint step; log_time = step * dt_ns" },
+    "first_run": { "type": "integer", "minimum": 0, "description": "index of the first run in this block" },
+    "runs": { "type": "integer", "minimum": 1, "description": "number of runs in this block" },
+    "x": { "type": "array", "items": { "type": "number" }, "description": "states, runs*n entries, row-major: x[r*n + i] is state i of run first_run + r" }
+  },
+  "required": ["t", "step", "first_run", "runs", "x"],
+  "additionalProperties": false
+}"#;
+
+/// `/acceptance/results`.
+pub const ACCEPTANCE_JSON: &str = r#"{
+  "$schema": "https://json-schema.org/draft/2020-12/schema",
+  "title": "truthsim.AcceptanceResult",
+  "description": "One statistical acceptance test at its checkpoint.",
+  "type": "object",
+  "properties": {
+    "test": { "type": "string", "description": "test name" },
+    "state": { "type": "integer", "minimum": -1, "description": "state index, or -1 for a joint test" },
+    "step": { "type": "integer", "minimum": 0, "description": "checkpoint step (the last one for a joint-in-time test); log_time = step * dt_ns" },
+    "statistic": { "type": "number", "description": "test statistic" },
+    "dof": { "type": "number", "description": "degrees of freedom of the reference distribution (0 where none)" },
+    "p_value": { "type": "number", "minimum": 0, "maximum": 1, "description": "unadjusted p-value" },
+    "p_adjusted": { "type": "number", "minimum": 0, "maximum": 1, "description": "Holm-adjusted p-value, compared with the family-wise alpha" },
+    "passed": { "type": "boolean", "description": "true when the test does not reject" }
+  },
+  "required": ["test", "state", "step", "statistic", "dof", "p_value", "p_adjusted", "passed"],
+  "additionalProperties": false
+}"#;
+
+/// Every schema with its name, in a fixed order (used by tests and docs).
+pub const ALL: [(&str, &str); 5] = [
+    (SCHEMA_MOMENTS, MOMENTS_JSON),
+    (SCHEMA_RUN_STATE, RUN_STATE_JSON),
+    (SCHEMA_JOINT, JOINT_JSON),
+    (SCHEMA_SAMPLES, SAMPLES_JSON),
+    (SCHEMA_ACCEPTANCE, ACCEPTANCE_JSON),
+];
+
+/// The schema text for a schema name.
+pub fn schema_text(name: &str) -> Option<&'static str> {
+    ALL.iter().find(|(n, _)| *n == name).map(|(_, s)| *s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn schemas_are_objects_with_their_names() {
+        for (name, text) in ALL {
+            let v: serde_json::Value = serde_json::from_str(text).expect(name);
+            assert_eq!(v["type"], "object", "{name}");
+            assert_eq!(v["title"], name);
+            let props = v["properties"].as_object().unwrap();
+            for r in v["required"].as_array().unwrap() {
+                assert!(props.contains_key(r.as_str().unwrap()), "{name}: {r}");
+            }
+        }
+    }
+
+    #[test]
+    fn run_topics_round_trip() {
+        for i in [0u64, 1, 9, 10, 12345] {
+            assert_eq!(parse_run_topic(&run_topic(i)), Some(i));
+        }
+        for bad in ["/runs//state", "/runs/07/state", "/runs/x/state", "/runs/1/states"] {
+            assert_eq!(parse_run_topic(bad), None, "{bad}");
+        }
+    }
+}

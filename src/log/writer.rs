@@ -1,0 +1,698 @@
+//! [`LogWriter`]: writes a truthsim MCAP log from plain data (SPEC §3.3).
+//!
+//! Owns the write side of the log contract: channels and schemas, log_time = publish_time =
+//! step · dt_ns, deterministic per-channel sequence numbers, the finiteness guard in front of
+//! every JSON number, metadata and attachments, and crash safety (temporary sibling file,
+//! explicit `finish`, fsync, rename). It computes no statistics and knows nothing of the engine.
+//!
+//! # Crash safety
+//! Everything goes to a temporary sibling `.<name>.tmp-<pid>-<k>` of the final path. Only
+//! [`LogWriter::finish`] — which writes `truthsim.run_status`, calls the mcap writer's `finish()`
+//! and propagates its error, flushes, fsyncs and then renames — makes the final path appear; until
+//! then an existing file at the final path is untouched. A writer dropped without `finish` (an
+//! error path, a panic) deletes its temporary file; a killed process leaves only the temporary
+//! file, never a file at the final path, let alone one that claims `complete`.
+//!
+//! # Determinism
+//! The bytes of the file depend only on the calls made: no wall-clock time anywhere (attachment
+//! `log_time` and `create_time` are 0), per-channel sequence numbers count from 0, channels are
+//! created in first-use order, every map is ordered. zstd output is identical for any
+//! compression thread count ≥ 1 (measured in the tests); 0 threads (compression on the calling
+//! thread) gives other, equally deterministic, bytes.
+
+use std::collections::BTreeMap;
+use std::fs::{self, File};
+use std::io::{self, BufWriter};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use mcap::records::{Metadata, MessageHeader};
+use serde::Serialize;
+
+use super::AcceptanceRecord;
+use super::metadata::{self, AcceptanceSummary, RunConfig, Status};
+use super::schema::{self, MESSAGE_ENCODING, SCHEMA_ENCODING};
+use crate::error::{Error, InputError, NumericalError, Result};
+
+/// Tuning of the writer; none of it changes what a reader gets back.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LogOptions {
+    /// zstd worker threads. The mcap crate defaults to one per physical core, which competes with
+    /// the engine's rayon pool; 1 (the default) compresses on one worker thread beside the caller.
+    /// 0 compresses on the calling thread.
+    pub compression_threads: u32,
+    /// zstd level (0 = zstd's default, 3). Level 1 is about as small for these logs and faster.
+    pub compression_level: u32,
+    /// Target uncompressed chunk size in bytes: what the writer buffers before compressing.
+    pub chunk_size: u64,
+}
+
+impl Default for LogOptions {
+    fn default() -> Self {
+        LogOptions {
+            compression_threads: 1,
+            compression_level: 1,
+            chunk_size: 1 << 20,
+        }
+    }
+}
+
+/// At most this many numbers per `/checkpoints/samples` message (blocks of whole runs).
+pub const SAMPLE_NUMBERS_PER_MESSAGE: usize = 8192;
+
+/// Runs per `/checkpoints/samples` message for `n` states; blocks start at multiples of it.
+pub fn sample_runs_per_message(n: usize) -> usize {
+    (SAMPLE_NUMBERS_PER_MESSAGE / n.max(1)).max(1)
+}
+
+/// The fixed topics (kept runs have one topic each, see [`schema::run_topic`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Fixed {
+    Analytic,
+    Ensemble,
+    Measurements,
+    CheckpointMoments,
+    CheckpointJoint,
+    CheckpointSamples,
+    Acceptance,
+}
+
+impl Fixed {
+    const COUNT: usize = 7;
+
+    fn topic(self) -> &'static str {
+        match self {
+            Fixed::Analytic => schema::TOPIC_ANALYTIC,
+            Fixed::Ensemble => schema::TOPIC_ENSEMBLE,
+            Fixed::Measurements => schema::TOPIC_MEASUREMENTS,
+            Fixed::CheckpointMoments => schema::TOPIC_CHECKPOINT_MOMENTS,
+            Fixed::CheckpointJoint => schema::TOPIC_CHECKPOINT_JOINT,
+            Fixed::CheckpointSamples => schema::TOPIC_CHECKPOINT_SAMPLES,
+            Fixed::Acceptance => schema::TOPIC_ACCEPTANCE,
+        }
+    }
+
+    fn schema(self) -> Kind {
+        match self {
+            Fixed::Analytic | Fixed::Ensemble | Fixed::Measurements | Fixed::CheckpointMoments => {
+                Kind::Moments
+            }
+            Fixed::CheckpointJoint => Kind::Joint,
+            Fixed::CheckpointSamples => Kind::Samples,
+            Fixed::Acceptance => Kind::Acceptance,
+        }
+    }
+}
+
+/// Schema kinds, indexing [`schema::ALL`].
+#[derive(Debug, Clone, Copy)]
+enum Kind {
+    Moments = 0,
+    RunState = 1,
+    Joint = 2,
+    Samples = 3,
+    Acceptance = 4,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Channel {
+    id: u16,
+    sequence: u32,
+}
+
+#[derive(Serialize)]
+struct MomentsMsg<'a> {
+    t: f64,
+    step: u64,
+    runs: u64,
+    mean: &'a [f64],
+    std: &'a [f64],
+    cov: &'a [f64],
+}
+
+#[derive(Serialize)]
+struct RunStateMsg<'a> {
+    t: f64,
+    step: u64,
+    run: u64,
+    x: &'a [f64],
+    #[serde(skip_serializing_if = "Option::is_none")]
+    y: Option<&'a [f64]>,
+}
+
+#[derive(Serialize)]
+struct JointMsg<'a> {
+    t: f64,
+    step: u64,
+    runs: u64,
+    steps: &'a [u64],
+    mean: &'a [f64],
+    cov: &'a [f64],
+}
+
+#[derive(Serialize)]
+struct SamplesMsg<'a> {
+    t: f64,
+    step: u64,
+    first_run: u64,
+    runs: u64,
+    x: &'a [f64],
+}
+
+#[derive(Serialize)]
+struct AcceptanceMsg<'a> {
+    test: &'a str,
+    state: i64,
+    step: u64,
+    statistic: f64,
+    dof: f64,
+    p_value: f64,
+    p_adjusted: f64,
+    passed: bool,
+}
+
+type McapFile = mcap::Writer<BufWriter<File>>;
+
+/// Writes one run's log. See the module docs for the crash-safety and determinism contract.
+pub struct LogWriter {
+    /// `None` only after `finish` took it.
+    mcap: Option<McapFile>,
+    final_path: PathBuf,
+    temp_path: PathBuf,
+    config: RunConfig,
+    schema_ids: [Option<u16>; 5],
+    fixed: [Option<Channel>; Fixed::COUNT],
+    runs: BTreeMap<u64, Channel>,
+    attachments: BTreeMap<String, Vec<u8>>,
+    acceptance_written: bool,
+    /// Reused JSON buffer and std scratch: no allocation per message once warm.
+    json: Vec<u8>,
+    std: Vec<f64>,
+    renamed: bool,
+}
+
+static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
+
+fn mcap_error(context: String, e: mcap::McapError) -> Error {
+    match e {
+        mcap::McapError::Io(io) => Error::io(context, io),
+        other => Error::io(context, io::Error::other(other)),
+    }
+}
+
+/// Refuses NaN/±∞ (serde_json would write `null`, which is not a number).
+fn finite(
+    xs: &[f64],
+    field: &str,
+    context: impl FnOnce() -> String,
+) -> Result<(), NumericalError> {
+    match xs.iter().position(|x| !x.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(NumericalError::new(
+            context(),
+            format!("{field}[{i}] is {}; the log holds finite numbers only", xs[i]),
+        )),
+    }
+}
+
+/// Media type of an attachment, from its file name.
+fn media_type(name: &str) -> &'static str {
+    match Path::new(name).extension().and_then(|e| e.to_str()) {
+        Some("toml") => "application/toml",
+        Some("csv") => "text/csv",
+        Some("json") => "application/json",
+        Some("txt") => "text/plain",
+        _ => "application/octet-stream",
+    }
+}
+
+impl LogWriter {
+    /// Starts a log that [`finish`](Self::finish) will put at `final_path`, with default
+    /// [`LogOptions`]. Writes `truthsim.run_config` first.
+    pub fn create(final_path: impl AsRef<Path>, config: &RunConfig) -> Result<LogWriter> {
+        Self::create_with(final_path, config, &LogOptions::default())
+    }
+
+    /// [`create`](Self::create) with explicit options.
+    pub fn create_with(
+        final_path: impl AsRef<Path>,
+        config: &RunConfig,
+        options: &LogOptions,
+    ) -> Result<LogWriter> {
+        let final_path = final_path.as_ref().to_path_buf();
+        let shown = final_path.display().to_string();
+        config.check().map_err(|e| e.in_file(&shown))?;
+        let name = match final_path.file_name().and_then(|n| n.to_str()) {
+            Some(n) if !final_path.is_dir() => n.to_string(),
+            _ => {
+                return Err(InputError::at("", "is not a file path for the log")
+                    .in_file(&shown)
+                    .into());
+            }
+        };
+        let dir = match final_path.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        let k = TEMP_COUNTER.fetch_add(1, Ordering::Relaxed);
+        let temp_path = dir.join(format!(".{name}.tmp-{}-{k}", std::process::id()));
+        let file = File::create(&temp_path).map_err(|e| {
+            Error::io(
+                format!("creating the temporary log {} for {shown}", temp_path.display()),
+                e,
+            )
+        })?;
+        let write_options = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .compression_threads(options.compression_threads)
+            .compression_level(options.compression_level)
+            .chunk_size(Some(options.chunk_size))
+            .library(format!(
+                "truthsim/{} (mcap-rust/{})",
+                env!("CARGO_PKG_VERSION"),
+                mcap::VERSION
+            ));
+        let mut writer = LogWriter {
+            mcap: None,
+            final_path,
+            temp_path,
+            config: config.clone(),
+            schema_ids: [None; 5],
+            fixed: [None; Fixed::COUNT],
+            runs: BTreeMap::new(),
+            attachments: BTreeMap::new(),
+            acceptance_written: false,
+            json: Vec::with_capacity(4096),
+            std: Vec::with_capacity(config.n().max(config.m())),
+            renamed: false,
+        };
+        // From here on `writer`'s Drop removes the temporary file on any error.
+        let mcap = write_options
+            .create(BufWriter::with_capacity(1 << 16, file))
+            .map_err(|e| writer.err("starting", e))?;
+        writer.mcap = Some(mcap);
+        writer.metadata(metadata::RUN_CONFIG, config.to_metadata())?;
+        Ok(writer)
+    }
+
+    /// The configuration this log was created with.
+    pub fn config(&self) -> &RunConfig {
+        &self.config
+    }
+
+    /// The path the log gets on a successful [`finish`](Self::finish).
+    pub fn final_path(&self) -> &Path {
+        &self.final_path
+    }
+
+    fn err(&self, what: &str, e: mcap::McapError) -> Error {
+        mcap_error(
+            format!("{what} the log {} (writing {})", self.final_path.display(), self.temp_path.display()),
+            e,
+        )
+    }
+
+    fn mcap(&mut self) -> &mut McapFile {
+        self.mcap.as_mut().expect("the mcap writer lives until finish")
+    }
+
+    fn metadata(&mut self, name: &str, map: BTreeMap<String, String>) -> Result<()> {
+        let record = Metadata {
+            name: name.to_string(),
+            metadata: map,
+        };
+        let r = self.mcap().write_metadata(&record);
+        r.map_err(|e| self.err("writing metadata to", e))
+    }
+
+    fn schema_id(&mut self, kind: Kind) -> Result<u16> {
+        if let Some(id) = self.schema_ids[kind as usize] {
+            return Ok(id);
+        }
+        let (name, text) = schema::ALL[kind as usize];
+        let r = self.mcap().add_schema(name, SCHEMA_ENCODING, text.as_bytes());
+        let id = r.map_err(|e| self.err("adding a schema to", e))?;
+        self.schema_ids[kind as usize] = Some(id);
+        Ok(id)
+    }
+
+    fn add_channel(&mut self, kind: Kind, topic: &str) -> Result<Channel> {
+        let schema_id = self.schema_id(kind)?;
+        let r = self
+            .mcap()
+            .add_channel(schema_id, topic, MESSAGE_ENCODING, &BTreeMap::new());
+        let id = r.map_err(|e| self.err("adding a channel to", e))?;
+        Ok(Channel { id, sequence: 0 })
+    }
+
+    fn log_time(&self, step: u64) -> u64 {
+        assert!(
+            step <= self.config.steps,
+            "step {step} is beyond the last step {} of the run",
+            self.config.steps
+        );
+        step * self.config.dt_ns
+    }
+
+    /// Writes `self.json` as the next message of `channel` at `step`.
+    fn emit(&mut self, channel: &mut Channel, step: u64) -> Result<()> {
+        let log_time = self.log_time(step);
+        let header = MessageHeader {
+            channel_id: channel.id,
+            sequence: channel.sequence,
+            log_time,
+            publish_time: log_time,
+        };
+        channel.sequence = channel.sequence.wrapping_add(1);
+        let mcap = self.mcap.as_mut().expect("the mcap writer lives until finish");
+        match mcap.write_to_known_channel(&header, &self.json) {
+            Ok(()) => Ok(()),
+            Err(e) => Err(self.err("writing a message to", e)),
+        }
+    }
+
+    fn emit_fixed(&mut self, which: Fixed, step: u64) -> Result<()> {
+        let mut channel = match self.fixed[which as usize] {
+            Some(c) => c,
+            None => self.add_channel(which.schema(), which.topic())?,
+        };
+        let r = self.emit(&mut channel, step);
+        self.fixed[which as usize] = Some(channel);
+        r
+    }
+
+    fn serialize<T: Serialize>(&mut self, msg: &T) {
+        self.json.clear();
+        serde_json::to_writer(&mut self.json, msg).expect("finite plain data serializes");
+    }
+
+    /// Moments message on a fixed topic; `dim` is n (states) or m (measurements).
+    fn moments(
+        &mut self,
+        which: Fixed,
+        dim: usize,
+        step: u64,
+        runs: u64,
+        mean: &[f64],
+        cov: &[f64],
+    ) -> Result<()> {
+        let topic = which.topic();
+        assert_eq!(mean.len(), dim, "{topic}: mean has {} entries, expected {dim}", mean.len());
+        assert_eq!(cov.len(), dim * dim, "{topic}: cov has {} entries, expected {}", cov.len(), dim * dim);
+        let context = || format!("log {topic} at step {step}");
+        finite(mean, "mean", context)?;
+        finite(cov, "cov", context)?;
+        let mut std = std::mem::take(&mut self.std);
+        std.clear();
+        for i in 0..dim {
+            let var = cov[i * dim + i];
+            if var < 0.0 {
+                self.std = std;
+                return Err(NumericalError::new(
+                    context(),
+                    format!("variance cov[{i}][{i}] = {var} is negative"),
+                )
+                .into());
+            }
+            std.push(var.sqrt());
+        }
+        let msg = MomentsMsg {
+            t: self.config.time(step),
+            step,
+            runs,
+            mean,
+            std: &std,
+            cov,
+        };
+        self.serialize(&msg);
+        self.std = std;
+        self.emit_fixed(which, step)
+    }
+
+    /// `/analytic/moments` at `step`: the propagated mean μ_k (n) and covariance P_k (n·n,
+    /// row-major); `runs` = 0, `std` = sqrt(diag P).
+    pub fn write_analytic(&mut self, step: u64, mean: &[f64], cov: &[f64]) -> Result<()> {
+        let n = self.config.n();
+        self.moments(Fixed::Analytic, n, step, 0, mean, cov)
+    }
+
+    /// `/ensemble/moments` at `step`: sample mean and unbiased sample covariance over `runs` runs.
+    pub fn write_ensemble(&mut self, step: u64, runs: u64, mean: &[f64], cov: &[f64]) -> Result<()> {
+        let n = self.config.n();
+        self.moments(Fixed::Ensemble, n, step, runs, mean, cov)
+    }
+
+    /// `/measurements/moments` at `step`: sample mean (m) and covariance (m·m) of y over `runs`.
+    pub fn write_measurement_moments(
+        &mut self,
+        step: u64,
+        runs: u64,
+        mean: &[f64],
+        cov: &[f64],
+    ) -> Result<()> {
+        let m = self.config.m();
+        assert!(m > 0, "write_measurement_moments without a measurement model");
+        self.moments(Fixed::Measurements, m, step, runs, mean, cov)
+    }
+
+    /// `/checkpoints/moments` at checkpoint `step`: the same numbers as the ensemble moments there,
+    /// recorded whatever the decimation of `/ensemble/moments`.
+    pub fn write_checkpoint(&mut self, step: u64, runs: u64, mean: &[f64], cov: &[f64]) -> Result<()> {
+        assert!(
+            self.config.checkpoints.contains(&step),
+            "step {step} is not a checkpoint of the run config"
+        );
+        let n = self.config.n();
+        self.moments(Fixed::CheckpointMoments, n, step, runs, mean, cov)
+    }
+
+    /// `/checkpoints/joint`: stacked sample mean (C·n) and covariance ((C·n)², row-major) of the
+    /// states at the checkpoint `steps` (one of `config.joint_checkpoints`), over `runs` runs.
+    /// Logged at the last step of the set.
+    pub fn write_joint(&mut self, steps: &[u64], runs: u64, mean: &[f64], cov: &[f64]) -> Result<()> {
+        assert!(
+            self.config.joint_checkpoints.iter().any(|s| s == steps),
+            "checkpoint set {steps:?} is not one of the run config's joint_checkpoints"
+        );
+        let d = steps.len() * self.config.n();
+        assert_eq!(mean.len(), d, "joint mean has {} entries, expected {d}", mean.len());
+        assert_eq!(cov.len(), d * d, "joint cov has {} entries, expected {}", cov.len(), d * d);
+        let step = *steps.iter().max().expect("a joint set has steps");
+        let context = || format!("log {} {steps:?}", schema::TOPIC_CHECKPOINT_JOINT);
+        finite(mean, "mean", context)?;
+        finite(cov, "cov", context)?;
+        let msg = JointMsg {
+            t: self.config.time(step),
+            step,
+            runs,
+            steps,
+            mean,
+            cov,
+        };
+        self.serialize(&msg);
+        self.emit_fixed(Fixed::CheckpointJoint, step)
+    }
+
+    /// `/checkpoints/samples` at checkpoint `step`: raw states of runs `first_run ..` (`x` is
+    /// runs × n, row-major), all within the bounded sample `0..config.sample_runs`. Split into
+    /// messages of [`sample_runs_per_message`] runs aligned to multiples of it, so the messages do
+    /// not depend on how the caller splits its calls.
+    pub fn write_samples(&mut self, step: u64, first_run: u64, x: &[f64]) -> Result<()> {
+        assert!(
+            self.config.checkpoints.contains(&step),
+            "step {step} is not a checkpoint of the run config"
+        );
+        let n = self.config.n();
+        assert!(
+            !x.is_empty() && x.len() % n == 0,
+            "samples: {} numbers is not a whole number of {n}-state runs",
+            x.len()
+        );
+        let runs = (x.len() / n) as u64;
+        assert!(
+            first_run + runs <= self.config.sample_runs,
+            "samples: runs {first_run}..{} exceed sample_runs = {}",
+            first_run + runs,
+            self.config.sample_runs
+        );
+        finite(x, "x", || {
+            format!("log {} at step {step}, runs from {first_run}", schema::TOPIC_CHECKPOINT_SAMPLES)
+        })?;
+        let block = sample_runs_per_message(n) as u64;
+        let t = self.config.time(step);
+        let mut run = first_run;
+        while run < first_run + runs {
+            let end = ((run / block + 1) * block).min(first_run + runs);
+            let lo = (run - first_run) as usize * n;
+            let hi = (end - first_run) as usize * n;
+            let msg = SamplesMsg {
+                t,
+                step,
+                first_run: run,
+                runs: end - run,
+                x: &x[lo..hi],
+            };
+            self.serialize(&msg);
+            self.emit_fixed(Fixed::CheckpointSamples, step)?;
+            run = end;
+        }
+        Ok(())
+    }
+
+    /// `/runs/<run>/state` at `step`: the state `x` (n) and, at measurement epochs, `y` (m).
+    pub fn write_run_state(&mut self, run: u64, step: u64, x: &[f64], y: Option<&[f64]>) -> Result<()> {
+        let n = self.config.n();
+        assert_eq!(x.len(), n, "run {run}: x has {} entries, expected {n}", x.len());
+        assert!(
+            run < self.config.keep_runs,
+            "run {run} is not a kept run (keep_runs = {})",
+            self.config.keep_runs
+        );
+        let context = || format!("log {} at step {step}", schema::run_topic(run));
+        finite(x, "x", context)?;
+        if let Some(y) = y {
+            let m = self.config.m();
+            assert_eq!(y.len(), m, "run {run}: y has {} entries, expected {m}", y.len());
+            finite(y, "y", context)?;
+        }
+        let msg = RunStateMsg {
+            t: self.config.time(step),
+            step,
+            run,
+            x,
+            y,
+        };
+        self.serialize(&msg);
+        let mut channel = match self.runs.get(&run) {
+            Some(c) => *c,
+            None => self.add_channel(Kind::RunState, &schema::run_topic(run))?,
+        };
+        let r = self.emit(&mut channel, step);
+        self.runs.insert(run, channel);
+        r
+    }
+
+    /// `/acceptance/results` (one message per test, at its step) and the `truthsim.acceptance`
+    /// metadata. Called at most once.
+    pub fn write_acceptance(
+        &mut self,
+        results: &[AcceptanceRecord],
+        summary: &AcceptanceSummary,
+    ) -> Result<()> {
+        assert!(!self.acceptance_written, "write_acceptance called twice");
+        let shown = self.final_path.display().to_string();
+        summary.check().map_err(|e| e.in_file(&shown))?;
+        let n = self.config.n() as i64;
+        for r in results {
+            assert!(
+                (-1..n).contains(&r.state),
+                "acceptance `{}`: state {} is not −1 or a state index < {n}",
+                r.test,
+                r.state
+            );
+            let context = || format!("log {} `{}` at step {}", schema::TOPIC_ACCEPTANCE, r.test, r.step);
+            finite(&[r.statistic, r.dof, r.p_value, r.p_adjusted], "[statistic, dof, p_value, p_adjusted]", context)?;
+            for (name, p) in [("p_value", r.p_value), ("p_adjusted", r.p_adjusted)] {
+                if !(0.0..=1.0).contains(&p) {
+                    return Err(NumericalError::new(context(), format!("{name} = {p} is not in [0, 1]")).into());
+                }
+            }
+            let msg = AcceptanceMsg {
+                test: &r.test,
+                state: r.state,
+                step: r.step,
+                statistic: r.statistic,
+                dof: r.dof,
+                p_value: r.p_value,
+                p_adjusted: r.p_adjusted,
+                passed: r.passed,
+            };
+            self.serialize(&msg);
+            self.emit_fixed(Fixed::Acceptance, r.step)?;
+        }
+        self.acceptance_written = true;
+        self.metadata(metadata::ACCEPTANCE, summary.to_metadata())
+    }
+
+    /// Attaches a file (`scenario.toml`, a CSV profile it references) with log_time and
+    /// create_time 0. Attaching the same name twice with the same bytes is a no-op; with other
+    /// bytes it is an input error.
+    pub fn attach(&mut self, name: &str, bytes: &[u8]) -> Result<()> {
+        if name.is_empty() {
+            return Err(InputError::at("attachments", "an attachment needs a name").into());
+        }
+        if let Some(prev) = self.attachments.get(name) {
+            if prev.as_slice() == bytes {
+                return Ok(());
+            }
+            return Err(InputError::at(
+                "attachments",
+                format!("two different files are both named `{name}`"),
+            )
+            .into());
+        }
+        let attachment = mcap::Attachment {
+            log_time: 0,
+            create_time: 0,
+            name: name.to_string(),
+            media_type: media_type(name).to_string(),
+            data: bytes.into(),
+        };
+        let r = self.mcap().attach(&attachment);
+        r.map_err(|e| self.err("attaching a file to", e))?;
+        self.attachments.insert(name.to_string(), bytes.to_vec());
+        Ok(())
+    }
+
+    /// Writes `truthsim.run_status` (last of all metadata), finishes the MCAP (summary, indexes),
+    /// flushes, fsyncs and renames the temporary file over the final path. `Interrupted` produces
+    /// a valid, indexed log too (it also replaces an existing file at the final path: the user
+    /// asked for the run there and the log says it is partial). Any error leaves the final path
+    /// untouched and removes the temporary file.
+    pub fn finish(mut self, status: Status, runs_completed: u64) -> Result<()> {
+        self.metadata(metadata::RUN_STATUS, status.to_metadata(runs_completed))?;
+        let mut mcap = self.mcap.take().expect("the mcap writer lives until finish");
+        let finished = mcap.finish().map(drop);
+        // into_inner does not write: after a failed finish nothing more reaches the file.
+        let buffered = mcap.into_inner();
+        finished.map_err(|e| self.err("finishing", e))?;
+        let temp = self.temp_path.display().to_string();
+        let file = buffered
+            .into_inner()
+            .map_err(|e| Error::io(format!("flushing {temp}"), e.into_error()))?;
+        file.sync_all()
+            .map_err(|e| Error::io(format!("syncing {temp}"), e))?;
+        drop(file);
+        fs::rename(&self.temp_path, &self.final_path).map_err(|e| {
+            Error::io(
+                format!("renaming {temp} to {}", self.final_path.display()),
+                e,
+            )
+        })?;
+        self.renamed = true;
+        // Make the rename itself durable. Best effort: some file systems refuse to sync a
+        // directory, and the file is complete either way.
+        #[cfg(unix)]
+        if let Some(dir) = self.final_path.parent() {
+            let dir = if dir.as_os_str().is_empty() { Path::new(".") } else { dir };
+            if let Ok(d) = File::open(dir) {
+                let _ = d.sync_all();
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Drop for LogWriter {
+    fn drop(&mut self) {
+        if self.renamed {
+            return;
+        }
+        // Not finished: close the file without writing a summary (mcap's own Drop would finish
+        // it) and remove it, so nothing half-written survives under any name.
+        if let Some(mcap) = self.mcap.take() {
+            drop(mcap.into_inner());
+        }
+        let _ = fs::remove_file(&self.temp_path);
+    }
+}
