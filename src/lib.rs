@@ -3,3 +3,4 @@ pub mod discrete;
 pub mod error;
 pub mod linalg;
 pub mod model;
+pub mod propagate;

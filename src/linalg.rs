@@ -126,10 +126,6 @@ impl Dense {
         }
     }
 
-    pub(crate) fn transpose(&self) -> Dense {
-        Dense::from_fn(self.cols, self.rows, |i, j| self[(j, i)])
-    }
-
     /// self ← (self + selfᵀ)/2, exactly symmetric afterwards.
     pub(crate) fn symmetrize(&mut self) {
         debug_assert_eq!(self.rows, self.cols);

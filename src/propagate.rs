@@ -1,0 +1,650 @@
+//! Analytic mean and covariance of a discretized model (SPEC §1.3, Farrell 4.97–4.100).
+//!
+//! Owns three deterministic routes to the moments, which the acceptance tests and the
+//! cross-checks hold against each other:
+//! - the **discrete recursion** μ_{k+1} = Φ_k μ_k + Γ_k u_k, P_{k+1} = Φ_k P_k Φ_kᵀ + Qd_k on the
+//!   *same* Φ_k, Qd_k the simulator uses ([`propagate`], [`Propagator`]), plus the cross-epoch
+//!   covariance Φ(k_j, k_i) P_{k_i} ([`transition`], [`cross_covariance`]);
+//! - the **continuous route** Ṗ = F P + P Fᵀ + G Q Gᵀ, μ̇ = F μ + B u integrated by an adaptive
+//!   Dormand–Prince 5(4) method with F(t), u(t) evaluated continuously ([`continuous_moments`]);
+//! - the **steady state** of a stable LTI model, F P + P Fᵀ + G Q Gᵀ = 0 ([`steady_state`]).
+//!
+//! No sampling, no threads, no I/O.
+
+use faer::{Mat, MatRef};
+
+use crate::discrete::DiscreteModel;
+use crate::error::NumericalError;
+use crate::linalg::Dense;
+use crate::model::{LinearModel, TimeGrid};
+
+/// Mean and covariance at the epochs t_0 = 0, …, t_K.
+#[derive(Debug, Clone)]
+pub struct Analytic {
+    /// Epoch times (s).
+    pub times: Vec<f64>,
+    /// μ at each epoch (length n each).
+    pub mean: Vec<Vec<f64>>,
+    /// P at each epoch (n × n, exactly symmetric).
+    pub cov: Vec<Mat<f64>>,
+}
+
+// ------------------------------------------------------------------------------------------------
+// Discrete route
+// ------------------------------------------------------------------------------------------------
+
+/// The discrete recursion one epoch at a time, without storing the history (for long runs that
+/// record only some epochs).
+///
+/// # Algorithm
+/// μ ← Φ_k μ + Γ_k u_k; P ← Φ_k P Φ_kᵀ + Qd_k, then P ← (P + Pᵀ)/2.
+///
+/// # Correctness
+/// Both terms are congruences of / sums of PSD matrices, so P stays PSD up to rounding over any
+/// horizon; the symmetrization keeps it exactly symmetric. Structural zeros stay exact without
+/// any masking: Φ_k and Qd_k carry exact zeros outside their reachability patterns (see
+/// [`crate::discrete::Structure`]), every product with an exact zero is an exact zero, and so
+/// P_k is exactly zero outside reach·pattern(P0)·reachᵀ ∪ pattern(Qd).
+#[derive(Debug, Clone)]
+pub struct Propagator<'a> {
+    dm: &'a DiscreteModel,
+    k: usize,
+    mean: Vec<f64>,
+    cov: Dense,
+    phi: Dense,
+    qd: Dense,
+    /// Step index whose Φ, Qd are loaded in `phi`, `qd`.
+    loaded: Option<usize>,
+}
+
+impl<'a> Propagator<'a> {
+    /// Starts at epoch 0 with μ0, P0 (P0 is symmetrized).
+    pub fn new(dm: &'a DiscreteModel, x0_mean: &[f64], p0: MatRef<'_, f64>) -> Self {
+        let n = dm.n();
+        assert_eq!(x0_mean.len(), n, "x0_mean has the wrong length");
+        assert!(p0.nrows() == n && p0.ncols() == n, "P0 has the wrong shape");
+        let mut cov = Dense::from_mat(p0);
+        cov.symmetrize();
+        Propagator {
+            dm,
+            k: 0,
+            mean: x0_mean.to_vec(),
+            cov,
+            phi: Dense::zeros(n, n),
+            qd: Dense::zeros(n, n),
+            loaded: None,
+        }
+    }
+
+    /// The current epoch k.
+    pub fn epoch(&self) -> usize {
+        self.k
+    }
+
+    /// μ_k.
+    pub fn mean(&self) -> &[f64] {
+        &self.mean
+    }
+
+    /// P_k.
+    pub fn cov(&self) -> Mat<f64> {
+        self.cov.to_mat()
+    }
+
+    /// Advances to epoch k + 1; returns false (and does nothing) at the last epoch.
+    pub fn advance(&mut self) -> bool {
+        let k = self.k;
+        if k >= self.dm.n_steps() {
+            return false;
+        }
+        let idx = if self.dm.is_constant() { 0 } else { k };
+        if self.loaded != Some(idx) {
+            let s = self.dm.step(k);
+            self.phi = Dense::from_mat(s.phi.as_ref());
+            self.qd = Dense::from_mat(s.qd.as_ref());
+            self.loaded = Some(idx);
+        }
+        let n = self.dm.n();
+        let mut next = vec![0.0; n];
+        for (i, v) in next.iter_mut().enumerate() {
+            let row = &self.phi.data()[i * n..(i + 1) * n];
+            *v = row.iter().zip(&self.mean).map(|(a, b)| a * b).sum();
+        }
+        if let Some(g) = self.dm.input(k) {
+            for (v, gi) in next.iter_mut().zip(g) {
+                *v += gi;
+            }
+        }
+        self.mean = next;
+        let mut p = Dense::sandwich(&self.phi, &self.cov);
+        p.axpy(1.0, &self.qd);
+        p.symmetrize();
+        self.cov = p;
+        self.k += 1;
+        true
+    }
+}
+
+/// The discrete recursion from μ0, P0 over every epoch of `grid`.
+pub fn propagate_from(
+    dm: &DiscreteModel,
+    grid: &TimeGrid,
+    x0_mean: &[f64],
+    p0: MatRef<'_, f64>,
+) -> Analytic {
+    assert_eq!(dm.n_steps(), grid.steps(), "grid and discrete model disagree");
+    let mut prop = Propagator::new(dm, x0_mean, p0);
+    let k_max = dm.n_steps();
+    let mut out = Analytic {
+        times: Vec::with_capacity(k_max + 1),
+        mean: Vec::with_capacity(k_max + 1),
+        cov: Vec::with_capacity(k_max + 1),
+    };
+    loop {
+        out.times.push(grid.time(prop.epoch()));
+        out.mean.push(prop.mean().to_vec());
+        out.cov.push(prop.cov());
+        if !prop.advance() {
+            break;
+        }
+    }
+    out
+}
+
+/// The discrete recursion from the model's μ0, P0.
+pub fn propagate(model: &LinearModel, grid: &TimeGrid, dm: &DiscreteModel) -> Analytic {
+    propagate_from(dm, grid, model.x0_mean(), model.p0().as_ref())
+}
+
+/// The state-transition matrix Φ(t_to, t_from) = Φ_{to−1} ⋯ Φ_{from} (identity when equal).
+pub fn transition(dm: &DiscreteModel, from: usize, to: usize) -> Mat<f64> {
+    assert!(
+        from <= to && to <= dm.n_steps(),
+        "transition needs from ≤ to ≤ K"
+    );
+    let n = dm.n();
+    let mut acc = Dense::identity(n);
+    let mut tmp = Dense::zeros(n, n);
+    for k in from..to {
+        let phi = Dense::from_mat(dm.step(k).phi.as_ref());
+        Dense::matmul_into(&mut tmp, &phi, &acc);
+        std::mem::swap(&mut acc, &mut tmp);
+    }
+    acc.to_mat()
+}
+
+/// Cov(x_to, x_from) = E[(x_to − μ_to)(x_from − μ_from)ᵀ] = Φ(t_to, t_from) P_from, the
+/// off-diagonal block of the joint-in-time covariance (SPEC §2.3).
+pub fn cross_covariance(
+    dm: &DiscreteModel,
+    p_from: MatRef<'_, f64>,
+    from: usize,
+    to: usize,
+) -> Mat<f64> {
+    let phi = Dense::from_mat(transition(dm, from, to).as_ref());
+    Dense::matmul(&phi, &Dense::from_mat(p_from)).to_mat()
+}
+
+// ------------------------------------------------------------------------------------------------
+// Continuous route: adaptive Dormand–Prince 5(4)
+// ------------------------------------------------------------------------------------------------
+
+/// Error control of [`continuous_moments`].
+///
+/// A step is accepted when every component's local error estimate e satisfies
+/// |e| ≤ atol + rtol·scale, where scale is s_i for the mean of state i and s_i·s_j for the
+/// covariance entry (i, j), with s_i = max(|μ_i|, √P_ii) over the step's two ends. The
+/// covariance error is thus judged on the correlation scale (like `covrel`), independently of
+/// units; atol (in the model's units, squared for covariances) only matters for states whose
+/// mean and variance are still zero.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OdeOptions {
+    pub rtol: f64,
+    pub atol: f64,
+    /// Upper bound on the number of attempted steps over the whole integration.
+    pub max_steps: usize,
+}
+
+impl Default for OdeOptions {
+    fn default() -> Self {
+        OdeOptions {
+            rtol: 1e-10,
+            atol: 1e-300,
+            max_steps: 10_000_000,
+        }
+    }
+}
+
+/// The right-hand side μ̇ = F(t)μ + B u(t), Ṗ = F(t)P + P F(t)ᵀ + W.
+struct Rhs<'m> {
+    model: &'m LinearModel,
+    n: usize,
+    f0: Dense,
+    f: Dense,
+    w: Dense,
+    b: Option<Dense>,
+    fp: Dense,
+    p: Dense,
+}
+
+impl<'m> Rhs<'m> {
+    fn new(model: &'m LinearModel) -> Self {
+        let n = model.n();
+        let f0 = Dense::from_mat(model.f0().as_ref());
+        Rhs {
+            model,
+            n,
+            f: f0.clone(),
+            f0,
+            w: Dense::from_mat(model.gqgt().as_ref()),
+            b: model.input().map(|inp| Dense::from_mat(inp.b.as_ref())),
+            fp: Dense::zeros(n, n),
+            p: Dense::zeros(n, n),
+        }
+    }
+
+    /// dy ← f(t, y), y = [μ; P row-major].
+    fn eval(&mut self, t: f64, y: &[f64], dy: &mut [f64]) {
+        let n = self.n;
+        if self.model.is_time_varying() {
+            self.f.data_mut().copy_from_slice(self.f0.data());
+            for e in self.model.f_varying() {
+                self.f[(e.row, e.col)] += e.scale * e.profile.eval(t);
+            }
+        }
+        let (mu, pv) = y.split_at(n);
+        let (dmu, dp) = dy.split_at_mut(n);
+        for i in 0..n {
+            let row = &self.f.data()[i * n..(i + 1) * n];
+            dmu[i] = row.iter().zip(mu).map(|(a, b)| a * b).sum();
+        }
+        if let (Some(b), Some(inp)) = (&self.b, self.model.input()) {
+            for (c, prof) in inp.u.iter().enumerate() {
+                let u = prof.eval(t);
+                for i in 0..n {
+                    dmu[i] += b[(i, c)] * u;
+                }
+            }
+        }
+        self.p.data_mut().copy_from_slice(pv);
+        Dense::matmul_into(&mut self.fp, &self.f, &self.p);
+        for i in 0..n {
+            for j in 0..n {
+                dp[i * n + j] = self.fp[(i, j)] + self.fp[(j, i)] + self.w[(i, j)];
+            }
+        }
+    }
+}
+
+// Dormand & Prince (1980) RK5(4)7M tableau.
+const C: [f64; 7] = [0.0, 0.2, 0.3, 0.8, 8.0 / 9.0, 1.0, 1.0];
+const A: [[f64; 6]; 7] = [
+    [0.0; 6],
+    [0.2, 0.0, 0.0, 0.0, 0.0, 0.0],
+    [3.0 / 40.0, 9.0 / 40.0, 0.0, 0.0, 0.0, 0.0],
+    [44.0 / 45.0, -56.0 / 15.0, 32.0 / 9.0, 0.0, 0.0, 0.0],
+    [
+        19372.0 / 6561.0,
+        -25360.0 / 2187.0,
+        64448.0 / 6561.0,
+        -212.0 / 729.0,
+        0.0,
+        0.0,
+    ],
+    [
+        9017.0 / 3168.0,
+        -355.0 / 33.0,
+        46732.0 / 5247.0,
+        49.0 / 176.0,
+        -5103.0 / 18656.0,
+        0.0,
+    ],
+    [
+        35.0 / 384.0,
+        0.0,
+        500.0 / 1113.0,
+        125.0 / 192.0,
+        -2187.0 / 6784.0,
+        11.0 / 84.0,
+    ],
+];
+/// 5th-order weights minus 4th-order weights (the embedded error estimate).
+const E: [f64; 7] = [
+    71.0 / 57600.0,
+    0.0,
+    -71.0 / 16695.0,
+    71.0 / 1920.0,
+    -17253.0 / 339200.0,
+    22.0 / 525.0,
+    -1.0 / 40.0,
+];
+
+/// The moments at `times` (increasing, starting at 0 or later) from the continuous equations
+/// Ṗ = F P + P Fᵀ + G Q Gᵀ, μ̇ = F μ + B u, started at t = 0 from μ0, P0.
+///
+/// # Algorithm
+/// Dormand–Prince 5(4) with local extrapolation and FSAL, the step-size rule
+/// h ← h·min(5, max(0.2, 0.9·err^(−1/5))), Hairer's initial step-size heuristic, and every
+/// epoch hit exactly (a step that would pass an epoch is shortened to end on it; the
+/// unshortened size is kept for the next step). F(t) and u(t) are evaluated at the stage times,
+/// i.e. continuously — unlike the discrete route, which holds them per (sub-)step, so for a
+/// time-varying model the two differ by the discrete route's O(h) (left) or O(h²) (midpoint)
+/// error, and for a non-constant u by the zero-order hold.
+///
+/// # Correctness
+/// The global error is a modest multiple of `rtol` on the correlation scale for the smooth
+/// linear problems here (checked against closed forms and the discrete route in
+/// `tests/propagation.rs`). P stays exactly symmetric: the right-hand side is symmetric
+/// entrywise in floating point and the stages are linear combinations.
+///
+/// # Errors
+/// More than `opts.max_steps` attempted steps, a step size that underflows, or non-finite values.
+pub fn continuous_moments(
+    model: &LinearModel,
+    times: &[f64],
+    opts: OdeOptions,
+) -> Result<Analytic, NumericalError> {
+    let ctx = "continuous covariance route";
+    let n = model.n();
+    let dim = n + n * n;
+    if times.windows(2).any(|w| w[1] < w[0]) || times.first().is_some_and(|&t| t < 0.0) {
+        return Err(NumericalError::new(
+            ctx,
+            "epochs must be non-negative and increasing",
+        ));
+    }
+    let mut rhs = Rhs::new(model);
+    let mut y = vec![0.0; dim];
+    y[..n].copy_from_slice(model.x0_mean());
+    {
+        let mut p0 = Dense::from_mat(model.p0().as_ref());
+        p0.symmetrize();
+        y[n..].copy_from_slice(p0.data());
+    }
+    let mut out = Analytic {
+        times: Vec::with_capacity(times.len()),
+        mean: Vec::with_capacity(times.len()),
+        cov: Vec::with_capacity(times.len()),
+    };
+    let record = |y: &[f64], t: f64, out: &mut Analytic| {
+        out.times.push(t);
+        out.mean.push(y[..n].to_vec());
+        let mut p = Dense::from_fn(n, n, |i, j| y[n + i * n + j]);
+        p.symmetrize();
+        out.cov.push(p.to_mat());
+    };
+    let mut k: Vec<Vec<f64>> = vec![vec![0.0; dim]; 7];
+    let mut ytmp = vec![0.0; dim];
+    let mut ynew = vec![0.0; dim];
+    let mut t = 0.0_f64;
+    rhs.eval(t, &y, &mut k[0]);
+    let mut h = 0.0_f64;
+    let mut steps = 0usize;
+    for &target in times {
+        if target == t {
+            record(&y, t, &mut out);
+            continue;
+        }
+        if h == 0.0 {
+            h = initial_step(&mut rhs, t, &y, &k[0], target - t, &opts, n);
+        }
+        while t < target {
+            steps += 1;
+            if steps > opts.max_steps {
+                return Err(NumericalError::new(
+                    ctx,
+                    format!("more than {} steps before t = {target} s", opts.max_steps),
+                ));
+            }
+            let remaining = target - t;
+            // Land exactly on the epoch (and do not leave a sliver of < 1e-12 of a step).
+            let clipped = h >= remaining * (1.0 - 1e-12);
+            let hs = if clipped { remaining } else { h };
+            // Stages 2..6.
+            for s in 1..6 {
+                for (idx, v) in ytmp.iter_mut().enumerate() {
+                    let mut acc = y[idx];
+                    for (r, kr) in k.iter().enumerate().take(s) {
+                        let a = A[s][r];
+                        if a != 0.0 {
+                            acc += hs * a * kr[idx];
+                        }
+                    }
+                    *v = acc;
+                }
+                rhs.eval(t + C[s] * hs, &ytmp, &mut k[s]);
+            }
+            // The 5th-order solution, and stage 7 at it (first stage of the next step: FSAL).
+            for (idx, v) in ynew.iter_mut().enumerate() {
+                let mut acc = y[idx];
+                for (r, kr) in k.iter().enumerate().take(6) {
+                    let a = A[6][r];
+                    if a != 0.0 {
+                        acc += hs * a * kr[idx];
+                    }
+                }
+                *v = acc;
+            }
+            rhs.eval(t + hs, &ynew, &mut k[6]);
+            let err = error_norm(&k, &y, &ynew, hs, &opts, n);
+            if !err.is_finite() {
+                return Err(NumericalError::new(
+                    ctx,
+                    format!("non-finite values near t = {t} s"),
+                ));
+            }
+            if err <= 1.0 {
+                t = if clipped { target } else { t + hs };
+                std::mem::swap(&mut y, &mut ynew);
+                k.swap(0, 6);
+                let fac = if err == 0.0 {
+                    5.0
+                } else {
+                    (0.9 * err.powf(-0.2)).clamp(0.2, 5.0)
+                };
+                // A clipped step says little about the natural step size: keep h unless the
+                // clipped step itself asked for a smaller one.
+                h = if clipped { h.min(hs * fac).max(hs) } else { hs * fac };
+            } else {
+                h = hs * (0.9 * err.powf(-0.2)).clamp(0.2, 1.0);
+            }
+            if h <= f64::EPSILON * t.abs().max(1e-300) {
+                return Err(NumericalError::new(
+                    ctx,
+                    format!("step size underflow at t = {t} s"),
+                ));
+            }
+        }
+        record(&y, t, &mut out);
+    }
+    Ok(out)
+}
+
+/// Tolerance scale of every component (see [`OdeOptions`]).
+fn error_norm(
+    k: &[Vec<f64>],
+    y: &[f64],
+    ynew: &[f64],
+    h: f64,
+    opts: &OdeOptions,
+    n: usize,
+) -> f64 {
+    let s: Vec<f64> = (0..n)
+        .map(|i| {
+            let p_old = y[n + i * n + i].abs().sqrt();
+            let p_new = ynew[n + i * n + i].abs().sqrt();
+            y[i].abs().max(ynew[i].abs()).max(p_old).max(p_new)
+        })
+        .collect();
+    let mut worst = 0.0_f64;
+    for idx in 0..y.len() {
+        let mut e = 0.0;
+        for (r, kr) in k.iter().enumerate() {
+            if E[r] != 0.0 {
+                e += E[r] * kr[idx];
+            }
+        }
+        let e = (h * e).abs();
+        let scale = if idx < n {
+            s[idx]
+        } else {
+            let (i, j) = ((idx - n) / n, (idx - n) % n);
+            s[i] * s[j]
+        };
+        let tol = opts.atol + opts.rtol * scale;
+        worst = worst.max(e / tol);
+    }
+    worst
+}
+
+/// Hairer, Nørsett & Wanner, Solving ODEs I, §II.4 (starting step size), in our norm.
+fn initial_step(
+    rhs: &mut Rhs<'_>,
+    t: f64,
+    y: &[f64],
+    f0: &[f64],
+    span: f64,
+    opts: &OdeOptions,
+    n: usize,
+) -> f64 {
+    let scale: Vec<f64> = (0..y.len())
+        .map(|idx| {
+            let sd = |i: usize| y[i].abs().max(y[n + i * n + i].abs().sqrt());
+            let s = if idx < n {
+                sd(idx)
+            } else {
+                let (i, j) = ((idx - n) / n, (idx - n) % n);
+                sd(i) * sd(j)
+            };
+            opts.atol + opts.rtol * s
+        })
+        .collect();
+    let norm = |v: &[f64]| {
+        v.iter()
+            .zip(&scale)
+            .map(|(x, s)| (x / s).abs())
+            .fold(0.0_f64, f64::max)
+    };
+    let d0 = norm(y);
+    let d1 = norm(f0);
+    let mut h0 = if d0 < 1e-5 || d1 < 1e-5 {
+        1e-6 * span
+    } else {
+        0.01 * d0 / d1
+    };
+    h0 = h0.min(span);
+    let y1: Vec<f64> = y.iter().zip(f0).map(|(a, b)| a + h0 * b).collect();
+    let mut f1 = vec![0.0; y.len()];
+    rhs.eval(t + h0, &y1, &mut f1);
+    let diff: Vec<f64> = f1.iter().zip(f0).map(|(a, b)| a - b).collect();
+    let d2 = norm(&diff) / h0;
+    let h1 = if d1.max(d2) <= 1e-15 {
+        (h0 * 1e-3).max(1e-6 * span)
+    } else {
+        (0.01 / d1.max(d2)).powf(0.2)
+    };
+    (100.0 * h0).min(h1).min(span).max(1e-12 * span)
+}
+
+/// The continuous route at the epochs of `grid`.
+pub fn continuous_on_grid(
+    model: &LinearModel,
+    grid: &TimeGrid,
+    opts: OdeOptions,
+) -> Result<Analytic, NumericalError> {
+    let times: Vec<f64> = (0..=grid.steps()).map(|k| grid.time(k)).collect();
+    continuous_moments(model, &times, opts)
+}
+
+// ------------------------------------------------------------------------------------------------
+// Steady state
+// ------------------------------------------------------------------------------------------------
+
+/// The steady-state covariance of a stable LTI model: the solution of
+/// F P + P Fᵀ + G Q Gᵀ = 0 (see [`lyapunov`]).
+///
+/// # Errors
+/// A time-varying model, or an F that is not Hurwitz.
+pub fn steady_state(model: &LinearModel) -> Result<Mat<f64>, NumericalError> {
+    if model.is_time_varying() {
+        return Err(NumericalError::new(
+            "steady state",
+            "the model is time-varying; a steady state exists only for LTI models",
+        ));
+    }
+    lyapunov(model.f0().as_ref(), model.gqgt().as_ref())
+}
+
+/// Solves the continuous Lyapunov equation F P + P Fᵀ + W = 0 for symmetric P.
+///
+/// # Algorithm
+/// Vectorized over the n(n+1)/2 unknowns P_ij, i ≤ j: row (i, j) of the linear system is
+/// Σ_k F_ik P_kj + Σ_k P_ik F_jk = −W_ij. Solved by LU with full pivoting (faer). The cost is
+/// O(n⁶), fine for the n ≲ 30 of truth models.
+///
+/// # Correctness
+/// A unique solution exists when no two eigenvalues of F sum to zero; for a Hurwitz F it is the
+/// limit of P(t) (and of the discrete recursion). The residual is checked after the solve.
+///
+/// # Errors
+/// F not Hurwitz (an eigenvalue with real part ≥ −1e-12·‖F‖₁: an integrator, a random constant
+/// or an unstable mode has no steady state), or a residual that shows the solve failed.
+pub fn lyapunov(f: MatRef<'_, f64>, w: MatRef<'_, f64>) -> Result<Mat<f64>, NumericalError> {
+    let ctx = "steady state (Lyapunov equation)";
+    let n = f.nrows();
+    assert!(f.ncols() == n && w.nrows() == n && w.ncols() == n);
+    if n == 0 {
+        return Ok(Mat::zeros(0, 0));
+    }
+    let fnorm = crate::linalg::norm1(f);
+    let ev = f
+        .eigenvalues()
+        .map_err(|e| NumericalError::new(ctx, format!("eigenvalues of F failed: {e:?}")))?;
+    let worst = ev.iter().map(|z| z.re).fold(f64::NEG_INFINITY, f64::max);
+    if !(worst < -1e-12 * fnorm) {
+        return Err(NumericalError::new(
+            ctx,
+            format!(
+                "F is not Hurwitz (an eigenvalue has real part {worst:.3e}): a model with an \
+                 integrator, a random constant or an unstable mode has no steady state"
+            ),
+        ));
+    }
+    let idx = |i: usize, j: usize| {
+        let (a, b) = if i <= j { (i, j) } else { (j, i) };
+        a * n - a * (a + 1) / 2 + b
+    };
+    let m = n * (n + 1) / 2;
+    let mut sys = Mat::<f64>::zeros(m, m);
+    let mut rhs = Mat::<f64>::zeros(m, 1);
+    for i in 0..n {
+        for j in i..n {
+            let row = idx(i, j);
+            for k in 0..n {
+                sys[(row, idx(k, j))] += f[(i, k)];
+                sys[(row, idx(i, k))] += f[(j, k)];
+            }
+            rhs[(row, 0)] = -0.5 * (w[(i, j)] + w[(j, i)]);
+        }
+    }
+    use faer::linalg::solvers::Solve;
+    let sol = sys.full_piv_lu().solve(&rhs);
+    let p = Mat::from_fn(n, n, |i, j| sol[(idx(i, j), 0)]);
+    // Residual check, relative to the size of the terms.
+    let fp = f * &p;
+    let mut res = 0.0_f64;
+    let mut size = 0.0_f64;
+    for i in 0..n {
+        for j in 0..n {
+            res = res.max((fp[(i, j)] + fp[(j, i)] + w[(i, j)]).abs());
+            size = size.max(fp[(i, j)].abs()).max(w[(i, j)].abs());
+        }
+    }
+    if !res.is_finite() || res > 1e-8 * size.max(f64::MIN_POSITIVE) {
+        return Err(NumericalError::new(
+            ctx,
+            format!("the solve is inaccurate (residual {res:.3e} against terms of {size:.3e})"),
+        ));
+    }
+    Ok(p)
+}
