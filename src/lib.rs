@@ -8,6 +8,7 @@ pub mod log;
 pub mod model;
 pub mod normal;
 pub mod plot;
+pub mod propagate;
 pub mod scenario;
 pub mod seed;
 pub mod sim;

@@ -1,0 +1,203 @@
+//! The glue that `truthsim run`, `check` and `analytic` share, usable from a user's own tests.
+//!
+//! Owns the *effective* run: a [`Scenario`] with command-line overrides applied
+//! ([`Overrides`]), its exact discretization and analytic moments, the simulated-side
+//! discretization when a `[mutation]` deliberately breaks it ([`Prepared`]), and the mapping
+//! from engine output to log records. It holds no mathematics of its own (that lives in
+//! `discrete`, `propagate`, `ensemble`, `acceptance`) and no terminal code (that is `cli`).
+
+use std::sync::atomic::AtomicBool;
+
+use faer::Mat;
+
+use crate::discrete::{DiscreteModel, QdMethod, Step};
+use crate::ensemble::{EnsembleConfig, EnsembleResult, Execution, Observer, run_ensemble};
+use crate::error::{Error, InputError, NumericalError};
+use crate::linalg::psd_factor;
+use crate::propagate::{Analytic, propagate};
+use crate::scenario::{Mutation, Scenario};
+
+/// Command-line values that override the scenario file (`None` keeps the file's value).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Overrides {
+    pub runs: Option<u64>,
+    pub seed: Option<u64>,
+    pub duration_s: Option<f64>,
+    pub keep_runs: Option<usize>,
+    pub alpha: Option<f64>,
+}
+
+impl Overrides {
+    /// The scenario with these overrides applied and re-validated; errors name the flag.
+    pub fn apply(&self, scenario: &Scenario) -> Result<Scenario, InputError> {
+        let mut s = match self.duration_s {
+            Some(d) => scenario.with_duration(d).map_err(|e| InputError {
+                key: "--duration".into(),
+                ..e
+            })?,
+            None => scenario.clone(),
+        };
+        if let Some(runs) = self.runs {
+            if runs < 2 {
+                return Err(InputError::at(
+                    "--runs",
+                    format!("needs at least 2 runs (a covariance needs two), got {runs}"),
+                ));
+            }
+            s.ensemble.runs = runs;
+        }
+        if let Some(seed) = self.seed {
+            s.ensemble.seed = seed;
+        }
+        if let Some(keep) = self.keep_runs {
+            s.ensemble.keep_runs = keep;
+        }
+        if s.ensemble.keep_runs as u64 > s.ensemble.runs {
+            s.ensemble.keep_runs = s.ensemble.runs as usize;
+        }
+        if let Some(alpha) = self.alpha {
+            if !(alpha > 0.0 && alpha < 1.0) {
+                return Err(InputError::at(
+                    "--alpha",
+                    format!("must be in (0, 1), got {alpha}"),
+                ));
+            }
+            s.acceptance.alpha = alpha;
+        }
+        Ok(s)
+    }
+}
+
+/// A scenario ready to simulate: the exact discretization, the analytic moments, and the
+/// discretization the simulator uses (the same unless a mutation breaks it).
+#[derive(Debug, Clone)]
+pub struct Prepared {
+    pub scenario: Scenario,
+    /// The exact discretization (the analytic side and the acceptance tests use it).
+    pub dm: DiscreteModel,
+    /// What the simulator uses when a `[mutation]` changes it; `None` = `dm`.
+    pub dm_sim: Option<DiscreteModel>,
+    /// μ_k, P_k at every epoch 0..=K.
+    pub analytic: Analytic,
+}
+
+impl Prepared {
+    /// Discretizes (exactly), propagates, and builds the mutated simulated side if any.
+    pub fn new(scenario: Scenario) -> Result<Prepared, Error> {
+        let dm = DiscreteModel::new(&scenario.model, &scenario.grid, QdMethod::Exact)?;
+        let analytic = propagate(&scenario.model, &scenario.grid, &dm);
+        let dm_sim = match &scenario.mutation {
+            Some(m) if !m.is_identity() => Some(mutated(&scenario, &dm, m)?),
+            _ => None,
+        };
+        Ok(Prepared {
+            scenario,
+            dm,
+            dm_sim,
+            analytic,
+        })
+    }
+
+    /// The discretization the simulator runs.
+    pub fn simulated(&self) -> &DiscreteModel {
+        self.dm_sim.as_ref().unwrap_or(&self.dm)
+    }
+
+    /// The engine settings for this scenario: checkpoints, cadences, kept runs.
+    pub fn ensemble_config(&self, checkpoints: &[usize], execution: Execution) -> EnsembleConfig {
+        let s = &self.scenario;
+        let mut cfg = EnsembleConfig::new(s.ensemble.runs, s.ensemble.seed);
+        cfg.record_every = s.record_every;
+        cfg.checkpoints = checkpoints.to_vec();
+        cfg.measurement_every = s.measurement_every;
+        cfg.keep_runs = s.ensemble.keep_runs;
+        cfg.execution = execution;
+        cfg
+    }
+
+    /// Runs the ensemble of the simulated side.
+    pub fn simulate(
+        &self,
+        checkpoints: &[usize],
+        execution: Execution,
+        observer: &mut dyn Observer,
+        stop: &AtomicBool,
+    ) -> Result<EnsembleResult, Error> {
+        let cfg = self.ensemble_config(checkpoints, execution);
+        run_ensemble(self.simulated(), &self.scenario.model, &cfg, observer, stop)
+    }
+
+    /// The epochs the moment topics carry: 0, r, 2r, … and K.
+    pub fn recorded_steps(&self) -> Vec<usize> {
+        recorded_steps(self.scenario.grid.steps(), self.scenario.record_every)
+    }
+}
+
+/// 0, r, 2r, … and K.
+pub fn recorded_steps(steps: usize, record_every: usize) -> Vec<usize> {
+    let r = record_every.max(1);
+    let mut v: Vec<usize> = (0..=steps).step_by(r).collect();
+    if v.last() != Some(&steps) {
+        v.push(steps);
+    }
+    v
+}
+
+/// Row-major copy of a faer matrix.
+pub fn row_major(a: &Mat<f64>) -> Vec<f64> {
+    let mut v = Vec::with_capacity(a.nrows() * a.ncols());
+    for i in 0..a.nrows() {
+        for j in 0..a.ncols() {
+            v.push(a[(i, j)]);
+        }
+    }
+    v
+}
+
+/// The simulated side's discretization under a `[mutation]` (SPEC: must-fail variants). The
+/// analytic side keeps the exact `dm`.
+///
+/// - `qd_method`: Qd from the audit approximations (first-order 4.111 or Taylor 4.119).
+/// - `noise_per_sample`: the white-noise density applied as a per-sample σ, i.e. Qd = G Q Gᵀ
+///   without the factor T (the "missing √dt" bug).
+/// - `qd_diagonal`: Qd with its off-diagonal terms dropped (a missing cross-covariance).
+/// - `qd_scale`: Qd multiplied by a factor.
+fn mutated(
+    scenario: &Scenario,
+    exact: &DiscreteModel,
+    m: &Mutation,
+) -> Result<DiscreteModel, NumericalError> {
+    let base = match m.qd_method {
+        Some(method) if method != QdMethod::Exact => {
+            DiscreteModel::new(&scenario.model, &scenario.grid, method)?
+        }
+        _ => exact.clone(),
+    };
+    let n_steps = base.n_steps();
+    let count = if base.is_constant() { 1 } else { n_steps };
+    let w = scenario.model.gqgt();
+    let mut steps = Vec::with_capacity(count);
+    for k in 0..count {
+        let s = base.step(k);
+        let mut qd = if m.noise_per_sample { w.clone() } else { s.qd.clone() };
+        if m.qd_diagonal {
+            let n = qd.nrows();
+            qd = Mat::from_fn(n, n, |i, j| if i == j { qd[(i, j)] } else { 0.0 });
+        }
+        if m.qd_scale != 1.0 {
+            qd = Mat::from_fn(qd.nrows(), qd.ncols(), |i, j| qd[(i, j)] * m.qd_scale);
+        }
+        let factor = psd_factor(qd.as_ref())?;
+        steps.push(Step {
+            phi: s.phi.clone(),
+            qd,
+            factor,
+        });
+    }
+    let input = (0..n_steps)
+        .map(|k| base.input(k).map(<[f64]>::to_vec))
+        .collect::<Option<Vec<_>>>();
+    let mut report = base.report().clone();
+    report.description = format!("{} [mutated: {}]", report.description, m.description);
+    Ok(DiscreteModel::from_parts(n_steps, steps, input, report))
+}
