@@ -7,6 +7,7 @@ pub mod linalg;
 pub mod log;
 pub mod model;
 pub mod normal;
+pub mod pipeline;
 pub mod plot;
 pub mod propagate;
 pub mod scenario;

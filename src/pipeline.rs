@@ -201,3 +201,199 @@ fn mutated(
     report.description = format!("{} [mutated: {}]", report.description, m.description);
     Ok(DiscreteModel::from_parts(n_steps, steps, input, report))
 }
+
+/// What the acceptance tests need from an ensemble, whether it comes straight from the engine
+/// ([`Evidence::from_result`]) or back from a log (`check`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Evidence {
+    /// N, the runs the moments are over.
+    pub runs: u64,
+    /// Per checkpoint: (step, sample mean (n), unbiased sample covariance (n·n)).
+    pub checkpoints: Vec<(usize, Vec<f64>, Vec<f64>)>,
+    /// Stacked moments over every checkpoint, in checkpoint order: mean (C·n), cov (C·n)².
+    pub joint: Option<(Vec<usize>, Vec<f64>, Vec<f64>)>,
+    /// Per checkpoint: (step, raw states of the first runs, runs × n row-major).
+    pub samples: Vec<(usize, Vec<f64>)>,
+}
+
+impl Evidence {
+    /// From the engine's output.
+    pub fn from_result(r: &EnsembleResult, n: usize) -> Evidence {
+        let checkpoints = r
+            .checkpoint_steps
+            .iter()
+            .filter_map(|&k| {
+                r.epochs
+                    .iter()
+                    .find(|e| e.step == k)
+                    .map(|e| (k, e.mean.clone(), e.cov.clone()))
+            })
+            .collect();
+        let c = r.checkpoint_steps.len();
+        let joint = (r.joint.count >= 2 && !r.joint.steps.is_empty())
+            .then(|| (r.joint.steps.clone(), r.joint.mean.clone(), r.joint.cov.clone()));
+        let runs_s = r.sample.runs;
+        let samples = r
+            .checkpoint_steps
+            .iter()
+            .enumerate()
+            .map(|(ci, &k)| {
+                let mut x = Vec::with_capacity(runs_s * n);
+                for run in 0..runs_s {
+                    let at = (run * c + ci) * n;
+                    x.extend_from_slice(&r.sample.states[at..at + n]);
+                }
+                (k, x)
+            })
+            .collect();
+        Evidence {
+            runs: r.runs_completed,
+            checkpoints,
+            joint,
+            samples,
+        }
+    }
+}
+
+/// The steps of the acceptance design for a scenario: (checkpoints, joint subset, normality
+/// steps). Scenario values win; otherwise the acceptance module's defaults.
+pub fn acceptance_design(s: &Scenario) -> (Vec<usize>, Vec<usize>, Vec<usize>) {
+    let steps = s.grid.steps();
+    let mut checkpoints = s
+        .acceptance
+        .checkpoints
+        .clone()
+        .unwrap_or_else(|| crate::acceptance::default_checkpoints(steps));
+    let joint = s
+        .acceptance
+        .joint
+        .clone()
+        .unwrap_or_else(|| crate::acceptance::default_joint_steps(&checkpoints));
+    let normality = s.acceptance.normality.clone().unwrap_or_else(|| {
+        checkpoints
+            .iter()
+            .copied()
+            .filter(|&k| (1..=2).contains(&k))
+            .collect()
+    });
+    // Joint and normality epochs must be checkpoints (the engine records only those).
+    checkpoints.extend(joint.iter().copied());
+    checkpoints.extend(normality.iter().copied());
+    checkpoints.retain(|&k| k <= steps);
+    checkpoints.sort_unstable();
+    checkpoints.dedup();
+    (checkpoints, joint, normality)
+}
+
+impl Prepared {
+    /// Fills the acceptance input: analytic μ_k, P_k at the checkpoints, the stacked analytic
+    /// covariance of the joint subset (diagonal blocks P_{k_i}, off-diagonal Φ(k_j, k_i) P_{k_i}),
+    /// the normality samples.
+    pub fn acceptance_input(
+        &self,
+        ev: &Evidence,
+        joint_steps: &[usize],
+        normality_steps: &[usize],
+    ) -> crate::acceptance::AcceptanceInput {
+        use crate::acceptance::{AcceptanceInput, CheckpointMoments, JointMoments, NormalitySample};
+        let n = self.dm.n();
+        let runs = ev.runs as usize;
+        let checkpoints = ev
+            .checkpoints
+            .iter()
+            .map(|(k, mean, cov)| CheckpointMoments {
+                step: *k,
+                runs,
+                analytic_mean: self.analytic.mean[*k].clone(),
+                analytic_cov: row_major(&self.analytic.cov[*k]),
+                sample_mean: mean.clone(),
+                sample_cov: cov.clone(),
+            })
+            .collect();
+        let mut joint = Vec::new();
+        if let Some((all_steps, mean, cov)) = &ev.joint {
+            let idx: Vec<usize> = joint_steps
+                .iter()
+                .filter_map(|k| all_steps.iter().position(|s| s == k))
+                .collect();
+            if idx.len() >= 2 {
+                let c_all = all_steps.len();
+                let d = idx.len() * n;
+                let mut s_mean = vec![0.0; d];
+                let mut s_cov = vec![0.0; d * d];
+                let mut a_mean = vec![0.0; d];
+                let mut a_cov = vec![0.0; d * d];
+                for (bi, &ci) in idx.iter().enumerate() {
+                    let ki = all_steps[ci];
+                    for i in 0..n {
+                        s_mean[bi * n + i] = mean[ci * n + i];
+                        a_mean[bi * n + i] = self.analytic.mean[ki][i];
+                    }
+                    for (bj, &cj) in idx.iter().enumerate() {
+                        let kj = all_steps[cj];
+                        for i in 0..n {
+                            for j in 0..n {
+                                s_cov[(bi * n + i) * d + bj * n + j] =
+                                    cov[(ci * n + i) * (c_all * n) + cj * n + j];
+                            }
+                        }
+                        // Cov(x_ki, x_kj): Φ(ki, kj) P_kj when ki ≥ kj, else its transpose.
+                        let block = if ki >= kj {
+                            crate::propagate::cross_covariance(
+                                &self.dm,
+                                self.analytic.cov[kj].as_ref(),
+                                kj,
+                                ki,
+                            )
+                        } else {
+                            let b = crate::propagate::cross_covariance(
+                                &self.dm,
+                                self.analytic.cov[ki].as_ref(),
+                                ki,
+                                kj,
+                            );
+                            b.transpose().to_owned()
+                        };
+                        for i in 0..n {
+                            for j in 0..n {
+                                a_cov[(bi * n + i) * d + bj * n + j] = block[(i, j)];
+                            }
+                        }
+                    }
+                }
+                // Exact symmetry of the analytic stack (the blocks come from two products).
+                for i in 0..d {
+                    for j in 0..i {
+                        let v = 0.5 * (a_cov[i * d + j] + a_cov[j * d + i]);
+                        a_cov[i * d + j] = v;
+                        a_cov[j * d + i] = v;
+                    }
+                }
+                joint.push(JointMoments {
+                    steps: idx.iter().map(|&c| all_steps[c]).collect(),
+                    runs,
+                    analytic_mean: a_mean,
+                    analytic_cov: a_cov,
+                    sample_mean: s_mean,
+                    sample_cov: s_cov,
+                });
+            }
+        }
+        let normality = ev
+            .samples
+            .iter()
+            .filter(|(k, x)| normality_steps.contains(k) && x.len() >= 2 * n)
+            .map(|(k, x)| NormalitySample {
+                step: *k,
+                states: x.clone(),
+            })
+            .collect();
+        AcceptanceInput {
+            states: self.scenario.model.states().to_vec(),
+            checkpoints,
+            joint,
+            normality,
+            external: Vec::new(),
+        }
+    }
+}

@@ -1,0 +1,493 @@
+//! The commands of the binary: each turns parsed flags into library calls and returns the exit
+//! code of a completed command (0 or 1); errors carry their own code (2, 3, 130).
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use serde_json::{Value, json};
+
+use truthsim::acceptance::{self, AcceptanceReport};
+use truthsim::discrete::{DiscreteModel, QdMethod};
+use truthsim::ensemble::{EnsembleResult, Execution, Observer, replay_run};
+use truthsim::error::{Error, InputError, NumericalError};
+use truthsim::log::{AcceptanceRecord, AcceptanceSummary, LogWriter, RunConfig, RunLog, Status};
+use truthsim::pipeline::{self, Evidence, Overrides, Prepared, row_major};
+use truthsim::propagate::propagate;
+use truthsim::scenario::{self, Scenario};
+
+use crate::cli::{AnalyticArgs, CheckArgs, InspectArgs, PlotArgs, Progress, RunArgs};
+
+/// Raised by the Ctrl-C handler; the engine checks it between blocks.
+static STOP: AtomicBool = AtomicBool::new(false);
+
+type Outcome = Result<i32, Error>;
+
+pub fn scenarios() -> Outcome {
+    let list = scenario::builtin_names();
+    let width = list.iter().map(|(n, _)| n.len()).max().unwrap_or(0);
+    for (name, description) in list {
+        let mark = if name == Scenario::default_name() {
+            " (default)"
+        } else {
+            ""
+        };
+        println!("{name:width$}  {description}{mark}");
+    }
+    Ok(0)
+}
+
+fn load(arg: Option<&str>) -> Result<Scenario, Error> {
+    Ok(Scenario::load(arg.unwrap_or(Scenario::default_name()))?)
+}
+
+/// `truthsim analytic SCENARIO [--json] [--qd …]`.
+pub fn analytic(args: AnalyticArgs) -> Outcome {
+    let method = QdMethod::parse(&args.qd).ok_or_else(|| {
+        InputError::at(
+            "--qd",
+            format!("must be exact, taylor or first-order, got {:?}", args.qd),
+        )
+    })?;
+    let s = load(Some(&args.scenario))?;
+    let dm = DiscreteModel::new(&s.model, &s.grid, method)?;
+    let an = propagate(&s.model, &s.grid, &dm);
+    let steps = pipeline::recorded_steps(s.grid.steps(), s.record_every);
+    if args.json {
+        let v = analytic_json(&s, &dm, &an, &steps)?;
+        println!("{v}");
+        return Ok(0);
+    }
+    print!("{}", analytic_table(&s, &dm, &an));
+    Ok(0)
+}
+
+fn mat_json(a: &faer::Mat<f64>) -> Value {
+    Value::Array(
+        (0..a.nrows())
+            .map(|i| Value::Array((0..a.ncols()).map(|j| json!(a[(i, j)])).collect()))
+            .collect(),
+    )
+}
+
+/// Refuses NaN/∞ anywhere in a JSON document (serde_json would print `null`).
+fn all_finite(v: &Value) -> bool {
+    match v {
+        Value::Number(_) => true,
+        Value::Null => false,
+        Value::Array(a) => a.iter().all(all_finite),
+        Value::Object(o) => o.values().all(all_finite),
+        _ => true,
+    }
+}
+
+/// The SPEC §3.2 object.
+fn analytic_json(
+    s: &Scenario,
+    dm: &DiscreteModel,
+    an: &truthsim::propagate::Analytic,
+    steps: &[usize],
+) -> Result<Value, Error> {
+    let m = &s.model;
+    let empty = Value::Array(Vec::new());
+    let f0 = m.f_at(0.0);
+    let step0 = dm.step(0);
+    let v = json!({
+        "format": "truthsim.analytic/1",
+        "scenario": s.name,
+        "states": m.state_names(),
+        "dt": s.grid.dt_s(),
+        "time_varying": m.is_time_varying(),
+        "model": {
+            "F": mat_json(&f0),
+            "G": mat_json(m.g()),
+            "Q": mat_json(m.q()),
+            "H": m.h().map_or(empty.clone(), mat_json),
+            "R": m.r().map_or(empty.clone(), mat_json),
+            "P0": mat_json(m.p0()),
+            "x0_mean": m.x0_mean(),
+        },
+        "phi": mat_json(&step0.phi),
+        "qd": mat_json(&step0.qd),
+        "times": steps.iter().map(|&k| s.grid.time(k)).collect::<Vec<_>>(),
+        "mean": steps.iter().map(|&k| an.mean[k].clone()).collect::<Vec<_>>(),
+        "covariance": steps.iter().map(|&k| mat_json(&an.cov[k])).collect::<Vec<_>>(),
+    });
+    if !all_finite(&v) {
+        return Err(NumericalError::new(
+            format!("analytic output of {}", s.name),
+            "a value is NaN or infinite (the model diverges in double precision)",
+        )
+        .into());
+    }
+    Ok(v)
+}
+
+fn fmt_mat(a: &faer::Mat<f64>, indent: &str) -> String {
+    let mut out = String::new();
+    for i in 0..a.nrows() {
+        out.push_str(indent);
+        for j in 0..a.ncols() {
+            out.push_str(&format!("{:>13.5e}", a[(i, j)]));
+        }
+        out.push('\n');
+    }
+    out
+}
+
+fn analytic_table(s: &Scenario, dm: &DiscreteModel, an: &truthsim::propagate::Analytic) -> String {
+    let m = &s.model;
+    let mut out = format!(
+        "scenario {}: {}\n{} states, dt = {} s, {} steps ({} s){}\ndiscretization: {}\n",
+        s.name,
+        s.description,
+        m.n(),
+        s.grid.dt_s(),
+        s.grid.steps(),
+        s.grid.duration_s(),
+        if m.is_time_varying() {
+            format!(
+                ", time-varying F ({} evaluation, {} substeps)",
+                s.grid.evaluate().as_str(),
+                s.grid.substeps()
+            )
+        } else {
+            String::new()
+        },
+        dm.report().description
+    );
+    for note in &s.notes {
+        out.push_str(&format!("  note: {note}\n"));
+    }
+    out.push_str("Φ (first step):\n");
+    out.push_str(&fmt_mat(&dm.step(0).phi, "  "));
+    out.push_str("Qd (first step):\n");
+    out.push_str(&fmt_mat(&dm.step(0).qd, "  "));
+    let (checkpoints, _, _) = pipeline::acceptance_design(s);
+    let mut epochs = vec![0];
+    epochs.extend(checkpoints);
+    epochs.dedup();
+    out.push_str(&format!("\n{:>10} {:>12}", "step", "t [s]"));
+    for st in m.states() {
+        out.push_str(&format!(" {:>14}", format!("σ {} [{}]", st.name, st.unit)));
+    }
+    out.push('\n');
+    for k in epochs {
+        out.push_str(&format!("{k:>10} {:>12.4}", s.grid.time(k)));
+        for i in 0..m.n() {
+            out.push_str(&format!(" {:>14.6e}", an.cov[k][(i, i)].max(0.0).sqrt()));
+        }
+        out.push('\n');
+    }
+    if !m.is_time_varying() && m.input().is_none() {
+        if let Ok(p) = truthsim::propagate::steady_state(m) {
+            out.push_str("\nsteady state (continuous Lyapunov F P + P Fᵀ + G Q Gᵀ = 0), σ:");
+            for i in 0..m.n() {
+                out.push_str(&format!(" {:.6e}", p[(i, i)].max(0.0).sqrt()));
+            }
+            out.push('\n');
+        }
+    }
+    out
+}
+
+/// Progress hook of the engine.
+struct Bar(Progress);
+
+impl Observer for Bar {
+    fn on_progress(&mut self, done: u64, _total: u64) {
+        self.0.set(done);
+    }
+}
+
+fn install_ctrlc() {
+    // A second Ctrl-C while the first is being handled ends the process at once.
+    let _ = ctrlc::set_handler(|| {
+        if STOP.swap(true, Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+    });
+}
+
+fn default_out(s: &Scenario) -> PathBuf {
+    PathBuf::from(format!("{}.mcap", s.name))
+}
+
+/// `truthsim run`.
+pub fn run(args: RunArgs) -> Outcome {
+    let base = load(args.scenario.as_deref())?;
+    let overrides = Overrides {
+        runs: args.runs,
+        seed: args.seed,
+        duration_s: args.duration,
+        keep_runs: args.keep_runs,
+        alpha: args.alpha,
+    };
+    let s = overrides.apply(&base)?;
+    let execution = match args.threads {
+        Some(0) => return Err(InputError::at("--threads", "must be >= 1, got 0").into()),
+        Some(t) => Execution::Parallel { threads: t },
+        None => Execution::default(),
+    };
+    let prepared = Prepared::new(s)?;
+    if let Some(run) = args.replay_run {
+        return replay(&prepared, run);
+    }
+    let s = &prepared.scenario;
+    let (checkpoints, joint_steps, normality_steps) = pipeline::acceptance_design(s);
+    let out = args.out.clone().unwrap_or_else(|| default_out(s));
+    let config = run_config(&prepared, &checkpoints, &joint_steps);
+    let mut log = LogWriter::create(&out, &config)?;
+    log.attach("scenario.toml", s.source.text.as_bytes())?;
+    for (name, bytes) in &s.source.attachments {
+        log.attach(name, bytes)?;
+    }
+    for k in prepared.recorded_steps() {
+        log.write_analytic(
+            k as u64,
+            &prepared.analytic.mean[k],
+            &row_major(&prepared.analytic.cov[k]),
+        )?;
+    }
+
+    install_ctrlc();
+    let progress = Progress::new(s.ensemble.runs, args.quiet);
+    let mut bar = Bar(progress);
+    let result = prepared.simulate(&checkpoints, execution, &mut bar, &STOP);
+    bar.0.finish();
+    let result = result?;
+    write_ensemble(&mut log, &result)?;
+
+    if result.interrupted {
+        // Never clobber an existing log with a partial one: write beside it.
+        let target = if out.exists() {
+            interrupted_path(&out)
+        } else {
+            out.clone()
+        };
+        log.retarget(&target);
+        log.finish(Status::Interrupted, result.runs_completed)?;
+        eprintln!(
+            "interrupted: {} of {} runs finished; partial log (status `interrupted`) written to {}",
+            result.runs_completed,
+            result.runs_requested,
+            target.display()
+        );
+        return Err(Error::Interrupted);
+    }
+
+    let ev = Evidence::from_result(&result, prepared.dm.n());
+    let input = prepared.acceptance_input(&ev, &joint_steps, &normality_steps);
+    let report = acceptance::evaluate(&input, s.acceptance.alpha);
+    write_acceptance(&mut log, &report)?;
+    log.finish(Status::Complete, result.runs_completed)?;
+    if !args.quiet {
+        println!(
+            "{} — {} runs × {} steps, seed {}, {}",
+            s.name,
+            result.runs_completed,
+            s.grid.steps(),
+            s.ensemble.seed,
+            prepared.simulated().report().description
+        );
+        print!("{}", report.table());
+        println!("log: {}", out.display());
+    }
+    Ok(if report.accepted() { 0 } else { 1 })
+}
+
+fn interrupted_path(out: &Path) -> PathBuf {
+    let stem = out
+        .file_stem()
+        .and_then(|s| s.to_str())
+        .unwrap_or("truthsim");
+    out.with_file_name(format!("{stem}.interrupted.mcap"))
+}
+
+fn run_config(p: &Prepared, checkpoints: &[usize], joint: &[usize]) -> RunConfig {
+    let s = &p.scenario;
+    let m = &s.model;
+    let mut extra = std::collections::BTreeMap::new();
+    extra.insert("scenario_origin".to_string(), s.source.origin.clone());
+    if let Some(mu) = &s.mutation {
+        extra.insert("mutation".to_string(), mu.description.clone());
+    }
+    extra.insert(
+        "alpha".to_string(),
+        serde_json::to_string(&s.acceptance.alpha).unwrap_or_default(),
+    );
+    RunConfig {
+        scenario: s.name.clone(),
+        seed: s.ensemble.seed,
+        runs: s.ensemble.runs,
+        dt_s: s.grid.dt_s(),
+        dt_ns: s.grid.dt_ns(),
+        steps: s.grid.steps() as u64,
+        states: m.state_names(),
+        units: m.states().iter().map(|st| st.unit.clone()).collect(),
+        measurements: m.measurement_names().to_vec(),
+        measurement_every: if m.h().is_some() {
+            s.measurement_every as u64
+        } else {
+            0
+        },
+        qd_method: p.simulated().report().description.clone(),
+        rng: truthsim::seed::RNG_DESCRIPTION.to_string(),
+        record_every: s.record_every as u64,
+        checkpoints: checkpoints.iter().map(|&k| k as u64).collect(),
+        joint_checkpoints: if joint.len() >= 2 {
+            vec![joint.iter().map(|&k| k as u64).collect()]
+        } else {
+            Vec::new()
+        },
+        keep_runs: s.ensemble.keep_runs as u64,
+        sample_runs: (s.ensemble.runs as usize).min(truthsim::ensemble::DEFAULT_SAMPLE_CAP) as u64,
+        extra,
+        ..RunConfig::default()
+    }
+}
+
+fn write_ensemble(log: &mut LogWriter, r: &EnsembleResult) -> Result<(), Error> {
+    for e in &r.epochs {
+        log.write_ensemble(e.step as u64, e.count, &e.mean, &e.cov)?;
+    }
+    for e in &r.measurement_epochs {
+        log.write_measurement_moments(e.step as u64, e.count, &e.mean, &e.cov)?;
+    }
+    let ev_n = r.epochs.first().map_or(0, |e| e.mean.len());
+    for &k in &r.checkpoint_steps {
+        if let Some(e) = r.epochs.iter().find(|e| e.step == k) {
+            log.write_checkpoint(k as u64, e.count, &e.mean, &e.cov)?;
+        }
+    }
+    if r.joint.count >= 2 {
+        let steps: Vec<u64> = r.joint.steps.iter().map(|&k| k as u64).collect();
+        log.write_joint(&steps, r.joint.count, &r.joint.mean, &r.joint.cov)?;
+    }
+    if ev_n > 0 {
+        let ev = Evidence::from_result(r, ev_n);
+        for (k, x) in &ev.samples {
+            if !x.is_empty() {
+                log.write_samples(*k as u64, 0, x)?;
+            }
+        }
+    }
+    for kept in &r.kept {
+        let n = ev_n.max(1);
+        let mut y_iter = kept.y.iter().peekable();
+        for (k, x) in kept.x.chunks(n).enumerate() {
+            let y = match y_iter.peek() {
+                Some((ks, y)) if *ks == k => {
+                    let y = y.as_slice();
+                    y_iter.next();
+                    Some(y)
+                }
+                _ => None,
+            };
+            log.write_run_state(kept.run, k as u64, x, y)?;
+        }
+    }
+    Ok(())
+}
+
+fn records(report: &AcceptanceReport) -> Vec<AcceptanceRecord> {
+    report
+        .tests
+        .iter()
+        .map(|t| AcceptanceRecord {
+            test: t.test.clone(),
+            state: t.state,
+            step: t.step as u64,
+            statistic: t.statistic,
+            dof: t.dof,
+            p_value: t.p_value,
+            p_adjusted: t.p_adjusted,
+            passed: t.passed,
+        })
+        .collect()
+}
+
+fn write_acceptance(log: &mut LogWriter, report: &AcceptanceReport) -> Result<(), Error> {
+    let recs = records(report);
+    let mut extra = std::collections::BTreeMap::new();
+    extra.insert("multiple_testing".to_string(), "holm".to_string());
+    extra.insert(
+        "structural_failures".to_string(),
+        report.structural_failures().count().to_string(),
+    );
+    let summary = AcceptanceSummary {
+        verdict: report.verdict.as_str().to_string(),
+        alpha: report.alpha,
+        tests: recs.len() as u64,
+        rejected: recs.iter().filter(|r| !r.passed).count() as u64,
+        extra,
+    };
+    log.write_acceptance(&recs, &summary)?;
+    Ok(())
+}
+
+/// `--replay-run I`: run I alone, printed as CSV `run,step,t,<states>[,<measurements>]`.
+fn replay(p: &Prepared, run: u64) -> Outcome {
+    let s = &p.scenario;
+    if run >= s.ensemble.runs {
+        return Err(InputError::at(
+            "--replay-run",
+            format!("run {run} does not exist: the ensemble has runs 0..{}", s.ensemble.runs),
+        )
+        .into());
+    }
+    let cfg = p.ensemble_config(&[], Execution::Serial);
+    let kept = replay_run(p.simulated(), &s.model, &cfg, run)?;
+    let n = s.model.n();
+    let meas = s.model.measurement_names();
+    let mut out = String::from("run,step,t");
+    for name in s.model.state_names() {
+        out.push(',');
+        out.push_str(&name);
+    }
+    for name in meas {
+        out.push(',');
+        out.push_str(name);
+    }
+    out.push('\n');
+    let mut y_iter = kept.y.iter().peekable();
+    for (k, x) in kept.x.chunks(n).enumerate() {
+        out.push_str(&format!("{run},{k},{}", s.grid.time(k)));
+        for v in x {
+            out.push_str(&format!(",{v:e}"));
+        }
+        match y_iter.peek() {
+            Some((ks, y)) if *ks == k => {
+                for v in y {
+                    out.push_str(&format!(",{v:e}"));
+                }
+                y_iter.next();
+            }
+            _ => out.push_str(&",".repeat(meas.len())),
+        }
+        out.push('\n');
+    }
+    print!("{out}");
+    Ok(0)
+}
+
+pub fn inspect(args: InspectArgs) -> Outcome {
+    let log = RunLog::open(&args.log)?;
+    print!("{}", log.summary());
+    Ok(0)
+}
+
+pub fn plot(args: PlotArgs) -> Outcome {
+    let log = RunLog::open(&args.log)?;
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| args.log.with_extension("svg"));
+    truthsim::plot::write_report(&log, &out)?;
+    println!("{}", out.display());
+    Ok(0)
+}
+
+pub fn check(args: CheckArgs) -> Outcome {
+    let _ = args;
+    Err(InputError::at("check", "not implemented yet").into())
+}
