@@ -1,2 +1,3 @@
 //! The one integration-test binary; each module says what it holds.
 mod discretization;
+mod propagation;
