@@ -94,7 +94,10 @@ impl GaussMarkov1 {
     /// Exact one-step Φ = e^{−βT} and Qd = P∞ (1 − e^{−2βT}).
     pub fn phi_qd(&self, dt_s: f64) -> (f64, f64) {
         let phi = (-self.beta * dt_s).exp();
-        (phi, self.stationary_variance() * (-(-2.0 * self.beta * dt_s).exp_m1()))
+        (
+            phi,
+            self.stationary_variance() * (-(-2.0 * self.beta * dt_s).exp_m1()),
+        )
     }
 }
 
@@ -165,7 +168,10 @@ pub enum Gain {
     Constant(f64),
     /// `scale · profile(t)`: a time-varying F entry (e.g. a(t)·δk). Not allowed for white noise,
     /// whose gain lives in the constant G.
-    Varying { scale: f64, profile: Profile },
+    Varying {
+        scale: f64,
+        profile: Profile,
+    },
 }
 
 /// One coupling of a block into a named state.
@@ -268,14 +274,20 @@ impl Block {
             if v.is_finite() && v >= 0.0 {
                 Ok(())
             } else {
-                Err(InputError::at(key, format!("must be finite and >= 0, got {v}")))
+                Err(InputError::at(
+                    key,
+                    format!("must be finite and >= 0, got {v}"),
+                ))
             }
         };
         let positive = |key: &str, v: f64| {
             if v.is_finite() && v > 0.0 {
                 Ok(())
             } else {
-                Err(InputError::at(key, format!("must be finite and > 0, got {v}")))
+                Err(InputError::at(
+                    key,
+                    format!("must be finite and > 0, got {v}"),
+                ))
             }
         };
         if let Some(q) = self.psd() {
@@ -507,6 +519,15 @@ mod tests {
         }
     }
 
+    fn assert_rows<const C: usize>(a: &Mat<f64>, rows: &[[f64; C]], what: &str) {
+        assert_eq!((a.nrows(), a.ncols()), (rows.len(), C), "{what} shape");
+        for (i, row) in rows.iter().enumerate() {
+            for (j, v) in row.iter().enumerate() {
+                assert_eq!(a[(i, j)], *v, "{what}[{i}][{j}]");
+            }
+        }
+    }
+
     fn empty_nominal() -> ModelParts {
         ModelParts {
             states: vec![],
@@ -655,12 +676,7 @@ mod tests {
             [0.0; 5],
             [0.0, 0.0, 0.0, 0.0, -1.0 / 60.0],
         ];
-        let f = m.f_at(t);
-        for i in 0..5 {
-            for j in 0..5 {
-                assert_eq!(f[(i, j)], f_expect[i][j], "F[{i}][{j}]");
-            }
-        }
+        assert_rows(&m.f_at(t), &f_expect, "F");
         let g_expect = [
             [0.0, 0.0, 0.0],
             [1.0, 0.0, 0.0],
@@ -668,11 +684,7 @@ mod tests {
             [0.0, 1.0, 0.0],
             [0.0, 0.0, 1.0],
         ];
-        for i in 0..5 {
-            for j in 0..3 {
-                assert_eq!(m.g()[(i, j)], g_expect[i][j], "G[{i}][{j}]");
-            }
-        }
+        assert_rows(m.g(), &g_expect, "G");
         assert_eq!(m.p0()[(2, 2)], 2.5e-7);
         assert_eq!(m.q()[(1, 1)], 9e-10);
     }

@@ -536,9 +536,13 @@ mod tests {
     #[test]
     fn accelerometer_densities() {
         let dv = u("m/s");
-        let vrw = u("m/s/sqrt(hr)").convert_to(0.1, &dv.per_sqrt_second()).unwrap();
+        let vrw = u("m/s/sqrt(hr)")
+            .convert_to(0.1, &dv.per_sqrt_second())
+            .unwrap();
         assert!(close(vrw, 0.1 / 60.0));
-        let nd = u("ug/sqrt(Hz)").convert_to(50.0, &dv.per_sqrt_second()).unwrap();
+        let nd = u("ug/sqrt(Hz)")
+            .convert_to(50.0, &dv.per_sqrt_second())
+            .unwrap();
         assert!(close(nd, 50e-6 * STANDARD_GRAVITY_MPS2));
         assert_eq!(u("µg/√Hz").dim, u("m/s^2*s^(1/2)").dim);
         assert!(close(u("μg/√Hz").scale, u("ug/sqrt(Hz)").scale));
@@ -564,12 +568,17 @@ mod tests {
         assert_eq!(u("deg²/s").dim, u("deg").squared_per_second().dim);
         assert_eq!(u("m/s^(3/2)").dim, u("m/s/sqrt(s)").dim);
         assert_eq!(u("m*s^-1.5").dim, u("m/s/sqrt(s)").dim);
-        assert_eq!(u("deg/hr/sqrt(hr)").dim, u("deg").per_sqrt_second().dim.sub(Dim::TIME));
+        assert_eq!(
+            u("deg/hr/sqrt(hr)").dim,
+            u("deg").per_sqrt_second().dim.sub(Dim::TIME)
+        );
     }
 
     #[test]
     fn sigma_cannot_be_read_as_density() {
-        let e = u("deg").convert_to(1.0, &u("deg").per_sqrt_second()).unwrap_err();
+        let e = u("deg")
+            .convert_to(1.0, &u("deg").per_sqrt_second())
+            .unwrap_err();
         assert!(e.contains("dimension"), "{e}");
         assert!(u("m").convert_to(1.0, &u("deg")).is_err());
     }
@@ -596,6 +605,9 @@ mod tests {
         assert_eq!(coupling_gain_dim(&u("m/s"), &u("mg")), Dim::NONE);
         // A scale factor (dimensionless) needs a gain with the dimension of acceleration.
         assert_eq!(coupling_gain_dim(&u("m/s"), &u("1")), u("m/s^2").dim);
-        assert!(close(measurement_entry(1.0, &u("rad"), &u("deg")), PI / 180.0));
+        assert!(close(
+            measurement_entry(1.0, &u("rad"), &u("deg")),
+            PI / 180.0
+        ));
     }
 }

@@ -138,11 +138,7 @@ fn one_of(key: &str, options: &[(&str, bool)]) -> Result<Option<usize>, InputErr
             format!("{key}.{}", options[*b].0),
             format!(
                 "give only one of {} (both {} and {} are given)",
-                options
-                    .iter()
-                    .map(|o| o.0)
-                    .collect::<Vec<_>>()
-                    .join(", "),
+                options.iter().map(|o| o.0).collect::<Vec<_>>().join(", "),
                 options[*a].0,
                 options[*b].0
             ),
@@ -154,17 +150,17 @@ fn matrix(key: &str, rows: &Matrix, nrows: usize, ncols: usize) -> Result<Mat<f6
     if rows.len() != nrows {
         return Err(err(
             key,
-            format!(
-                "must be {nrows}×{ncols}, got {} rows",
-                rows.len()
-            ),
+            format!("must be {nrows}×{ncols}, got {} rows", rows.len()),
         ));
     }
     for (i, r) in rows.iter().enumerate() {
         if r.len() != ncols {
             return Err(err(
                 format!("{key}[{i}]"),
-                format!("must have {ncols} entries (the matrix is {nrows}×{ncols}), got {}", r.len()),
+                format!(
+                    "must have {ncols} entries (the matrix is {nrows}×{ncols}), got {}",
+                    r.len()
+                ),
             ));
         }
     }
@@ -266,9 +262,12 @@ impl Ctx<'_> {
         let p = match kind {
             "constant" => {
                 only_keys(key, kind, &given, &["value"])?;
-                let v = t
-                    .value
-                    .ok_or_else(|| err(format!("{key}.value"), "missing: a constant profile needs `value`"))?;
+                let v = t.value.ok_or_else(|| {
+                    err(
+                        format!("{key}.value"),
+                        "missing: a constant profile needs `value`",
+                    )
+                })?;
                 Profile::Constant(finite(&format!("{key}.value"), v)?)
             }
             "sinusoid" => {
@@ -276,10 +275,19 @@ impl Ctx<'_> {
                     key,
                     kind,
                     &given,
-                    &["amplitude", "frequency_hz", "period_s", "phase_rad", "offset"],
+                    &[
+                        "amplitude",
+                        "frequency_hz",
+                        "period_s",
+                        "phase_rad",
+                        "offset",
+                    ],
                 )?;
                 let amplitude = t.amplitude.ok_or_else(|| {
-                    err(format!("{key}.amplitude"), "missing: a sinusoid needs `amplitude`")
+                    err(
+                        format!("{key}.amplitude"),
+                        "missing: a sinusoid needs `amplitude`",
+                    )
                 })?;
                 finite(&format!("{key}.amplitude"), amplitude)?;
                 let frequency_hz = match one_of(
@@ -289,8 +297,13 @@ impl Ctx<'_> {
                         ("period_s", t.period_s.is_some()),
                     ],
                 )? {
-                    Some(0) => nonneg(&format!("{key}.frequency_hz"), t.frequency_hz.unwrap_or(0.0))?,
-                    Some(_) => 1.0 / positive(&format!("{key}.period_s"), t.period_s.unwrap_or(0.0))?,
+                    Some(0) => nonneg(
+                        &format!("{key}.frequency_hz"),
+                        t.frequency_hz.unwrap_or(0.0),
+                    )?,
+                    Some(_) => {
+                        1.0 / positive(&format!("{key}.period_s"), t.period_s.unwrap_or(0.0))?
+                    }
                     None => {
                         return Err(err(
                             format!("{key}.frequency_hz"),
@@ -308,10 +321,16 @@ impl Ctx<'_> {
             "table" => {
                 only_keys(key, kind, &given, &["t_s", "values"])?;
                 let t_s = t.t_s.clone().ok_or_else(|| {
-                    err(format!("{key}.t_s"), "missing: a table profile needs `t_s` and `values`")
+                    err(
+                        format!("{key}.t_s"),
+                        "missing: a table profile needs `t_s` and `values`",
+                    )
                 })?;
                 let values = t.values.clone().ok_or_else(|| {
-                    err(format!("{key}.values"), "missing: a table profile needs `t_s` and `values`")
+                    err(
+                        format!("{key}.values"),
+                        "missing: a table profile needs `t_s` and `values`",
+                    )
                 })?;
                 if values.len() != t_s.len() {
                     return Err(err(
@@ -372,8 +391,7 @@ impl Ctx<'_> {
 /// Parses a two-column CSV: a header line (e.g. `t_s,value`), then `t,value` rows with strictly
 /// increasing t. Blank lines and lines starting with `#` are skipped.
 pub fn parse_csv(name: &str, bytes: &[u8]) -> Result<(Vec<f64>, Vec<f64>), String> {
-    let text =
-        std::str::from_utf8(bytes).map_err(|_| format!("{name} is not UTF-8 text"))?;
+    let text = std::str::from_utf8(bytes).map_err(|_| format!("{name} is not UTF-8 text"))?;
     let mut header_seen = false;
     let (mut t_s, mut values) = (Vec::new(), Vec::new());
     for (i, raw_line) in text.lines().enumerate() {
@@ -438,13 +456,19 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
     {
         return Err(err(
             "name",
-            format!("must be non-empty and use only letters, digits, '_', '-' and '.', got {:?}", raw.name),
+            format!(
+                "must be non-empty and use only letters, digits, '_', '-' and '.', got {:?}",
+                raw.name
+            ),
         ));
     }
     if let Some(v) = raw.version
         && v != 1
     {
-        return Err(err("version", format!("only version 1 is supported, got {v}")));
+        return Err(err(
+            "version",
+            format!("only version 1 is supported, got {v}"),
+        ));
     }
     let g = match raw.units.as_ref().and_then(|u| u.g_mps2) {
         Some(g) => positive("units.g_mps2", g)?,
@@ -493,7 +517,9 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
             if let ProfileSpec::Named(other) = spec {
                 return Err(err(
                     key,
-                    format!("a named profile must be defined here, not refer to another ({other:?})"),
+                    format!(
+                        "a named profile must be defined here, not refer to another ({other:?})"
+                    ),
                 ));
             }
             let p = cx.profile(&key, spec)?;
@@ -557,10 +583,9 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
             input: None,
         }
     } else {
-        let f = m
-            .f
-            .as_ref()
-            .ok_or_else(|| err("model.F", "missing: F is required with model.states"))?;
+        let f =
+            m.f.as_ref()
+                .ok_or_else(|| err("model.F", "missing: F is required with model.states"))?;
         let f = matrix("model.F", f, n_nom, n_nom)?;
         let (g_mat, q_mat) = match (&m.g, &m.q) {
             (None, None) => (Mat::zeros(n_nom, 0), Mat::zeros(0, 0)),
@@ -586,7 +611,10 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
             }
             None => (0..p).map(|j| format!("w{j}")).collect(),
         };
-        let p0 = match one_of("model", &[("P0", m.p0.is_some()), ("sigma0", m.sigma0.is_some())])? {
+        let p0 = match one_of(
+            "model",
+            &[("P0", m.p0.is_some()), ("sigma0", m.sigma0.is_some())],
+        )? {
             Some(0) => matrix("model.P0", m.p0.as_ref().expect("checked"), n_nom, n_nom)?,
             Some(_) => {
                 let s = m.sigma0.as_ref().expect("checked");
@@ -607,7 +635,9 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
             None => {
                 return Err(err(
                     "model.P0",
-                    format!("missing: give P0 ({n_nom}×{n_nom}) or sigma0 ({n_nom} standard deviations); write zeros for a known initial state"),
+                    format!(
+                        "missing: give P0 ({n_nom}×{n_nom}) or sigma0 ({n_nom} standard deviations); write zeros for a known initial state"
+                    ),
                 ));
             }
         };
@@ -683,7 +713,13 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
     let mut blocks = Vec::with_capacity(blocks_raw.len());
     for (i, b) in blocks_raw.iter().enumerate() {
         let key = format!("model.blocks[{i}]");
-        blocks.push(build_block(&mut cx, &key, b, block_units[i].as_ref(), &all_states)?);
+        blocks.push(build_block(
+            &mut cx,
+            &key,
+            b,
+            block_units[i].as_ref(),
+            &all_states,
+        )?);
     }
     let mut parts = blocks::augment(nominal, &blocks).map_err(|e| e.under("model"))?;
     let n = parts.states.len();
@@ -709,7 +745,11 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
     // Known input.
     if let Some(inp) = &m.input {
         let l = ncols_of(&inp.b);
-        let rows = if inp.b.len() == n_nom && n_nom != n { n_nom } else { n };
+        let rows = if inp.b.len() == n_nom && n_nom != n {
+            n_nom
+        } else {
+            n
+        };
         let b = pad_rows(matrix("model.input.B", &inp.b, rows, l)?, n);
         if inp.u.len() != l {
             return Err(err(
@@ -744,16 +784,26 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
                 "give the measurement either as model.H/model.R or as measurement.channels, not both",
             ));
         }
+        (Some(_), None, None) if m.measurements.is_some() => {
+            return Err(err(
+                "model.measurements",
+                "measurement.channels name their own channels",
+            ));
+        }
         (Some(chs), None, None) => {
-            let (h, r, names) = build_channels(&mut cx, chs, &all_states)?;
-            parts.h = Some(h);
-            parts.r = Some(r);
-            parts.measurement_names = names;
+            let ch = build_channels(&mut cx, chs, &all_states)?;
+            parts.h = Some(ch.h);
+            parts.r = Some(ch.r);
+            parts.measurement_names = ch.names;
         }
         (None, h, r) => {
             if let Some(hr) = h {
                 let mrows = hr.len();
-                let cols = if ncols_of(hr) == n_nom && n_nom != n { n_nom } else { n };
+                let cols = if ncols_of(hr) == n_nom && n_nom != n {
+                    n_nom
+                } else {
+                    n
+                };
                 parts.h = Some(pad_cols(matrix("model.H", hr, mrows, cols)?, n));
                 parts.measurement_names = match &m.measurements {
                     Some(names) if names.len() != mrows => {
@@ -773,12 +823,6 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
                 parts.r = Some(matrix("model.R", rr, k, k)?);
             }
         }
-    }
-    if m.measurements.is_some() && channels.is_some() {
-        return Err(err(
-            "model.measurements",
-            "measurement.channels name their own channels",
-        ));
     }
     let measurement_every = match meas.and_then(|x| x.every_steps) {
         None => 1,
@@ -838,14 +882,22 @@ fn pad_rows(a: Mat<f64>, n: usize) -> Mat<f64> {
     if a.nrows() >= n {
         return a;
     }
-    Mat::from_fn(n, a.ncols(), |i, j| if i < a.nrows() { a[(i, j)] } else { 0.0 })
+    Mat::from_fn(
+        n,
+        a.ncols(),
+        |i, j| if i < a.nrows() { a[(i, j)] } else { 0.0 },
+    )
 }
 
 fn pad_cols(a: Mat<f64>, n: usize) -> Mat<f64> {
     if a.ncols() >= n {
         return a;
     }
-    Mat::from_fn(a.nrows(), n, |i, j| if j < a.ncols() { a[(i, j)] } else { 0.0 })
+    Mat::from_fn(
+        a.nrows(),
+        n,
+        |i, j| if j < a.ncols() { a[(i, j)] } else { 0.0 },
+    )
 }
 
 fn state_list(states: &[StateU]) -> String {
@@ -861,7 +913,10 @@ fn resolve_index(key: &str, idx: &Index, states: &[StateU]) -> Result<usize, Inp
         Index::Position(i) if *i < states.len() => Ok(*i),
         Index::Position(i) => Err(err(
             key,
-            format!("state index {i} is out of range (the model has {} states)", states.len()),
+            format!(
+                "state index {i} is out of range (the model has {} states)",
+                states.len()
+            ),
         )),
         Index::Name(name) => states.iter().position(|s| &s.name == name).ok_or_else(|| {
             err(
@@ -927,7 +982,15 @@ fn build_block(
                 key,
                 kind,
                 &given,
-                &["unit", "noise_name", "sigma0", "mean0", "psd", "density", "drives"],
+                &[
+                    "unit",
+                    "noise_name",
+                    "sigma0",
+                    "mean0",
+                    "psd",
+                    "density",
+                    "drives",
+                ],
             )?;
             one_of(key, &noise_keys[1..])?;
             let s0 = sigma0(cx, &b.sigma0, "sigma0", unit)?.unwrap_or(0.0);
@@ -945,11 +1008,22 @@ fn build_block(
                 kind,
                 &given,
                 &[
-                    "unit", "noise_name", "sigma0", "mean0", "tau_s", "beta", "sigma", "psd",
-                    "density", "drives",
+                    "unit",
+                    "noise_name",
+                    "sigma0",
+                    "mean0",
+                    "tau_s",
+                    "beta",
+                    "sigma",
+                    "psd",
+                    "density",
+                    "drives",
                 ],
             )?;
-            let beta = match one_of(key, &[("tau_s", b.tau_s.is_some()), ("beta", b.beta.is_some())])? {
+            let beta = match one_of(
+                key,
+                &[("tau_s", b.tau_s.is_some()), ("beta", b.beta.is_some())],
+            )? {
                 Some(0) => 1.0 / positive(&k("tau_s"), b.tau_s.unwrap_or(0.0))?,
                 Some(_) => positive(&k("beta"), b.beta.unwrap_or(0.0))?,
                 None => {
@@ -989,14 +1063,26 @@ fn build_block(
                 kind,
                 &given,
                 &[
-                    "unit", "noise_name", "sigma0", "sigma0_rate", "mean0", "omega0_rad_s", "zeta",
-                    "sigma", "psd", "density", "drives",
+                    "unit",
+                    "noise_name",
+                    "sigma0",
+                    "sigma0_rate",
+                    "mean0",
+                    "omega0_rad_s",
+                    "zeta",
+                    "sigma",
+                    "psd",
+                    "density",
+                    "drives",
                 ],
             )?;
             let omega0 = positive(
                 &k("omega0_rad_s"),
                 b.omega0_rad_s.ok_or_else(|| {
-                    err(k("omega0_rad_s"), "missing: a gauss_markov2 block needs omega0_rad_s")
+                    err(
+                        k("omega0_rad_s"),
+                        "missing: a gauss_markov2 block needs omega0_rad_s",
+                    )
                 })?,
             )?;
             let zeta = positive(
@@ -1029,20 +1115,15 @@ fn build_block(
             };
             let st = model.stationary_covariance();
             let p0x = sigma0(cx, &b.sigma0, "sigma0", unit)?.map_or(st[0][0], |s| s * s);
-            let p0v =
-                sigma0(cx, &b.sigma0_rate, "sigma0_rate", rate_unit.as_ref())?.map_or(st[1][1], |s| s * s);
+            let p0v = sigma0(cx, &b.sigma0_rate, "sigma0_rate", rate_unit.as_ref())?
+                .map_or(st[1][1], |s| s * s);
             Process::GaussMarkov2(GaussMarkov2 {
                 p0: [p0x, p0v],
                 ..model
             })
         }
         "white" => {
-            only_keys(
-                key,
-                kind,
-                &given,
-                &["unit", "psd", "density", "drives"],
-            )?;
+            only_keys(key, kind, &given, &["unit", "psd", "density", "drives"])?;
             one_of(key, &noise_keys[1..])?;
             if b.drives.is_none() {
                 return Err(err(
@@ -1128,7 +1209,11 @@ fn build_drives(
         let target = states.iter().find(|s| s.name == d.state).ok_or_else(|| {
             err(
                 format!("{dkey}.state"),
-                format!("no state named {:?} (states: {})", d.state, state_list(states)),
+                format!(
+                    "no state named {:?} (states: {})",
+                    d.state,
+                    state_list(states)
+                ),
             )
         })?;
         let gain_key = format!("{dkey}.gain");
@@ -1188,8 +1273,7 @@ fn build_drives(
         };
         let gain = match profile {
             Profile::Constant(c) => Gain::Constant(c * factor),
-            p if white => {
-                let _ = p;
+            _ if white => {
                 return Err(err(
                     gain_key,
                     "white noise enters through the constant G: its gain must be a number",
@@ -1208,11 +1292,18 @@ fn build_drives(
     Ok(out)
 }
 
+/// H, R and the channel names built from `[[measurement.channels]]`.
+struct Channels {
+    h: Mat<f64>,
+    r: Mat<f64>,
+    names: Vec<String>,
+}
+
 fn build_channels(
     cx: &mut Ctx<'_>,
     chs: &[RawChannel],
     states: &[StateU],
-) -> Result<(Mat<f64>, Mat<f64>, Vec<String>), InputError> {
+) -> Result<Channels, InputError> {
     let n = states.len();
     let m = chs.len();
     if m == 0 {
@@ -1236,12 +1327,15 @@ fn build_channels(
         }
         for (sname, coeff) in &c.h {
             let hkey = format!("{key}.H.{sname}");
-            let j = states.iter().position(|s| &s.name == sname).ok_or_else(|| {
-                err(
-                    &hkey,
-                    format!("no state named {sname:?} (states: {})", state_list(states)),
-                )
-            })?;
+            let j = states
+                .iter()
+                .position(|s| &s.name == sname)
+                .ok_or_else(|| {
+                    err(
+                        &hkey,
+                        format!("no state named {sname:?} (states: {})", state_list(states)),
+                    )
+                })?;
             let coeff = finite(&hkey, *coeff)?;
             h[(i, j)] = match (cu.as_ref(), states[j].unit.as_ref()) {
                 (Some(cu), Some(su)) => {
@@ -1261,7 +1355,10 @@ fn build_channels(
         }
         let var = match one_of(
             &key,
-            &[("sigma", c.sigma.is_some()), ("variance", c.variance.is_some())],
+            &[
+                ("sigma", c.sigma.is_some()),
+                ("variance", c.variance.is_some()),
+            ],
         )? {
             Some(0) => {
                 let sd = cx.quantity(
@@ -1282,7 +1379,7 @@ fn build_channels(
         };
         r[(i, i)] = var;
     }
-    Ok((h, r, names))
+    Ok(Channels { h, r, names })
 }
 
 fn epochs(key: &str, v: &[usize], steps: usize, min_len: usize) -> Result<Vec<usize>, InputError> {
@@ -1302,14 +1399,20 @@ fn epochs(key: &str, v: &[usize], steps: usize, min_len: usize) -> Result<Vec<us
         if i > 0 && k <= v[i - 1] {
             return Err(err(
                 format!("{key}[{i}]"),
-                format!("steps must be strictly increasing, got {k} after {}", v[i - 1]),
+                format!(
+                    "steps must be strictly increasing, got {k} after {}",
+                    v[i - 1]
+                ),
             ));
         }
     }
     Ok(v.to_vec())
 }
 
-fn build_acceptance(a: Option<&RawAcceptance>, steps: usize) -> Result<AcceptanceConfig, InputError> {
+fn build_acceptance(
+    a: Option<&RawAcceptance>,
+    steps: usize,
+) -> Result<AcceptanceConfig, InputError> {
     let Some(a) = a else {
         return Ok(AcceptanceConfig::default());
     };

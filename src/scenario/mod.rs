@@ -18,10 +18,10 @@ mod raw;
 
 use std::path::Path;
 
-use serde::Deserialize;
 use crate::discrete::QdMethod;
 use crate::error::InputError;
 use crate::model::{LinearModel, TimeGrid};
+use serde::Deserialize;
 
 pub use build::{default_record_every, parse_csv};
 
@@ -141,7 +141,10 @@ const BUILTINS: &[(&str, &str)] = &[
         "random_constant",
         include_str!("../../scenarios/random_constant.toml"),
     ),
-    ("random_walk", include_str!("../../scenarios/random_walk.toml")),
+    (
+        "random_walk",
+        include_str!("../../scenarios/random_walk.toml"),
+    ),
     (
         "gauss_markov",
         include_str!("../../scenarios/gauss_markov.toml"),
