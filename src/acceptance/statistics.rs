@@ -1,0 +1,149 @@
+//! The test statistics of the ensemble suite and their null distributions, as pure functions
+//! of sample moments (STATISTICS §2–§4).
+//!
+//! Owns the formulas only: each function takes moments that the caller has already restricted
+//! (a state's marginal, or whitened range coordinates) and returns the statistic, its degrees of
+//! freedom and the p-value. Which tests form the family, and on which data, is decided in
+//! `evaluate`. No I/O.
+//!
+//! # Correctness
+//!
+//! For N iid Gaussian runs these null laws are exact, except the Bartlett-corrected LRT, whose
+//! χ² law holds to O(n⁻²) (Anderson 2003, §10.8): x̄ ~ N(μ, P/N) gives the z and mean-χ² laws;
+//! (N−1)C ~ W(N−1, P) and N·S₀ ~ W(N, P) about the known mean give the variance χ² laws.
+
+use crate::distributions::{chi2_sf, chi2_two_sided_p, normal_two_sided_p};
+
+use super::whiten::symmetric_eigenvalues;
+
+/// A statistic with its null distribution's degrees of freedom and its p-value.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Statistic {
+    pub statistic: f64,
+    /// Degrees of freedom of the null law (0 for a standard-normal statistic).
+    pub dof: f64,
+    pub p_value: f64,
+}
+
+/// Per-state mean test: z = √N (x̄ − μ)/√P_ii ~ N(0, 1), two-sided.
+pub fn mean_z(runs: usize, sample_mean: f64, mean: f64, variance: f64) -> Statistic {
+    let z = (runs as f64).sqrt() * (sample_mean - mean) / variance.sqrt();
+    Statistic {
+        statistic: z,
+        dof: 0.0,
+        p_value: normal_two_sided_p(z),
+    }
+}
+
+/// Per-state variance test about the known mean: Σ(x − μ)²/P_ii ~ χ²_N, two-sided.
+///
+/// Computed from the moments: Σ(x − μ)² = (N − 1) C_ii + N (x̄ − μ)².
+pub fn var_chi2_known_mean(
+    runs: usize,
+    sample_mean: f64,
+    sample_var: f64,
+    mean: f64,
+    variance: f64,
+) -> Statistic {
+    let nf = runs as f64;
+    let d = sample_mean - mean;
+    let t = ((nf - 1.0) * sample_var.max(0.0) + nf * d * d) / variance;
+    Statistic {
+        statistic: t,
+        dof: nf,
+        p_value: chi2_two_sided_p(nf, t),
+    }
+}
+
+/// Per-state variance test about the sample mean: (N − 1) s²/P_ii ~ χ²_{N−1}, two-sided.
+pub fn var_chi2_sample_mean(runs: usize, sample_var: f64, variance: f64) -> Statistic {
+    let dof = runs as f64 - 1.0;
+    let t = dof * sample_var.max(0.0) / variance;
+    Statistic {
+        statistic: t,
+        dof,
+        p_value: chi2_two_sided_p(dof, t),
+    }
+}
+
+/// Joint mean test on whitened coordinates: N z̄ᵀz̄ ~ χ²_r, upper tail.
+pub fn mean_chi2(runs: usize, whitened_mean: &[f64]) -> Statistic {
+    let r = whitened_mean.len() as f64;
+    let t = runs as f64 * whitened_mean.iter().map(|z| z * z).sum::<f64>();
+    Statistic {
+        statistic: t,
+        dof: r,
+        p_value: chi2_sf(r, t),
+    }
+}
+
+/// Likelihood-ratio test of Σ = I for a whitened p × p second-moment matrix `s` (row-major)
+/// with `n` degrees of freedom (n S ~ W_p(n, I) under H0).
+///
+/// L = n [tr S − ln det S − p]; with `bartlett`, ρL with ρ = 1 − (2p² + 3p − 1)/(6n(p + 1));
+/// the result is referred to χ²_f, f = p(p + 1)/2, upper tail. A singular or indefinite S (a
+/// range direction with no sample variance) gives L = +∞ and p = 0. Returns `None` when the
+/// test is degenerate: p = 0 or n ≤ p (S is then singular by construction).
+pub fn cov_lrt(s: &[f64], p: usize, n: f64, bartlett: bool) -> Option<Statistic> {
+    assert_eq!(s.len(), p * p);
+    if p == 0 || n <= p as f64 {
+        return None;
+    }
+    let pf = p as f64;
+    let f = pf * (pf + 1.0) / 2.0;
+    let stat = match symmetric_eigenvalues(s, p) {
+        Some(ev) if ev.iter().all(|&l| l > 0.0 && l.is_finite()) => {
+            // Σ (λ − 1 − ln λ) is tr S − ln det S − p, summed termwise: each term ≥ 0 and
+            // computed without cancellation between a large trace and a large log-determinant.
+            let l: f64 = ev.iter().map(|&l| (l - 1.0) - l.ln()).sum();
+            let rho = if bartlett {
+                1.0 - (2.0 * pf * pf + 3.0 * pf - 1.0) / (6.0 * n * (pf + 1.0))
+            } else {
+                1.0
+            };
+            rho * n * l.max(0.0)
+        }
+        _ => f64::INFINITY,
+    };
+    Some(Statistic {
+        statistic: stat,
+        dof: f,
+        p_value: chi2_sf(f, stat),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn variance_identity_from_moments() {
+        // Σ(x − μ)² from moments equals the direct sum.
+        let x = [1.0, 2.5, -0.5, 3.0];
+        let mu = 0.5;
+        let n = x.len();
+        let mean = x.iter().sum::<f64>() / n as f64;
+        let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / (n as f64 - 1.0);
+        let direct: f64 = x.iter().map(|v| (v - mu) * (v - mu)).sum();
+        let s = var_chi2_known_mean(n, mean, var, mu, 2.0);
+        assert!((s.statistic - direct / 2.0).abs() < 1e-14);
+        assert_eq!(s.dof, 4.0);
+    }
+
+    #[test]
+    fn lrt_is_zero_at_identity_and_infinite_when_singular() {
+        let id = [1.0, 0.0, 0.0, 1.0];
+        let s = cov_lrt(&id, 2, 100.0, true).unwrap();
+        assert!(s.statistic.abs() < 1e-14 && (s.p_value - 1.0).abs() < 1e-14);
+        assert_eq!(s.dof, 3.0);
+        let sing = [1.0, 1.0, 1.0, 1.0];
+        let s = cov_lrt(&sing, 2, 100.0, true).unwrap();
+        assert_eq!(s.statistic, f64::INFINITY);
+        assert_eq!(s.p_value, 0.0);
+        assert!(cov_lrt(&id, 2, 2.0, true).is_none());
+        // S = 2I, p = 1, n = 10: L = 10 (2 − ln 2 − 1); ρ = 1 − 4/120.
+        let s = cov_lrt(&[2.0], 1, 10.0, true).unwrap();
+        let want = (1.0 - 4.0 / 120.0) * 10.0 * (1.0 - 2f64.ln());
+        assert!((s.statistic - want).abs() < 1e-13);
+    }
+}
