@@ -1,6 +1,8 @@
 //! truthsim — Monte Carlo engine for linear stochastic (Gauss–Markov) truth models.
+pub mod acceptance;
 pub mod blocks;
 pub mod discrete;
+pub mod distributions;
 pub mod ensemble;
 pub mod error;
 pub mod linalg;
