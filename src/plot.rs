@@ -102,11 +102,16 @@ pub fn report_svg(log: &RunLog) -> Result<String, InputError> {
             unit,
             bottom_row,
         );
-        left.draw(&mut svg, &format!("{name}: standard deviation"), &marks, |svg, p| {
-            p.band(svg, &lo, &hi);
-            p.line(svg, &a_sd, C_ANALYTIC, 2.0, false);
-            p.line(svg, &s_sd, C_SAMPLE, 1.3, true);
-        });
+        left.draw(
+            &mut svg,
+            &format!("{name}: standard deviation"),
+            &marks,
+            |svg, p| {
+                p.band(svg, &lo, &hi);
+                p.line(svg, &a_sd, C_ANALYTIC, 2.0, false);
+                p.line(svg, &s_sd, C_SAMPLE, 1.3, true);
+            },
+        );
 
         // Mean panel.
         let a_mu = series(&log.analytic, |m| m.mean[i]);
@@ -114,8 +119,16 @@ pub fn report_svg(log: &RunLog) -> Result<String, InputError> {
         let (lo, hi) = match bands.z {
             Some(z) if runs > 0 => {
                 let half = z / (runs as f64).sqrt();
-                let lo = a_mu.iter().zip(&a_sd).map(|(m, s)| (m.0, m.1 - half * s.1)).collect();
-                let hi = a_mu.iter().zip(&a_sd).map(|(m, s)| (m.0, m.1 + half * s.1)).collect();
+                let lo = a_mu
+                    .iter()
+                    .zip(&a_sd)
+                    .map(|(m, s)| (m.0, m.1 - half * s.1))
+                    .collect();
+                let hi = a_mu
+                    .iter()
+                    .zip(&a_sd)
+                    .map(|(m, s)| (m.0, m.1 + half * s.1))
+                    .collect();
                 (lo, hi)
             }
             _ => (Vec::new(), Vec::new()),
@@ -187,7 +200,11 @@ struct Bands {
 impl Bands {
     fn new(runs: u64, alpha: f64) -> Bands {
         if runs < 2 {
-            return Bands { alpha, sigma: None, z: None };
+            return Bands {
+                alpha,
+                sigma: None,
+                z: None,
+            };
         }
         let dof = (runs - 1) as f64;
         let chi2 = ChiSquared::new(dof).expect("dof >= 1");
@@ -296,7 +313,11 @@ fn header(svg: &mut String, log: &RunLog, bands: &Bands, runs: u64) {
         .collect();
     if !rejected.is_empty() {
         let more = log.acceptance.iter().filter(|r| !r.passed).count() - rejected.len();
-        let tail = if more > 0 { format!("; and {more} more") } else { String::new() };
+        let tail = if more > 0 {
+            format!("; and {more} more")
+        } else {
+            String::new()
+        };
         let _ = writeln!(
             svg,
             r#"<text x="{MARGIN_LEFT}" y="106" font-size="13" fill="{C_REJECT}">{}</text>"#,
@@ -333,13 +354,20 @@ fn header(svg: &mut String, log: &RunLog, bands: &Bands, runs: u64) {
         );
     });
     if bands.sigma.is_some() {
-        item(svg, &format!("{} % band for the sample of N = {runs}", bands.level_percent()), &|svg, x| {
-            let _ = writeln!(
-                svg,
-                r#"<rect x="{x:.1}" y="{:.1}" width="26" height="12" fill="{C_BAND}" fill-opacity="0.55"/>"#,
-                y - 6.0
-            );
-        });
+        item(
+            svg,
+            &format!(
+                "{} % band for the sample of N = {runs}",
+                bands.level_percent()
+            ),
+            &|svg, x| {
+                let _ = writeln!(
+                    svg,
+                    r#"<rect x="{x:.1}" y="{:.1}" width="26" height="12" fill="{C_BAND}" fill-opacity="0.55"/>"#,
+                    y - 6.0
+                );
+            },
+        );
     }
     item(svg, "checkpoint", &|svg, x| {
         let _ = writeln!(
@@ -364,7 +392,11 @@ fn header(svg: &mut String, log: &RunLog, bands: &Bands, runs: u64) {
 }
 
 fn plural(k: usize, word: &str) -> String {
-    if k == 1 { format!("1 {word}") } else { format!("{k} {word}s") }
+    if k == 1 {
+        format!("1 {word}")
+    } else {
+        format!("{k} {word}s")
+    }
 }
 
 /// Time axis unit chosen from the duration, so tick labels stay short.
@@ -383,7 +415,11 @@ impl TimeAxis {
         } else {
             ("h", 3600.0)
         };
-        TimeAxis { max_s: duration_s.max(f64::MIN_POSITIVE), unit, per_unit_s }
+        TimeAxis {
+            max_s: duration_s.max(f64::MIN_POSITIVE),
+            unit,
+            per_unit_s,
+        }
     }
 }
 
@@ -680,8 +716,16 @@ mod tests {
         // χ²_{99} quantiles at 0.005 / 0.995: 66.5101 and 138.9868 (tables); z_{0.995} = 2.5758.
         let b = Bands::new(100, 0.01);
         let (lo, hi) = b.sigma.unwrap();
-        assert!((lo * lo * 99.0 - 66.5101).abs() < 1e-3, "{}", lo * lo * 99.0);
-        assert!((hi * hi * 99.0 - 138.9868).abs() < 1e-3, "{}", hi * hi * 99.0);
+        assert!(
+            (lo * lo * 99.0 - 66.5101).abs() < 1e-3,
+            "{}",
+            lo * lo * 99.0
+        );
+        assert!(
+            (hi * hi * 99.0 - 138.9868).abs() < 1e-3,
+            "{}",
+            hi * hi * 99.0
+        );
         assert!((b.z.unwrap() - 2.575829).abs() < 1e-5);
         assert_eq!(b.level_percent(), "99");
         assert!(Bands::new(1, 0.01).sigma.is_none());

@@ -144,14 +144,19 @@ impl RunConfig {
 
     /// Checks internal consistency; keys are reported as `truthsim.run_config.<key>`.
     pub fn check(&self) -> Result<(), InputError> {
-        let err = |key: &str, reason: String| Err(InputError::at(format!("{RUN_CONFIG}.{key}"), reason));
+        let err =
+            |key: &str, reason: String| Err(InputError::at(format!("{RUN_CONFIG}.{key}"), reason));
         if self.states.is_empty() {
             return err("states", "must name at least one state".into());
         }
         if self.units.len() != self.states.len() {
             return err(
                 "units",
-                format!("has {} entries for {} states", self.units.len(), self.states.len()),
+                format!(
+                    "has {} entries for {} states",
+                    self.units.len(),
+                    self.states.len()
+                ),
             );
         }
         if !(self.dt_s.is_finite() && self.dt_s > 0.0) {
@@ -161,7 +166,10 @@ impl RunConfig {
         if self.dt_ns == 0 || self.dt_ns as f64 != (self.dt_s * 1e9).round() {
             return err(
                 "dt_ns",
-                format!("{} is not dt_s = {} s in whole nanoseconds", self.dt_ns, self.dt_s),
+                format!(
+                    "{} is not dt_s = {} s in whole nanoseconds",
+                    self.dt_ns, self.dt_s
+                ),
             );
         }
         if self.steps == 0 {
@@ -170,7 +178,10 @@ impl RunConfig {
         if self.steps.checked_mul(self.dt_ns).is_none() {
             return err(
                 "steps",
-                format!("{} steps of {} ns overflow a u64 log_time", self.steps, self.dt_ns),
+                format!(
+                    "{} steps of {} ns overflow a u64 log_time",
+                    self.steps, self.dt_ns
+                ),
             );
         }
         if self.record_every == 0 {
@@ -190,11 +201,17 @@ impl RunConfig {
             return err("checkpoints", "must be strictly ascending".into());
         }
         if let Some(&k) = self.checkpoints.iter().find(|&&k| k > self.steps) {
-            return err("checkpoints", format!("step {k} is beyond the last step {}", self.steps));
+            return err(
+                "checkpoints",
+                format!("step {k} is beyond the last step {}", self.steps),
+            );
         }
         for (i, set) in self.joint_checkpoints.iter().enumerate() {
             if set.len() < 2 {
-                return err(&format!("joint_checkpoints[{i}]"), "needs at least 2 steps".into());
+                return err(
+                    &format!("joint_checkpoints[{i}]"),
+                    "needs at least 2 steps".into(),
+                );
             }
             if let Some(k) = set.iter().find(|k| !self.checkpoints.contains(k)) {
                 return err(
@@ -204,12 +221,22 @@ impl RunConfig {
             }
         }
         if self.keep_runs > self.runs {
-            return err("keep_runs", format!("{} > runs = {}", self.keep_runs, self.runs));
+            return err(
+                "keep_runs",
+                format!("{} > runs = {}", self.keep_runs, self.runs),
+            );
         }
         if self.sample_runs > self.runs {
-            return err("sample_runs", format!("{} > runs = {}", self.sample_runs, self.runs));
+            return err(
+                "sample_runs",
+                format!("{} > runs = {}", self.sample_runs, self.runs),
+            );
         }
-        if let Some(k) = self.extra.keys().find(|k| RUN_CONFIG_KEYS.contains(&k.as_str())) {
+        if let Some(k) = self
+            .extra
+            .keys()
+            .find(|k| RUN_CONFIG_KEYS.contains(&k.as_str()))
+        {
             return err(k, "is a fixed key and cannot be given in `extra`".into());
         }
         Ok(())
@@ -246,7 +273,10 @@ impl RunConfig {
 
     /// Parses and checks `truthsim.run_config`.
     pub(crate) fn from_metadata(m: &BTreeMap<String, String>) -> Result<RunConfig, InputError> {
-        let f = Fields { map: m, record: RUN_CONFIG };
+        let f = Fields {
+            map: m,
+            record: RUN_CONFIG,
+        };
         let format = f.string("format")?;
         if format != FORMAT {
             return Err(InputError::at(
@@ -317,16 +347,14 @@ impl Fields<'_> {
         T::Err: std::fmt::Display,
     {
         let v = self.raw(key)?;
-        v.parse().map_err(|e| {
-            InputError::at(format!("{}.{key}", self.record), format!("`{v}`: {e}"))
-        })
+        v.parse()
+            .map_err(|e| InputError::at(format!("{}.{key}", self.record), format!("`{v}`: {e}")))
     }
 
     fn json<T: serde::de::DeserializeOwned>(&self, key: &str) -> Result<T, InputError> {
         let v = self.raw(key)?;
-        serde_json::from_str(v).map_err(|e| {
-            InputError::at(format!("{}.{key}", self.record), format!("`{v}`: {e}"))
-        })
+        serde_json::from_str(v)
+            .map_err(|e| InputError::at(format!("{}.{key}", self.record), format!("`{v}`: {e}")))
     }
 }
 
@@ -361,7 +389,11 @@ impl AcceptanceSummary {
                 format!("{} > tests = {}", self.rejected, self.tests),
             ));
         }
-        if let Some(k) = self.extra.keys().find(|k| ACCEPTANCE_KEYS.contains(&k.as_str())) {
+        if let Some(k) = self
+            .extra
+            .keys()
+            .find(|k| ACCEPTANCE_KEYS.contains(&k.as_str()))
+        {
             return Err(InputError::at(
                 format!("{ACCEPTANCE}.{k}"),
                 "is a fixed key and cannot be given in `extra`",
@@ -380,7 +412,10 @@ impl AcceptanceSummary {
     }
 
     pub(crate) fn from_metadata(m: &BTreeMap<String, String>) -> Result<Self, InputError> {
-        let f = Fields { map: m, record: ACCEPTANCE };
+        let f = Fields {
+            map: m,
+            record: ACCEPTANCE,
+        };
         let s = AcceptanceSummary {
             verdict: f.string("verdict")?,
             alpha: f.parse("alpha")?,
@@ -428,7 +463,10 @@ impl Status {
     }
 
     pub(crate) fn from_metadata(m: &BTreeMap<String, String>) -> Result<(Status, u64), InputError> {
-        let f = Fields { map: m, record: RUN_STATUS };
+        let f = Fields {
+            map: m,
+            record: RUN_STATUS,
+        };
         let s = f.string("status")?;
         let status = Status::parse(&s).ok_or_else(|| {
             InputError::at(
@@ -488,10 +526,18 @@ mod tests {
         assert_eq!(e.reason, "is missing");
         let mut m = config().to_metadata();
         m.insert("format".into(), "truthsim.log/9".into());
-        assert!(RunConfig::from_metadata(&m).unwrap_err().reason.contains("truthsim.log/1"));
+        assert!(
+            RunConfig::from_metadata(&m)
+                .unwrap_err()
+                .reason
+                .contains("truthsim.log/1")
+        );
         let mut cfg = config();
         cfg.joint_checkpoints = vec![vec![5, 7]];
-        assert_eq!(cfg.check().unwrap_err().key, "truthsim.run_config.joint_checkpoints[0]");
+        assert_eq!(
+            cfg.check().unwrap_err().key,
+            "truthsim.run_config.joint_checkpoints[0]"
+        );
         let mut cfg = config();
         cfg.dt_ns = 10_000_001;
         assert_eq!(cfg.check().unwrap_err().key, "truthsim.run_config.dt_ns");

@@ -11,7 +11,8 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
 
-use mcap::read::{Options, RawMessageStream};
+use mcap::records::{MessageHeader, Record, op};
+use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use serde::Deserialize;
 
 use super::AcceptanceRecord;
@@ -172,9 +173,16 @@ struct AcceptanceMsg {
 }
 
 /// Parses one message body; `seq` names the message in the error.
-fn json<T: serde::de::DeserializeOwned>(topic: &str, seq: u32, data: &[u8]) -> Result<T, InputError> {
+fn json<T: serde::de::DeserializeOwned>(
+    topic: &str,
+    seq: u32,
+    data: &[u8],
+) -> Result<T, InputError> {
     serde_json::from_slice(data).map_err(|e| {
-        InputError::at(format!("{topic} message {seq}"), format!("is not valid for its schema: {e}"))
+        InputError::at(
+            format!("{topic} message {seq}"),
+            format!("is not valid for its schema: {e}"),
+        )
     })
 }
 
@@ -190,7 +198,10 @@ fn expect_len(key: &str, field: &str, got: usize, want: usize) -> Result<(), Inp
     if got == want {
         Ok(())
     } else {
-        Err(InputError::at(key, format!("{field} has {got} entries, expected {want}")))
+        Err(InputError::at(
+            key,
+            format!("{field} has {got} entries, expected {want}"),
+        ))
     }
 }
 
@@ -205,6 +216,147 @@ struct Collected {
     sample_blocks: BTreeMap<u64, Vec<SamplesMsg>>,
     runs: BTreeMap<u64, Vec<RunState>>,
     acceptance: Vec<AcceptanceRecord>,
+    /// topic → (schema name, message count).
+    counts: BTreeMap<String, (String, u64)>,
+    time_range: Option<(u64, u64)>,
+}
+
+impl Collected {
+    /// Checks and stores one message of `channel`.
+    fn add(
+        &mut self,
+        cx: &Context,
+        channel: &mcap::Channel,
+        h: &MessageHeader,
+        data: &[u8],
+    ) -> Result<(), InputError> {
+        let (n, m) = (cx.config.n(), cx.config.m());
+        let topic = channel.topic.as_str();
+        let schema_name = channel
+            .schema
+            .as_ref()
+            .map(|s| s.name.as_str())
+            .unwrap_or("");
+        let entry = self
+            .counts
+            .entry(topic.to_string())
+            .or_insert_with(|| (schema_name.to_string(), 0));
+        entry.1 += 1;
+        self.time_range = Some(match self.time_range {
+            None => (h.log_time, h.log_time),
+            Some((a, b)) => (a.min(h.log_time), b.max(h.log_time)),
+        });
+
+        let run = schema::parse_run_topic(topic);
+        let want_schema = match topic {
+            schema::TOPIC_ANALYTIC
+            | schema::TOPIC_ENSEMBLE
+            | schema::TOPIC_MEASUREMENTS
+            | schema::TOPIC_CHECKPOINT_MOMENTS => schema::SCHEMA_MOMENTS,
+            schema::TOPIC_CHECKPOINT_JOINT => schema::SCHEMA_JOINT,
+            schema::TOPIC_CHECKPOINT_SAMPLES => schema::SCHEMA_SAMPLES,
+            schema::TOPIC_ACCEPTANCE => schema::SCHEMA_ACCEPTANCE,
+            _ if run.is_some() => schema::SCHEMA_RUN_STATE,
+            // A topic this version does not know: counted and listed, otherwise ignored.
+            _ => return Ok(()),
+        };
+        if channel.message_encoding != MESSAGE_ENCODING || schema_name != want_schema {
+            return Err(InputError::at(
+                topic,
+                format!(
+                    "has message encoding `{}` and schema `{schema_name}`, expected `{MESSAGE_ENCODING}` and `{want_schema}`",
+                    channel.message_encoding
+                ),
+            ));
+        }
+        let (lt, pt) = (h.log_time, h.publish_time);
+        match topic {
+            schema::TOPIC_ANALYTIC
+            | schema::TOPIC_ENSEMBLE
+            | schema::TOPIC_CHECKPOINT_MOMENTS
+            | schema::TOPIC_MEASUREMENTS => {
+                let v: MomentsMsg = json(topic, h.sequence, data)?;
+                cx.epoch(topic, v.step, Some(v.t), lt, pt)?;
+                let (dim, list) = match topic {
+                    schema::TOPIC_ANALYTIC => (n, &mut self.analytic),
+                    schema::TOPIC_ENSEMBLE => (n, &mut self.ensemble),
+                    schema::TOPIC_CHECKPOINT_MOMENTS => (n, &mut self.checkpoints),
+                    _ => (m, &mut self.measurements),
+                };
+                list.push(cx.moments(topic, dim, topic == schema::TOPIC_ANALYTIC, v)?);
+            }
+            schema::TOPIC_CHECKPOINT_JOINT => {
+                let v: JointMsg = json(topic, h.sequence, data)?;
+                cx.epoch(topic, v.step, Some(v.t), lt, pt)?;
+                let key = at(topic, Some(v.step));
+                if v.steps.iter().max() != Some(&v.step) {
+                    return Err(InputError::at(
+                        key,
+                        format!("step is not the last of steps {:?}", v.steps),
+                    ));
+                }
+                let d = v.steps.len() * n;
+                expect_len(&key, "mean", v.mean.len(), d)?;
+                expect_len(&key, "cov", v.cov.len(), d * d)?;
+                self.joint.push(JointMoments {
+                    steps: v.steps,
+                    runs: v.runs,
+                    mean: v.mean,
+                    cov: v.cov,
+                });
+            }
+            schema::TOPIC_CHECKPOINT_SAMPLES => {
+                let v: SamplesMsg = json(topic, h.sequence, data)?;
+                cx.epoch(topic, v.step, Some(v.t), lt, pt)?;
+                let key = at(topic, Some(v.step));
+                expect_len(&key, "x", v.x.len(), (v.runs as usize).saturating_mul(n))?;
+                self.sample_blocks.entry(v.step).or_default().push(v);
+            }
+            schema::TOPIC_ACCEPTANCE => {
+                let v: AcceptanceMsg = json(topic, h.sequence, data)?;
+                cx.epoch(topic, v.step, None, lt, pt)?;
+                if !(-1..n as i64).contains(&v.state) {
+                    return Err(InputError::at(
+                        at(topic, Some(v.step)),
+                        format!(
+                            "test `{}` has state {}, not −1 or an index < {n}",
+                            v.test, v.state
+                        ),
+                    ));
+                }
+                self.acceptance.push(AcceptanceRecord {
+                    test: v.test,
+                    state: v.state,
+                    step: v.step,
+                    statistic: v.statistic,
+                    dof: v.dof,
+                    p_value: v.p_value,
+                    p_adjusted: v.p_adjusted,
+                    passed: v.passed,
+                });
+            }
+            _ => {
+                let run = run.expect("matched as a run topic above");
+                let v: RunStateMsg = json(topic, h.sequence, data)?;
+                cx.epoch(topic, v.step, Some(v.t), lt, pt)?;
+                let key = at(topic, Some(v.step));
+                if v.run != run {
+                    return Err(InputError::at(key, format!("says run {}", v.run)));
+                }
+                expect_len(&key, "x", v.x.len(), n)?;
+                if let Some(y) = &v.y {
+                    expect_len(&key, "y", y.len(), m)?;
+                }
+                self.runs.entry(run).or_default().push(RunState {
+                    step: v.step,
+                    t: v.t,
+                    x: v.x,
+                    y: v.y,
+                });
+            }
+        }
+        Ok(())
+    }
 }
 
 struct Context<'a> {
@@ -214,11 +366,21 @@ struct Context<'a> {
 impl Context<'_> {
     /// The checks every message shares: step in range, log_time = publish_time = step · dt_ns,
     /// t = step · dt_s.
-    fn epoch(&self, topic: &str, step: u64, t: Option<f64>, log_time: u64, publish_time: u64) -> Result<(), InputError> {
+    fn epoch(
+        &self,
+        topic: &str,
+        step: u64,
+        t: Option<f64>,
+        log_time: u64,
+        publish_time: u64,
+    ) -> Result<(), InputError> {
         let key = at(topic, Some(step));
         let cfg = self.config;
         if step > cfg.steps {
-            return Err(InputError::at(key, format!("is beyond the last step {}", cfg.steps)));
+            return Err(InputError::at(
+                key,
+                format!("is beyond the last step {}", cfg.steps),
+            ));
         }
         let want = step * cfg.dt_ns;
         if log_time != want || publish_time != want {
@@ -232,13 +394,22 @@ impl Context<'_> {
         if let Some(t) = t.filter(|&t| t != cfg.time(step)) {
             return Err(InputError::at(
                 key,
-                format!("t = {t} s, expected step * dt_s = {}", f64_text(cfg.time(step))),
+                format!(
+                    "t = {t} s, expected step * dt_s = {}",
+                    f64_text(cfg.time(step))
+                ),
             ));
         }
         Ok(())
     }
 
-    fn moments(&self, topic: &str, dim: usize, analytic: bool, m: MomentsMsg) -> Result<Moments, InputError> {
+    fn moments(
+        &self,
+        topic: &str,
+        dim: usize,
+        analytic: bool,
+        m: MomentsMsg,
+    ) -> Result<Moments, InputError> {
         let key = at(topic, Some(m.step));
         expect_len(&key, "mean", m.mean.len(), dim)?;
         expect_len(&key, "std", m.std.len(), dim)?;
@@ -260,11 +431,78 @@ impl Context<'_> {
     }
 }
 
+/// Largest record or decompressed chunk the reader accepts: a corrupt length field must give an
+/// error, not an allocation of exabytes. truthsim's chunks are about 1 MiB uncompressed.
+fn record_limit(file_len: usize) -> usize {
+    file_len.saturating_mul(32).clamp(64 << 20, 1 << 30)
+}
+
+/// Calls `each` for every message in the data section, in file order, with its channel from the
+/// summary. Chunk CRCs are checked.
+///
+/// mcap's `MessageStream` would do, but it sets no record-length limit, so one flipped bit in a
+/// chunk header makes it try to allocate the corrupt length and abort the process; the
+/// sans-io reader takes the limit.
+fn read_messages(
+    bytes: &[u8],
+    summary: &mcap::Summary,
+    mut each: impl FnMut(&mcap::Channel, &MessageHeader, &[u8]) -> Result<(), InputError>,
+) -> Result<(), InputError> {
+    let damaged = |e: mcap::McapError| InputError::at("", format!("has a damaged record: {e}"));
+    let mut reader = LinearReader::new_with_options(
+        LinearReaderOptions::default()
+            .with_record_length_limit(record_limit(bytes.len()))
+            .with_validate_chunk_crcs(true)
+            .with_emit_chunks(false),
+    );
+    let mut rest = bytes;
+    while let Some(event) = reader.next_event() {
+        match event.map_err(damaged)? {
+            LinearReadEvent::ReadRequest(need) => {
+                let len = need.min(rest.len());
+                reader.insert(len).copy_from_slice(&rest[..len]);
+                reader.notify_read(len);
+                rest = &rest[len..];
+            }
+            // The summary section follows; it was read and checked already.
+            LinearReadEvent::Record {
+                opcode: op::DATA_END,
+                ..
+            } => return Ok(()),
+            LinearReadEvent::Record {
+                opcode: op::MESSAGE,
+                data,
+            } => {
+                let Record::Message { header, data } =
+                    mcap::parse_record(op::MESSAGE, data).map_err(damaged)?
+                else {
+                    unreachable!("a message opcode parses as a message");
+                };
+                let channel = summary.channels.get(&header.channel_id).ok_or_else(|| {
+                    InputError::at(
+                        "",
+                        format!(
+                            "has a message on channel {} that the summary does not list",
+                            header.channel_id
+                        ),
+                    )
+                })?;
+                each(channel, &header, &data)?;
+            }
+            LinearReadEvent::Record { .. } => {}
+        }
+    }
+    Err(InputError::at("", "ends without a data end record"))
+}
+
 /// Sorts by step and refuses two messages at one step.
 fn by_step<T>(topic: &str, mut v: Vec<T>, step: impl Fn(&T) -> u64) -> Result<Vec<T>, InputError> {
     v.sort_by_key(&step);
     if let Some(w) = v.windows(2).find(|w| step(&w[0]) == step(&w[1])) {
-        return Err(InputError::at(at(topic, Some(step(&w[0]))), "appears twice"));
+        return Err(InputError::at(
+            at(topic, Some(step(&w[0]))),
+            "appears twice",
+        ));
     }
     Ok(v)
 }
@@ -287,7 +525,9 @@ impl RunLog {
     fn parse(bytes: &[u8], name: &str) -> Result<RunLog, InputError> {
         let whole = |reason: String| InputError::at("", reason);
         if !bytes.starts_with(mcap::MAGIC) {
-            return Err(whole("is not an MCAP file (it does not start with the MCAP magic bytes)".into()));
+            return Err(whole(
+                "is not an MCAP file (it does not start with the MCAP magic bytes)".into(),
+            ));
         }
         if bytes.len() < 2 * mcap::MAGIC.len() || !bytes.ends_with(mcap::MAGIC) {
             return Err(whole(format!(
@@ -298,15 +538,26 @@ impl RunLog {
         }
         let summary = match mcap::Summary::read(bytes) {
             Ok(Some(s)) => s,
-            Ok(None) => return Err(whole("has no MCAP summary section (not written by truthsim)".into())),
+            Ok(None) => {
+                return Err(whole(
+                    "has no MCAP summary section (not written by truthsim)".into(),
+                ));
+            }
             Err(e) => return Err(whole(format!("has a damaged MCAP summary section: {e}"))),
         };
 
         let mut metadata = BTreeMap::new();
         for index in &summary.metadata_indexes {
-            let record = mcap::read::metadata(bytes, index)
-                .map_err(|e| whole(format!("has a damaged metadata record `{}`: {e}", index.name)))?;
-            if metadata.insert(record.name.clone(), record.metadata).is_some() {
+            let record = mcap::read::metadata(bytes, index).map_err(|e| {
+                whole(format!(
+                    "has a damaged metadata record `{}`: {e}",
+                    index.name
+                ))
+            })?;
+            if metadata
+                .insert(record.name.clone(), record.metadata)
+                .is_some()
+            {
                 return Err(InputError::at(
                     format!("metadata.{}", record.name),
                     "appears twice",
@@ -344,120 +595,12 @@ impl RunLog {
         }
 
         let cx = Context { config: &config };
-        let (n, m) = (config.n(), config.m());
         let mut got = Collected::default();
-        let mut counts: BTreeMap<String, (String, u64)> = BTreeMap::new();
-        let mut time_range: Option<(u64, u64)> = None;
-        let mut stream = RawMessageStream::new_with_options(bytes, Options::ValidateChunkCrcs.into())
-            .map_err(|e| whole(format!("cannot be read as MCAP: {e}")))?;
-        while let Some(next) = stream.next() {
-            let msg = next.map_err(|e| whole(format!("has a damaged record: {e}")))?;
-            let h = msg.header;
-            let channel = stream.get_channel(h.channel_id).ok_or_else(|| {
-                whole(format!("has a message on the unknown channel {}", h.channel_id))
-            })?;
-            let topic = channel.topic.as_str();
-            let schema_name = channel.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("");
-            let entry = counts
-                .entry(topic.to_string())
-                .or_insert_with(|| (schema_name.to_string(), 0));
-            entry.1 += 1;
-            time_range = Some(match time_range {
-                None => (h.log_time, h.log_time),
-                Some((a, b)) => (a.min(h.log_time), b.max(h.log_time)),
-            });
-
-            let run = schema::parse_run_topic(topic);
-            let want_schema = match topic {
-                schema::TOPIC_ANALYTIC
-                | schema::TOPIC_ENSEMBLE
-                | schema::TOPIC_MEASUREMENTS
-                | schema::TOPIC_CHECKPOINT_MOMENTS => schema::SCHEMA_MOMENTS,
-                schema::TOPIC_CHECKPOINT_JOINT => schema::SCHEMA_JOINT,
-                schema::TOPIC_CHECKPOINT_SAMPLES => schema::SCHEMA_SAMPLES,
-                schema::TOPIC_ACCEPTANCE => schema::SCHEMA_ACCEPTANCE,
-                _ if run.is_some() => schema::SCHEMA_RUN_STATE,
-                // A topic this version does not know: counted and listed, otherwise ignored.
-                _ => continue,
-            };
-            if channel.message_encoding != MESSAGE_ENCODING || schema_name != want_schema {
-                return Err(InputError::at(
-                    topic,
-                    format!(
-                        "has message encoding `{}` and schema `{schema_name}`, expected `{MESSAGE_ENCODING}` and `{want_schema}`",
-                        channel.message_encoding
-                    ),
-                ));
-            }
-            let data: &[u8] = &msg.data;
-            let (lt, pt) = (h.log_time, h.publish_time);
-            match topic {
-                schema::TOPIC_ANALYTIC | schema::TOPIC_ENSEMBLE | schema::TOPIC_CHECKPOINT_MOMENTS | schema::TOPIC_MEASUREMENTS => {
-                    let v: MomentsMsg = json(topic, h.sequence, data)?;
-                    cx.epoch(topic, v.step, Some(v.t), lt, pt)?;
-                    let (dim, list) = match topic {
-                        schema::TOPIC_ANALYTIC => (n, &mut got.analytic),
-                        schema::TOPIC_ENSEMBLE => (n, &mut got.ensemble),
-                        schema::TOPIC_CHECKPOINT_MOMENTS => (n, &mut got.checkpoints),
-                        _ => (m, &mut got.measurements),
-                    };
-                    list.push(cx.moments(topic, dim, topic == schema::TOPIC_ANALYTIC, v)?);
-                }
-                schema::TOPIC_CHECKPOINT_JOINT => {
-                    let v: JointMsg = json(topic, h.sequence, data)?;
-                    cx.epoch(topic, v.step, Some(v.t), lt, pt)?;
-                    let key = at(topic, Some(v.step));
-                    if v.steps.iter().max() != Some(&v.step) {
-                        return Err(InputError::at(key, format!("step is not the last of steps {:?}", v.steps)));
-                    }
-                    let d = v.steps.len() * n;
-                    expect_len(&key, "mean", v.mean.len(), d)?;
-                    expect_len(&key, "cov", v.cov.len(), d * d)?;
-                    got.joint.push(JointMoments { steps: v.steps, runs: v.runs, mean: v.mean, cov: v.cov });
-                }
-                schema::TOPIC_CHECKPOINT_SAMPLES => {
-                    let v: SamplesMsg = json(topic, h.sequence, data)?;
-                    cx.epoch(topic, v.step, Some(v.t), lt, pt)?;
-                    let key = at(topic, Some(v.step));
-                    expect_len(&key, "x", v.x.len(), (v.runs as usize).saturating_mul(n))?;
-                    got.sample_blocks.entry(v.step).or_default().push(v);
-                }
-                schema::TOPIC_ACCEPTANCE => {
-                    let v: AcceptanceMsg = json(topic, h.sequence, data)?;
-                    cx.epoch(topic, v.step, None, lt, pt)?;
-                    if !(-1..n as i64).contains(&v.state) {
-                        return Err(InputError::at(
-                            at(topic, Some(v.step)),
-                            format!("test `{}` has state {}, not −1 or an index < {n}", v.test, v.state),
-                        ));
-                    }
-                    got.acceptance.push(AcceptanceRecord {
-                        test: v.test,
-                        state: v.state,
-                        step: v.step,
-                        statistic: v.statistic,
-                        dof: v.dof,
-                        p_value: v.p_value,
-                        p_adjusted: v.p_adjusted,
-                        passed: v.passed,
-                    });
-                }
-                _ => {
-                    let run = run.expect("matched as a run topic above");
-                    let v: RunStateMsg = json(topic, h.sequence, data)?;
-                    cx.epoch(topic, v.step, Some(v.t), lt, pt)?;
-                    let key = at(topic, Some(v.step));
-                    if v.run != run {
-                        return Err(InputError::at(key, format!("says run {}", v.run)));
-                    }
-                    expect_len(&key, "x", v.x.len(), n)?;
-                    if let Some(y) = &v.y {
-                        expect_len(&key, "y", y.len(), m)?;
-                    }
-                    got.runs.entry(run).or_default().push(RunState { step: v.step, t: v.t, x: v.x, y: v.y });
-                }
-            }
-        }
+        read_messages(bytes, &summary, |channel, header, data| {
+            got.add(&cx, channel, header, data)
+        })?;
+        let counts = got.counts;
+        let time_range = got.time_range;
 
         let mut samples = Vec::new();
         for (step, mut blocks) in got.sample_blocks {
@@ -469,7 +612,10 @@ impl RunLog {
                 if b.first_run != next_run {
                     return Err(InputError::at(
                         at(topic, Some(step)),
-                        format!("block starts at run {} where run {next_run} was expected", b.first_run),
+                        format!(
+                            "block starts at run {} where run {next_run} was expected",
+                            b.first_run
+                        ),
                     ));
                 }
                 next_run += b.runs;
@@ -478,10 +624,18 @@ impl RunLog {
             if next_run > config.sample_runs {
                 return Err(InputError::at(
                     at(topic, Some(step)),
-                    format!("holds {next_run} runs, more than sample_runs = {}", config.sample_runs),
+                    format!(
+                        "holds {next_run} runs, more than sample_runs = {}",
+                        config.sample_runs
+                    ),
                 ));
             }
-            samples.push(CheckpointSample { step, t: config.time(step), runs: next_run, x });
+            samples.push(CheckpointSample {
+                step,
+                t: config.time(step),
+                runs: next_run,
+                x,
+            });
         }
         let runs = got
             .runs
@@ -500,7 +654,9 @@ impl RunLog {
             analytic: by_step(schema::TOPIC_ANALYTIC, got.analytic, |x| x.step)?,
             ensemble: by_step(schema::TOPIC_ENSEMBLE, got.ensemble, |x| x.step)?,
             measurements: by_step(schema::TOPIC_MEASUREMENTS, got.measurements, |x| x.step)?,
-            checkpoints: by_step(schema::TOPIC_CHECKPOINT_MOMENTS, got.checkpoints, |x| x.step)?,
+            checkpoints: by_step(schema::TOPIC_CHECKPOINT_MOMENTS, got.checkpoints, |x| {
+                x.step
+            })?,
             joint: got.joint,
             samples,
             runs,
@@ -509,7 +665,11 @@ impl RunLog {
             metadata,
             topics: counts
                 .into_iter()
-                .map(|(topic, (schema, messages))| TopicInfo { topic, schema, messages })
+                .map(|(topic, (schema, messages))| TopicInfo {
+                    topic,
+                    schema,
+                    messages,
+                })
                 .collect(),
             time_range_ns: time_range,
             config,
@@ -518,12 +678,16 @@ impl RunLog {
 
     /// The bytes of the attachment `name`.
     pub fn attachment(&self, name: &str) -> Option<&[u8]> {
-        self.attachments.iter().find(|a| a.name == name).map(|a| a.data.as_slice())
+        self.attachments
+            .iter()
+            .find(|a| a.name == name)
+            .map(|a| a.data.as_slice())
     }
 
     /// The attached scenario text (`scenario.toml`), if present and UTF-8.
     pub fn scenario_text(&self) -> Option<&str> {
-        self.attachment("scenario.toml").and_then(|b| std::str::from_utf8(b).ok())
+        self.attachment("scenario.toml")
+            .and_then(|b| std::str::from_utf8(b).ok())
     }
 
     /// What `truthsim inspect` prints: run config, status, topics with message counts and schema
@@ -532,7 +696,12 @@ impl RunLog {
         let c = &self.config;
         let mut s = String::new();
         let _ = writeln!(s, "truthsim log {}", self.path);
-        let _ = writeln!(s, "  format        {} (written by truthsim {})", metadata::FORMAT, c.version);
+        let _ = writeln!(
+            s,
+            "  format        {} (written by truthsim {})",
+            metadata::FORMAT,
+            c.version
+        );
         let _ = writeln!(
             s,
             "  status        {} ({} of {} runs completed)",
@@ -554,7 +723,13 @@ impl RunLog {
             .states
             .iter()
             .zip(&c.units)
-            .map(|(n, u)| if u.is_empty() { n.clone() } else { format!("{n} [{u}]") })
+            .map(|(n, u)| {
+                if u.is_empty() {
+                    n.clone()
+                } else {
+                    format!("{n} [{u}]")
+                }
+            })
             .collect();
         let _ = writeln!(s, "  states        {}", states.join(", "));
         if c.m() > 0 {
@@ -572,7 +747,11 @@ impl RunLog {
         let _ = writeln!(s, "  record every  {} steps", c.record_every);
         let _ = writeln!(s, "  checkpoints   {:?}", c.checkpoints);
         let _ = writeln!(s, "  joint sets    {:?}", c.joint_checkpoints);
-        let _ = writeln!(s, "  kept runs     {}   raw sample: first {} runs", c.keep_runs, c.sample_runs);
+        let _ = writeln!(
+            s,
+            "  kept runs     {}   raw sample: first {} runs",
+            c.keep_runs, c.sample_runs
+        );
         for (k, v) in &c.extra {
             let _ = writeln!(s, "  {k:<13} {v}");
         }
@@ -589,7 +768,8 @@ impl RunLog {
                 for (k, v) in &a.extra {
                     let _ = writeln!(s, "    {k}: {v}");
                 }
-                let rejected: Vec<&AcceptanceRecord> = self.acceptance.iter().filter(|r| !r.passed).collect();
+                let rejected: Vec<&AcceptanceRecord> =
+                    self.acceptance.iter().filter(|r| !r.passed).collect();
                 const SHOWN: usize = 20;
                 for r in rejected.iter().take(SHOWN) {
                     let state = self.state_label(r.state);
@@ -627,7 +807,12 @@ impl RunLog {
             }
         }
         let width = self.topics.iter().map(|t| t.topic.len()).max().unwrap_or(0);
-        let swidth = self.topics.iter().map(|t| t.schema.len()).max().unwrap_or(0);
+        let swidth = self
+            .topics
+            .iter()
+            .map(|t| t.schema.len())
+            .max()
+            .unwrap_or(0);
         for t in &self.topics {
             let _ = writeln!(
                 s,

@@ -167,7 +167,12 @@ mod tests {
         for i in [0u64, 1, 9, 10, 12345] {
             assert_eq!(parse_run_topic(&run_topic(i)), Some(i));
         }
-        for bad in ["/runs//state", "/runs/07/state", "/runs/x/state", "/runs/1/states"] {
+        for bad in [
+            "/runs//state",
+            "/runs/07/state",
+            "/runs/x/state",
+            "/runs/1/states",
+        ] {
             assert_eq!(parse_run_topic(bad), None, "{bad}");
         }
     }

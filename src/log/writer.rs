@@ -26,11 +26,11 @@ use std::io::{self, BufWriter};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use mcap::records::{Metadata, MessageHeader};
+use mcap::records::{MessageHeader, Metadata};
 use serde::Serialize;
 
 use super::AcceptanceRecord;
-use super::metadata::{self, AcceptanceSummary, RunConfig, Status};
+use super::metadata::{self, AcceptanceSummary, RunConfig, Status, f64_text};
 use super::schema::{self, MESSAGE_ENCODING, SCHEMA_ENCODING};
 use crate::error::{Error, InputError, NumericalError, Result};
 
@@ -171,6 +171,12 @@ struct AcceptanceMsg<'a> {
     passed: bool,
 }
 
+struct PendingSamples {
+    step: u64,
+    first_run: u64,
+    x: Vec<f64>,
+}
+
 type McapFile = mcap::Writer<BufWriter<File>>;
 
 /// Writes one run's log. See the module docs for the crash-safety and determinism contract.
@@ -185,6 +191,8 @@ pub struct LogWriter {
     runs: BTreeMap<u64, Channel>,
     attachments: BTreeMap<String, Vec<u8>>,
     acceptance_written: bool,
+    /// A partial `/checkpoints/samples` block waiting for the rest of its runs.
+    pending: Option<PendingSamples>,
     /// Reused JSON buffer and std scratch: no allocation per message once warm.
     json: Vec<u8>,
     std: Vec<f64>,
@@ -201,16 +209,15 @@ fn mcap_error(context: String, e: mcap::McapError) -> Error {
 }
 
 /// Refuses NaN/±∞ (serde_json would write `null`, which is not a number).
-fn finite(
-    xs: &[f64],
-    field: &str,
-    context: impl FnOnce() -> String,
-) -> Result<(), NumericalError> {
+fn finite(xs: &[f64], field: &str, context: impl FnOnce() -> String) -> Result<(), NumericalError> {
     match xs.iter().position(|x| !x.is_finite()) {
         None => Ok(()),
         Some(i) => Err(NumericalError::new(
             context(),
-            format!("{field}[{i}] is {}; the log holds finite numbers only", xs[i]),
+            format!(
+                "{field}[{i}] is {}; the log holds finite numbers only",
+                xs[i]
+            ),
         )),
     }
 }
@@ -258,7 +265,10 @@ impl LogWriter {
         let temp_path = dir.join(format!(".{name}.tmp-{}-{k}", std::process::id()));
         let file = File::create(&temp_path).map_err(|e| {
             Error::io(
-                format!("creating the temporary log {} for {shown}", temp_path.display()),
+                format!(
+                    "creating the temporary log {} for {shown}",
+                    temp_path.display()
+                ),
                 e,
             )
         })?;
@@ -282,6 +292,7 @@ impl LogWriter {
             runs: BTreeMap::new(),
             attachments: BTreeMap::new(),
             acceptance_written: false,
+            pending: None,
             json: Vec::with_capacity(4096),
             std: Vec::with_capacity(config.n().max(config.m())),
             renamed: false,
@@ -307,13 +318,19 @@ impl LogWriter {
 
     fn err(&self, what: &str, e: mcap::McapError) -> Error {
         mcap_error(
-            format!("{what} the log {} (writing {})", self.final_path.display(), self.temp_path.display()),
+            format!(
+                "{what} the log {} (writing {})",
+                self.final_path.display(),
+                self.temp_path.display()
+            ),
             e,
         )
     }
 
     fn mcap(&mut self) -> &mut McapFile {
-        self.mcap.as_mut().expect("the mcap writer lives until finish")
+        self.mcap
+            .as_mut()
+            .expect("the mcap writer lives until finish")
     }
 
     fn metadata(&mut self, name: &str, map: BTreeMap<String, String>) -> Result<()> {
@@ -330,7 +347,9 @@ impl LogWriter {
             return Ok(id);
         }
         let (name, text) = schema::ALL[kind as usize];
-        let r = self.mcap().add_schema(name, SCHEMA_ENCODING, text.as_bytes());
+        let r = self
+            .mcap()
+            .add_schema(name, SCHEMA_ENCODING, text.as_bytes());
         let id = r.map_err(|e| self.err("adding a schema to", e))?;
         self.schema_ids[kind as usize] = Some(id);
         Ok(id)
@@ -364,7 +383,10 @@ impl LogWriter {
             publish_time: log_time,
         };
         channel.sequence = channel.sequence.wrapping_add(1);
-        let mcap = self.mcap.as_mut().expect("the mcap writer lives until finish");
+        let mcap = self
+            .mcap
+            .as_mut()
+            .expect("the mcap writer lives until finish");
         match mcap.write_to_known_channel(&header, &self.json) {
             Ok(()) => Ok(()),
             Err(e) => Err(self.err("writing a message to", e)),
@@ -397,8 +419,19 @@ impl LogWriter {
         cov: &[f64],
     ) -> Result<()> {
         let topic = which.topic();
-        assert_eq!(mean.len(), dim, "{topic}: mean has {} entries, expected {dim}", mean.len());
-        assert_eq!(cov.len(), dim * dim, "{topic}: cov has {} entries, expected {}", cov.len(), dim * dim);
+        assert_eq!(
+            mean.len(),
+            dim,
+            "{topic}: mean has {} entries, expected {dim}",
+            mean.len()
+        );
+        assert_eq!(
+            cov.len(),
+            dim * dim,
+            "{topic}: cov has {} entries, expected {}",
+            cov.len(),
+            dim * dim
+        );
         let context = || format!("log {topic} at step {step}");
         finite(mean, "mean", context)?;
         finite(cov, "cov", context)?;
@@ -410,7 +443,7 @@ impl LogWriter {
                 self.std = std;
                 return Err(NumericalError::new(
                     context(),
-                    format!("variance cov[{i}][{i}] = {var} is negative"),
+                    format!("variance cov[{i}][{i}] = {} is negative", f64_text(var)),
                 )
                 .into());
             }
@@ -437,7 +470,13 @@ impl LogWriter {
     }
 
     /// `/ensemble/moments` at `step`: sample mean and unbiased sample covariance over `runs` runs.
-    pub fn write_ensemble(&mut self, step: u64, runs: u64, mean: &[f64], cov: &[f64]) -> Result<()> {
+    pub fn write_ensemble(
+        &mut self,
+        step: u64,
+        runs: u64,
+        mean: &[f64],
+        cov: &[f64],
+    ) -> Result<()> {
         let n = self.config.n();
         self.moments(Fixed::Ensemble, n, step, runs, mean, cov)
     }
@@ -451,13 +490,22 @@ impl LogWriter {
         cov: &[f64],
     ) -> Result<()> {
         let m = self.config.m();
-        assert!(m > 0, "write_measurement_moments without a measurement model");
+        assert!(
+            m > 0,
+            "write_measurement_moments without a measurement model"
+        );
         self.moments(Fixed::Measurements, m, step, runs, mean, cov)
     }
 
     /// `/checkpoints/moments` at checkpoint `step`: the same numbers as the ensemble moments there,
     /// recorded whatever the decimation of `/ensemble/moments`.
-    pub fn write_checkpoint(&mut self, step: u64, runs: u64, mean: &[f64], cov: &[f64]) -> Result<()> {
+    pub fn write_checkpoint(
+        &mut self,
+        step: u64,
+        runs: u64,
+        mean: &[f64],
+        cov: &[f64],
+    ) -> Result<()> {
         assert!(
             self.config.checkpoints.contains(&step),
             "step {step} is not a checkpoint of the run config"
@@ -469,14 +517,31 @@ impl LogWriter {
     /// `/checkpoints/joint`: stacked sample mean (C·n) and covariance ((C·n)², row-major) of the
     /// states at the checkpoint `steps` (one of `config.joint_checkpoints`), over `runs` runs.
     /// Logged at the last step of the set.
-    pub fn write_joint(&mut self, steps: &[u64], runs: u64, mean: &[f64], cov: &[f64]) -> Result<()> {
+    pub fn write_joint(
+        &mut self,
+        steps: &[u64],
+        runs: u64,
+        mean: &[f64],
+        cov: &[f64],
+    ) -> Result<()> {
         assert!(
             self.config.joint_checkpoints.iter().any(|s| s == steps),
             "checkpoint set {steps:?} is not one of the run config's joint_checkpoints"
         );
         let d = steps.len() * self.config.n();
-        assert_eq!(mean.len(), d, "joint mean has {} entries, expected {d}", mean.len());
-        assert_eq!(cov.len(), d * d, "joint cov has {} entries, expected {}", cov.len(), d * d);
+        assert_eq!(
+            mean.len(),
+            d,
+            "joint mean has {} entries, expected {d}",
+            mean.len()
+        );
+        assert_eq!(
+            cov.len(),
+            d * d,
+            "joint cov has {} entries, expected {}",
+            cov.len(),
+            d * d
+        );
         let step = *steps.iter().max().expect("a joint set has steps");
         let context = || format!("log {} {steps:?}", schema::TOPIC_CHECKPOINT_JOINT);
         finite(mean, "mean", context)?;
@@ -494,9 +559,10 @@ impl LogWriter {
     }
 
     /// `/checkpoints/samples` at checkpoint `step`: raw states of runs `first_run ..` (`x` is
-    /// runs × n, row-major), all within the bounded sample `0..config.sample_runs`. Split into
-    /// messages of [`sample_runs_per_message`] runs aligned to multiples of it, so the messages do
-    /// not depend on how the caller splits its calls.
+    /// runs × n, row-major), all within the bounded sample `0..config.sample_runs`. Messages hold
+    /// the aligned blocks of runs `[j·B, (j+1)·B)`, B = [`sample_runs_per_message`]: the writer
+    /// buffers partial blocks, so the messages do not depend on how the caller splits its calls
+    /// (consecutive calls for one step continue a block; anything else flushes it).
     pub fn write_samples(&mut self, step: u64, first_run: u64, x: &[f64]) -> Result<()> {
         assert!(
             self.config.checkpoints.contains(&step),
@@ -504,7 +570,7 @@ impl LogWriter {
         );
         let n = self.config.n();
         assert!(
-            !x.is_empty() && x.len() % n == 0,
+            !x.is_empty() && x.len().is_multiple_of(n),
             "samples: {} numbers is not a whole number of {n}-state runs",
             x.len()
         );
@@ -516,33 +582,78 @@ impl LogWriter {
             self.config.sample_runs
         );
         finite(x, "x", || {
-            format!("log {} at step {step}, runs from {first_run}", schema::TOPIC_CHECKPOINT_SAMPLES)
+            format!(
+                "log {} at step {step}, runs from {first_run}",
+                schema::TOPIC_CHECKPOINT_SAMPLES
+            )
         })?;
-        let block = sample_runs_per_message(n) as u64;
-        let t = self.config.time(step);
-        let mut run = first_run;
-        while run < first_run + runs {
-            let end = ((run / block + 1) * block).min(first_run + runs);
-            let lo = (run - first_run) as usize * n;
-            let hi = (end - first_run) as usize * n;
-            let msg = SamplesMsg {
-                t,
+        let continues = self
+            .pending
+            .as_ref()
+            .is_some_and(|p| p.step == step && p.first_run + (p.x.len() / n) as u64 == first_run);
+        if !continues {
+            self.flush_samples()?;
+            self.pending = Some(PendingSamples {
                 step,
-                first_run: run,
-                runs: end - run,
-                x: &x[lo..hi],
-            };
-            self.serialize(&msg);
-            self.emit_fixed(Fixed::CheckpointSamples, step)?;
-            run = end;
+                first_run,
+                x: Vec::with_capacity(x.len().min(SAMPLE_NUMBERS_PER_MESSAGE)),
+            });
         }
-        Ok(())
+        let mut p = self.pending.take().expect("set above");
+        p.x.extend_from_slice(x);
+        let block = sample_runs_per_message(n) as u64;
+        let result = loop {
+            let boundary = (p.first_run / block + 1) * block;
+            let have = (p.x.len() / n) as u64;
+            if p.first_run + have < boundary {
+                break Ok(());
+            }
+            let k = (boundary - p.first_run) as usize * n;
+            if let Err(e) = self.emit_samples(p.step, p.first_run, &p.x[..k]) {
+                break Err(e);
+            }
+            p.x.drain(..k);
+            p.first_run = boundary;
+        };
+        self.pending = Some(p);
+        result
+    }
+
+    /// Writes the buffered partial sample block, if any.
+    fn flush_samples(&mut self) -> Result<()> {
+        match self.pending.take() {
+            Some(p) if !p.x.is_empty() => self.emit_samples(p.step, p.first_run, &p.x),
+            _ => Ok(()),
+        }
+    }
+
+    fn emit_samples(&mut self, step: u64, first_run: u64, x: &[f64]) -> Result<()> {
+        let msg = SamplesMsg {
+            t: self.config.time(step),
+            step,
+            first_run,
+            runs: (x.len() / self.config.n()) as u64,
+            x,
+        };
+        self.serialize(&msg);
+        self.emit_fixed(Fixed::CheckpointSamples, step)
     }
 
     /// `/runs/<run>/state` at `step`: the state `x` (n) and, at measurement epochs, `y` (m).
-    pub fn write_run_state(&mut self, run: u64, step: u64, x: &[f64], y: Option<&[f64]>) -> Result<()> {
+    pub fn write_run_state(
+        &mut self,
+        run: u64,
+        step: u64,
+        x: &[f64],
+        y: Option<&[f64]>,
+    ) -> Result<()> {
         let n = self.config.n();
-        assert_eq!(x.len(), n, "run {run}: x has {} entries, expected {n}", x.len());
+        assert_eq!(
+            x.len(),
+            n,
+            "run {run}: x has {} entries, expected {n}",
+            x.len()
+        );
         assert!(
             run < self.config.keep_runs,
             "run {run} is not a kept run (keep_runs = {})",
@@ -552,7 +663,12 @@ impl LogWriter {
         finite(x, "x", context)?;
         if let Some(y) = y {
             let m = self.config.m();
-            assert_eq!(y.len(), m, "run {run}: y has {} entries, expected {m}", y.len());
+            assert_eq!(
+                y.len(),
+                m,
+                "run {run}: y has {} entries, expected {m}",
+                y.len()
+            );
             finite(y, "y", context)?;
         }
         let msg = RunStateMsg {
@@ -590,11 +706,26 @@ impl LogWriter {
                 r.test,
                 r.state
             );
-            let context = || format!("log {} `{}` at step {}", schema::TOPIC_ACCEPTANCE, r.test, r.step);
-            finite(&[r.statistic, r.dof, r.p_value, r.p_adjusted], "[statistic, dof, p_value, p_adjusted]", context)?;
+            let context = || {
+                format!(
+                    "log {} `{}` at step {}",
+                    schema::TOPIC_ACCEPTANCE,
+                    r.test,
+                    r.step
+                )
+            };
+            finite(
+                &[r.statistic, r.dof, r.p_value, r.p_adjusted],
+                "[statistic, dof, p_value, p_adjusted]",
+                context,
+            )?;
             for (name, p) in [("p_value", r.p_value), ("p_adjusted", r.p_adjusted)] {
                 if !(0.0..=1.0).contains(&p) {
-                    return Err(NumericalError::new(context(), format!("{name} = {p} is not in [0, 1]")).into());
+                    return Err(NumericalError::new(
+                        context(),
+                        format!("{name} = {} is not in [0, 1]", f64_text(p)),
+                    )
+                    .into());
                 }
             }
             let msg = AcceptanceMsg {
@@ -650,8 +781,12 @@ impl LogWriter {
     /// asked for the run there and the log says it is partial). Any error leaves the final path
     /// untouched and removes the temporary file.
     pub fn finish(mut self, status: Status, runs_completed: u64) -> Result<()> {
+        self.flush_samples()?;
         self.metadata(metadata::RUN_STATUS, status.to_metadata(runs_completed))?;
-        let mut mcap = self.mcap.take().expect("the mcap writer lives until finish");
+        let mut mcap = self
+            .mcap
+            .take()
+            .expect("the mcap writer lives until finish");
         let finished = mcap.finish().map(drop);
         // into_inner does not write: after a failed finish nothing more reaches the file.
         let buffered = mcap.into_inner();
@@ -674,7 +809,11 @@ impl LogWriter {
         // directory, and the file is complete either way.
         #[cfg(unix)]
         if let Some(dir) = self.final_path.parent() {
-            let dir = if dir.as_os_str().is_empty() { Path::new(".") } else { dir };
+            let dir = if dir.as_os_str().is_empty() {
+                Path::new(".")
+            } else {
+                dir
+            };
             if let Ok(d) = File::open(dir) {
                 let _ = d.sync_all();
             }

@@ -1,0 +1,2 @@
+//! The one integration-test binary; each module holds one area of the contract.
+mod log;
