@@ -312,6 +312,10 @@ fn run_config(p: &Prepared, checkpoints: &[usize], joint: &[usize]) -> RunConfig
         extra.insert("mutation".to_string(), mu.description.clone());
     }
     extra.insert(
+        "joint_test_steps".to_string(),
+        serde_json::to_string(joint).unwrap_or_default(),
+    );
+    extra.insert(
         "alpha".to_string(),
         serde_json::to_string(&s.acceptance.alpha).unwrap_or_default(),
     );
@@ -334,11 +338,9 @@ fn run_config(p: &Prepared, checkpoints: &[usize], joint: &[usize]) -> RunConfig
         rng: truthsim::seed::RNG_DESCRIPTION.to_string(),
         record_every: s.record_every as u64,
         checkpoints: checkpoints.iter().map(|&k| k as u64).collect(),
-        joint_checkpoints: if joint.len() >= 2 {
-            vec![joint.iter().map(|&k| k as u64).collect()]
-        } else {
-            Vec::new()
-        },
+        // The log carries the moments stacked over every checkpoint; the joint-in-time test
+        // uses the subset `joint_test_steps` of them.
+        joint_checkpoints: vec![checkpoints.iter().map(|&k| k as u64).collect()],
         keep_runs: s.ensemble.keep_runs as u64,
         sample_runs: (s.ensemble.runs as usize).min(truthsim::ensemble::DEFAULT_SAMPLE_CAP) as u64,
         extra,

@@ -775,6 +775,12 @@ impl LogWriter {
         Ok(())
     }
 
+    /// Changes where [`finish`](Self::finish) puts the log (e.g. beside an existing good log
+    /// when the run was interrupted). The temporary file stays where it is.
+    pub fn retarget(&mut self, final_path: impl AsRef<Path>) {
+        self.final_path = final_path.as_ref().to_path_buf();
+    }
+
     /// Writes `truthsim.run_status` (last of all metadata), finishes the MCAP (summary, indexes),
     /// flushes, fsyncs and renames the temporary file over the final path. `Interrupted` produces
     /// a valid, indexed log too (it also replaces an existing file at the final path: the user
