@@ -22,6 +22,20 @@ static STOP: AtomicBool = AtomicBool::new(false);
 
 type Outcome = Result<i32, Error>;
 
+/// Writes to stdout; a closed pipe (`truthsim … | head`) ends the process quietly, as Unix
+/// tools do, instead of panicking.
+fn emit(text: &str) {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    if let Err(e) = out.write_all(text.as_bytes()).and_then(|_| out.flush()) {
+        if e.kind() == std::io::ErrorKind::BrokenPipe {
+            std::process::exit(0);
+        }
+        eprintln!("error: writing to stdout: {e}");
+        std::process::exit(3);
+    }
+}
+
 pub fn scenarios() -> Outcome {
     let list = scenario::builtin_names();
     let width = list.iter().map(|(n, _)| n.len()).max().unwrap_or(0);
@@ -31,7 +45,7 @@ pub fn scenarios() -> Outcome {
         } else {
             ""
         };
-        println!("{name:width$}  {description}{mark}");
+        emit(&format!("{name:width$}  {description}{mark}\n"));
     }
     Ok(0)
 }
@@ -54,10 +68,10 @@ pub fn analytic(args: AnalyticArgs) -> Outcome {
     let steps = pipeline::recorded_steps(s.grid.steps(), s.record_every);
     if args.json {
         let v = analytic_json(&s, &dm, &an, &steps)?;
-        println!("{v}");
+        emit(&format!("{v}\n"));
         return Ok(0);
     }
-    print!("{}", analytic_table(&s, &dm, &an));
+    emit(&analytic_table(&s, &dm, &an));
     Ok(0)
 }
 
@@ -281,16 +295,16 @@ pub fn run(args: RunArgs) -> Outcome {
     write_acceptance(&mut log, &report)?;
     log.finish(Status::Complete, result.runs_completed)?;
     if !args.quiet {
-        println!(
-            "{} — {} runs × {} steps, seed {}, {}",
+        emit(&format!(
+            "{} — {} runs × {} steps, seed {}, {}\n",
             s.name,
             result.runs_completed,
             s.grid.steps(),
             s.ensemble.seed,
             prepared.simulated().report().description
-        );
-        print!("{}", report.table());
-        println!("log: {}", out.display());
+        ));
+        emit(&report.table());
+        emit(&format!("log: {}\n", out.display()));
     }
     Ok(if report.accepted() { 0 } else { 1 })
 }
@@ -433,7 +447,10 @@ fn replay(p: &Prepared, run: u64) -> Outcome {
     if run >= s.ensemble.runs {
         return Err(InputError::at(
             "--replay-run",
-            format!("run {run} does not exist: the ensemble has runs 0..{}", s.ensemble.runs),
+            format!(
+                "run {run} does not exist: the ensemble has runs 0..{}",
+                s.ensemble.runs
+            ),
         )
         .into());
     }
@@ -468,13 +485,13 @@ fn replay(p: &Prepared, run: u64) -> Outcome {
         }
         out.push('\n');
     }
-    print!("{out}");
+    emit(&out);
     Ok(0)
 }
 
 pub fn inspect(args: InspectArgs) -> Outcome {
     let log = RunLog::open(&args.log)?;
-    print!("{}", log.summary());
+    emit(&log.summary());
     Ok(0)
 }
 
@@ -485,11 +502,121 @@ pub fn plot(args: PlotArgs) -> Outcome {
         .clone()
         .unwrap_or_else(|| args.log.with_extension("svg"));
     truthsim::plot::write_report(&log, &out)?;
-    println!("{}", out.display());
+    emit(&format!("{}\n", out.display()));
     Ok(0)
 }
 
+/// `truthsim check FILE.mcap [--against S]` or `truthsim check --samples FILE --against S`.
 pub fn check(args: CheckArgs) -> Outcome {
-    let _ = args;
-    Err(InputError::at("check", "not implemented yet").into())
+    let alpha = match args.alpha {
+        Some(a) if !(a > 0.0 && a < 1.0) => {
+            return Err(InputError::at("--alpha", format!("must be in (0, 1), got {a}")).into());
+        }
+        a => a,
+    };
+    let (prepared, ev, joint_steps, normality_steps) = match (&args.log, &args.samples) {
+        (Some(_), Some(_)) => {
+            return Err(
+                InputError::at("--samples", "give either a log or --samples, not both").into(),
+            );
+        }
+        (None, None) => {
+            return Err(InputError::at(
+                "check",
+                "needs a log file, or --samples FILE --against SCENARIO",
+            )
+            .into());
+        }
+        (Some(path), None) => {
+            let log = RunLog::open(path)?;
+            let shown = path.display().to_string();
+            let base = match &args.against {
+                Some(a) => Scenario::load(a)?,
+                None => attached_scenario(&log, &shown)?,
+            };
+            let what = if args.against.is_some() {
+                "--against"
+            } else {
+                "scenario.toml"
+            };
+            let s = pipeline::scenario_for_log(&base, &log, what).map_err(|e| e.in_file(&shown))?;
+            let prepared = Prepared::new(s)?;
+            let ev = Evidence::from_log(&log);
+            if ev.checkpoints.is_empty() {
+                return Err(InputError::at(
+                    "/checkpoints/moments",
+                    "the log has no checkpoint moments to check",
+                )
+                .in_file(&shown)
+                .into());
+            }
+            let (_, design_joint, design_norm) = pipeline::acceptance_design(&prepared.scenario);
+            let joint_steps = log
+                .config
+                .extra
+                .get("joint_test_steps")
+                .and_then(|t| serde_json::from_str::<Vec<usize>>(t).ok())
+                .unwrap_or(design_joint);
+            (prepared, ev, joint_steps, design_norm)
+        }
+        (None, Some(samples)) => {
+            let against = args.against.as_deref().ok_or_else(|| {
+                InputError::at(
+                    "--against",
+                    "checking --samples needs the scenario they should follow",
+                )
+            })?;
+            let prepared = Prepared::new(Scenario::load(against)?)?;
+            let (checkpoints, joint, norm) = pipeline::acceptance_design(&prepared.scenario);
+            let ev = truthsim::samples::read(samples, &prepared.scenario, &checkpoints)?;
+            (prepared, ev, joint, norm)
+        }
+    };
+    let alpha = alpha.unwrap_or(prepared.scenario.acceptance.alpha);
+    let input = prepared.acceptance_input(&ev, &joint_steps, &normality_steps);
+    let report =
+        acceptance::try_evaluate_with(&input, alpha, &acceptance::AcceptanceConfig::default())?;
+    if args.json {
+        let v = serde_json::to_value(&report).map_err(|e| {
+            NumericalError::new(
+                "the acceptance report",
+                format!("cannot be written as JSON: {e}"),
+            )
+        })?;
+        let v = json!({
+            "format": "truthsim.check/1",
+            "scenario": prepared.scenario.name,
+            "runs": ev.runs,
+            "verdict": report.verdict.as_str(),
+            "alpha": report.alpha,
+            "report": v,
+        });
+        emit(&format!("{v}\n"));
+    } else {
+        emit(&format!(
+            "{} — checked {} runs against {}\n",
+            prepared.scenario.name, ev.runs, prepared.scenario.source.origin
+        ));
+        emit(&report.table());
+    }
+    Ok(if report.accepted() { 0 } else { 1 })
+}
+
+/// The scenario attached to a log (`scenario.toml` plus the files it references).
+fn attached_scenario(log: &RunLog, shown: &str) -> Result<Scenario, Error> {
+    let text = log.scenario_text().ok_or_else(|| {
+        InputError::at(
+            "attachments",
+            "the log has no scenario.toml attachment; use --against",
+        )
+        .in_file(shown)
+    })?;
+    let files: Vec<(String, Vec<u8>)> = log
+        .attachments
+        .iter()
+        .filter(|a| a.name != "scenario.toml")
+        .map(|a| (a.name.clone(), a.data.clone()))
+        .collect();
+    let origin = format!("{shown}:scenario.toml");
+    Ok(Scenario::parse_with_attachments(text, &origin, &files)?)
 }

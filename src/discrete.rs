@@ -221,7 +221,9 @@ impl Structure {
     pub fn of_model(model: &LinearModel) -> Self {
         let n = model.n();
         let f0 = model.f0();
-        let mut fpat: Vec<bool> = (0..n * n).map(|idx| f0[(idx / n, idx % n)] != 0.0).collect();
+        let mut fpat: Vec<bool> = (0..n * n)
+            .map(|idx| f0[(idx / n, idx % n)] != 0.0)
+            .collect();
         for e in model.f_varying() {
             if e.scale != 0.0 {
                 fpat[e.row * n + e.col] = true;
@@ -249,7 +251,9 @@ impl Structure {
     /// row-major n·n.
     pub fn covariance_pattern(&self, p0: MatRef<'_, f64>) -> Vec<bool> {
         let n = self.n;
-        let ppat: Vec<bool> = (0..n * n).map(|idx| p0[(idx / n, idx % n)] != 0.0).collect();
+        let ppat: Vec<bool> = (0..n * n)
+            .map(|idx| p0[(idx / n, idx % n)] != 0.0)
+            .collect();
         let mut pat = congruence_pattern(n, &self.reach, &ppat);
         for (p, q) in pat.iter_mut().zip(&self.qd) {
             *p |= *q;
@@ -650,7 +654,12 @@ fn check_finite(k: usize, what: &str, a: &Dense, h: f64, f: &Dense) -> Result<()
 
 /// The factor of a Qd; the audit methods' truncated Qd may be indefinite, then the factor of its
 /// positive part is used and the report says so.
-fn factor_of(qd: &Dense, method: QdMethod, k: usize, notes: &mut Vec<String>) -> Result<Dense, NumericalError> {
+fn factor_of(
+    qd: &Dense,
+    method: QdMethod,
+    k: usize,
+    notes: &mut Vec<String>,
+) -> Result<Dense, NumericalError> {
     match psd_factor_dense(qd) {
         Ok(l) => Ok(l),
         Err(e) if method == QdMethod::Exact => Err(NumericalError::new(

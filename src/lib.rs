@@ -12,6 +12,7 @@ pub mod normal;
 pub mod pipeline;
 pub mod plot;
 pub mod propagate;
+pub mod samples;
 pub mod scenario;
 pub mod seed;
 pub mod sim;

@@ -524,7 +524,6 @@ pub fn expm(a: MatRef<'_, f64>) -> Mat<f64> {
     expm_dense(&Dense::from_mat(a)).to_mat()
 }
 
-
 // ------------------------------------------------------------------------------------------------
 // Balancing
 // ------------------------------------------------------------------------------------------------
@@ -828,7 +827,10 @@ mod tests {
     fn expm_of_zero_and_diagonal() {
         let z = Mat::<f64>::zeros(3, 3);
         let e = expm(z.as_ref());
-        assert_eq!(normrel(e.as_ref(), Mat::<f64>::identity(3, 3).as_ref()), 0.0);
+        assert_eq!(
+            normrel(e.as_ref(), Mat::<f64>::identity(3, 3).as_ref()),
+            0.0
+        );
         // One diagonal value per Padé degree / scaling regime.
         for &x in &[1e-3, 0.2, 0.9, 2.0, 5.0, 30.0, -30.0, 300.0] {
             let a = mat(&[&[x, 0.0], &[0.0, -x / 3.0]]);
@@ -846,13 +848,18 @@ mod tests {
             let a = mat(&[&[0.0, w], &[-w, 0.0]]);
             let e = expm(a.as_ref());
             let want = mat(&[&[w.cos(), w.sin()], &[-w.sin(), w.cos()]]);
-            assert!(normrel(e.as_ref(), want.as_ref()) < 1e-14 * w.max(1.0), "w = {w}");
+            assert!(
+                normrel(e.as_ref(), want.as_ref()) < 1e-14 * w.max(1.0),
+                "w = {w}"
+            );
         }
     }
 
     #[test]
     fn solve_matches_inverse() {
-        let a = Dense::from_fn(3, 3, |i, j| [[0.0, 2.0, 1.0], [1.0, 1.0, 0.0], [3.0, 0.0, 1.0]][i][j]);
+        let a = Dense::from_fn(3, 3, |i, j| {
+            [[0.0, 2.0, 1.0], [1.0, 1.0, 0.0], [3.0, 0.0, 1.0]][i][j]
+        });
         let mut b = Dense::identity(3);
         assert!(Dense::solve_in_place(a.clone(), &mut b));
         let p = Dense::matmul(&a, &b);
@@ -862,13 +869,20 @@ mod tests {
                 assert!((p[(i, j)] - want).abs() < 1e-15);
             }
         }
-        assert!(!Dense::solve_in_place(Dense::zeros(2, 2), &mut Dense::identity(2)));
+        assert!(!Dense::solve_in_place(
+            Dense::zeros(2, 2),
+            &mut Dense::identity(2)
+        ));
     }
 
     #[test]
     fn balance_is_exact_powers_of_two() {
         let f = Dense::from_fn(3, 3, |i, j| {
-            [[0.0, 1.0, 0.0], [0.0, 0.0, -9.81], [0.0, 1.0 / 6.378e6, 0.0]][i][j]
+            [
+                [0.0, 1.0, 0.0],
+                [0.0, 0.0, -9.81],
+                [0.0, 1.0 / 6.378e6, 0.0],
+            ][i][j]
         });
         let d = balance(&f);
         for &di in &d {

@@ -13,6 +13,18 @@ use clap::Parser;
 use cli::{Cli, Command};
 
 fn main() {
+    // A panic is a bug in truthsim, never a reaction to input: say so in one paragraph, without
+    // a backtrace unless one is asked for (RUST_BACKTRACE=1).
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        if std::env::var_os("RUST_BACKTRACE").is_some_and(|v| v != "0") {
+            default_hook(info);
+        } else {
+            eprintln!(
+                "truthsim: internal error (a bug, please report it with the command that caused it): {info}"
+            );
+        }
+    }));
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         Err(e) => {

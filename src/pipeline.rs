@@ -179,7 +179,11 @@ fn mutated(
     let mut steps = Vec::with_capacity(count);
     for k in 0..count {
         let s = base.step(k);
-        let mut qd = if m.noise_per_sample { w.clone() } else { s.qd.clone() };
+        let mut qd = if m.noise_per_sample {
+            w.clone()
+        } else {
+            s.qd.clone()
+        };
         if m.qd_diagonal {
             let n = qd.nrows();
             qd = Mat::from_fn(n, n, |i, j| if i == j { qd[(i, j)] } else { 0.0 });
@@ -230,8 +234,13 @@ impl Evidence {
             })
             .collect();
         let c = r.checkpoint_steps.len();
-        let joint = (r.joint.count >= 2 && !r.joint.steps.is_empty())
-            .then(|| (r.joint.steps.clone(), r.joint.mean.clone(), r.joint.cov.clone()));
+        let joint = (r.joint.count >= 2 && !r.joint.steps.is_empty()).then(|| {
+            (
+                r.joint.steps.clone(),
+                r.joint.mean.clone(),
+                r.joint.cov.clone(),
+            )
+        });
         let runs_s = r.sample.runs;
         let samples = r
             .checkpoint_steps
@@ -295,7 +304,9 @@ impl Prepared {
         joint_steps: &[usize],
         normality_steps: &[usize],
     ) -> crate::acceptance::AcceptanceInput {
-        use crate::acceptance::{AcceptanceInput, CheckpointMoments, JointMoments, NormalitySample};
+        use crate::acceptance::{
+            AcceptanceInput, CheckpointMoments, JointMoments, NormalitySample,
+        };
         let n = self.dm.n();
         let runs = ev.runs as usize;
         let checkpoints = ev
@@ -396,4 +407,140 @@ impl Prepared {
             external: Vec::new(),
         }
     }
+}
+
+impl Evidence {
+    /// From a finished log's `/checkpoints/...` topics.
+    pub fn from_log(log: &crate::log::RunLog) -> Evidence {
+        let runs = log
+            .checkpoints
+            .first()
+            .map_or(log.runs_completed, |c| c.runs);
+        Evidence {
+            runs,
+            checkpoints: log
+                .checkpoints
+                .iter()
+                .map(|c| (c.step as usize, c.mean.clone(), c.cov.clone()))
+                .collect(),
+            joint: log.joint.first().map(|j| {
+                (
+                    j.steps.iter().map(|&k| k as usize).collect(),
+                    j.mean.clone(),
+                    j.cov.clone(),
+                )
+            }),
+            samples: log
+                .samples
+                .iter()
+                .map(|s| (s.step as usize, s.x.clone()))
+                .collect(),
+        }
+    }
+
+    /// From raw trajectories of another simulator: `rows(visit)` calls `visit(run, step, x)`
+    /// for every state it has. Only the checkpoint epochs are kept; runs that miss a checkpoint
+    /// are an input error (the runs of an ensemble must share the grid).
+    pub fn from_trajectories(
+        n: usize,
+        checkpoints: &[usize],
+        sample_cap: usize,
+        rows: &mut dyn FnMut(&mut dyn FnMut(u64, usize, &[f64])) -> Result<(), InputError>,
+    ) -> Result<Evidence, InputError> {
+        use std::collections::BTreeMap;
+        let c = checkpoints.len();
+        let mut per_run: BTreeMap<u64, Vec<Option<Vec<f64>>>> = BTreeMap::new();
+        rows(&mut |run, step, x| {
+            if let Ok(ci) = checkpoints.binary_search(&step) {
+                per_run.entry(run).or_insert_with(|| vec![None; c])[ci] = Some(x.to_vec());
+            }
+        })?;
+        if per_run.len() < 2 {
+            return Err(InputError::at(
+                "",
+                format!(
+                    "needs at least 2 runs at the checkpoints, found {}",
+                    per_run.len()
+                ),
+            ));
+        }
+        let mut marg: Vec<crate::stats::Moments> =
+            (0..c).map(|_| crate::stats::Moments::new(n)).collect();
+        let mut joint = crate::stats::Moments::new(c * n);
+        let mut samples: Vec<Vec<f64>> = vec![Vec::new(); c];
+        let mut stacked = vec![0.0; c * n];
+        for (i, (run, states)) in per_run.iter().enumerate() {
+            for (ci, x) in states.iter().enumerate() {
+                let x = x.as_ref().ok_or_else(|| {
+                    InputError::at(
+                        "",
+                        format!(
+                            "run {run} has no state at checkpoint step {}",
+                            checkpoints[ci]
+                        ),
+                    )
+                })?;
+                marg[ci].push(x);
+                stacked[ci * n..(ci + 1) * n].copy_from_slice(x);
+                if i < sample_cap {
+                    samples[ci].extend_from_slice(x);
+                }
+            }
+            joint.push(&stacked);
+        }
+        Ok(Evidence {
+            runs: per_run.len() as u64,
+            checkpoints: checkpoints
+                .iter()
+                .zip(&marg)
+                .map(|(&k, m)| (k, m.mean().to_vec(), m.covariance()))
+                .collect(),
+            joint: (c >= 2).then(|| {
+                (
+                    checkpoints.to_vec(),
+                    joint.mean().to_vec(),
+                    joint.covariance(),
+                )
+            }),
+            samples: checkpoints.iter().copied().zip(samples).collect(),
+        })
+    }
+}
+
+/// A scenario made to match a log's effective run: the same duration (steps·dt) as the log.
+/// Errors when the states or the time step differ (the log cannot be checked against it).
+pub fn scenario_for_log(
+    scenario: &Scenario,
+    log: &crate::log::RunLog,
+    what: &str,
+) -> Result<Scenario, InputError> {
+    let cfg = &log.config;
+    let names = scenario.model.state_names();
+    if names != cfg.states {
+        return Err(InputError::at(
+            what,
+            format!(
+                "the scenario's states {:?} differ from the log's {:?}",
+                names, cfg.states
+            ),
+        ));
+    }
+    if scenario.grid.dt_ns() != cfg.dt_ns {
+        return Err(InputError::at(
+            what,
+            format!(
+                "the scenario's dt_s = {} differs from the log's {}",
+                scenario.grid.dt_s(),
+                cfg.dt_s
+            ),
+        ));
+    }
+    let mut s = if scenario.grid.steps() as u64 != cfg.steps {
+        scenario.with_duration(cfg.steps as f64 * cfg.dt_s)?
+    } else {
+        scenario.clone()
+    };
+    s.ensemble.runs = cfg.runs;
+    s.ensemble.seed = cfg.seed;
+    Ok(s)
 }

@@ -132,7 +132,11 @@ pub fn propagate_from(
     x0_mean: &[f64],
     p0: MatRef<'_, f64>,
 ) -> Analytic {
-    assert_eq!(dm.n_steps(), grid.steps(), "grid and discrete model disagree");
+    assert_eq!(
+        dm.n_steps(),
+        grid.steps(),
+        "grid and discrete model disagree"
+    );
     let mut prop = Propagator::new(dm, x0_mean, p0);
     let k_max = dm.n_steps();
     let mut out = Analytic {
@@ -444,7 +448,11 @@ pub fn continuous_moments(
                 };
                 // A clipped step says little about the natural step size: keep h unless the
                 // clipped step itself asked for a smaller one.
-                h = if clipped { h.min(hs * fac).max(hs) } else { hs * fac };
+                h = if clipped {
+                    h.min(hs * fac).max(hs)
+                } else {
+                    hs * fac
+                };
             } else {
                 h = hs * (0.9 * err.powf(-0.2)).clamp(0.2, 1.0);
             }
@@ -461,14 +469,7 @@ pub fn continuous_moments(
 }
 
 /// Tolerance scale of every component (see [`OdeOptions`]).
-fn error_norm(
-    k: &[Vec<f64>],
-    y: &[f64],
-    ynew: &[f64],
-    h: f64,
-    opts: &OdeOptions,
-    n: usize,
-) -> f64 {
+fn error_norm(k: &[Vec<f64>], y: &[f64], ynew: &[f64], h: f64, opts: &OdeOptions, n: usize) -> f64 {
     let s: Vec<f64> = (0..n)
         .map(|i| {
             let p_old = y[n + i * n + i].abs().sqrt();

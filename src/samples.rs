@@ -1,0 +1,164 @@
+//! Reading another simulator's ensemble for `truthsim check --samples FILE --against SCENARIO`.
+//!
+//! Owns the two accepted layouts: a CSV with a header `run,step,<state names…>` (an optional
+//! `t` column and the scenario's measurement columns are allowed and ignored; states are matched
+//! by name, in any order), and an MCAP file with `/runs/<i>/state` topics (truthsim's own kept
+//! runs, or any tool writing that schema). Only the acceptance checkpoints are kept in memory.
+//! Errors name the file, the line or topic, and the column.
+
+use std::io::BufRead;
+use std::path::Path;
+
+use crate::error::InputError;
+use crate::pipeline::Evidence;
+use crate::scenario::Scenario;
+
+/// Bound on the raw sample kept for the normality test (the engine's cap).
+const SAMPLE_CAP: usize = crate::ensemble::DEFAULT_SAMPLE_CAP;
+
+/// Reads `path` (CSV, or MCAP by its magic bytes) into acceptance evidence at `checkpoints`.
+pub fn read(
+    path: &Path,
+    scenario: &Scenario,
+    checkpoints: &[usize],
+) -> Result<Evidence, InputError> {
+    let shown = path.display().to_string();
+    let mut head = [0u8; 8];
+    let is_mcap = std::fs::File::open(path)
+        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head))
+        .map(|_| &head[1..5] == b"MCAP")
+        .unwrap_or(false);
+    let n = scenario.model.n();
+    let result = if is_mcap {
+        let log = crate::log::RunLog::open(path)?;
+        let names = scenario.model.state_names();
+        if log.config.states != names {
+            return Err(InputError::at(
+                "truthsim.run_config.states",
+                format!(
+                    "the samples' states {:?} differ from the scenario's {:?}",
+                    log.config.states, names
+                ),
+            )
+            .in_file(&shown));
+        }
+        if log.runs.is_empty() {
+            return Err(
+                InputError::at("/runs/<i>/state", "the file has no kept runs").in_file(&shown),
+            );
+        }
+        Evidence::from_trajectories(n, checkpoints, SAMPLE_CAP, &mut |visit| {
+            for run in &log.runs {
+                for st in &run.states {
+                    visit(run.run, st.step as usize, &st.x);
+                }
+            }
+            Ok(())
+        })
+    } else {
+        Evidence::from_trajectories(n, checkpoints, SAMPLE_CAP, &mut |visit| {
+            read_csv(path, scenario, visit)
+        })
+    };
+    result.map_err(|e| e.in_file(&shown))
+}
+
+fn read_csv(
+    path: &Path,
+    scenario: &Scenario,
+    visit: &mut dyn FnMut(u64, usize, &[f64]),
+) -> Result<(), InputError> {
+    let file = std::fs::File::open(path)
+        .map_err(|e| InputError::at("", format!("cannot read the samples file: {e}")))?;
+    let mut lines = std::io::BufReader::new(file).lines();
+    let header = match lines.next() {
+        Some(Ok(h)) => h,
+        Some(Err(e)) => return Err(InputError::at("line 1", format!("cannot read: {e}"))),
+        None => {
+            return Err(InputError::at(
+                "line 1",
+                "the file is empty; expected a header run,step,<states…>",
+            ));
+        }
+    };
+    let cols: Vec<String> = header.split(',').map(|c| c.trim().to_string()).collect();
+    let find = |name: &str| cols.iter().position(|c| c == name);
+    let run_col =
+        find("run").ok_or_else(|| InputError::at("line 1", "the header has no `run` column"))?;
+    let step_col =
+        find("step").ok_or_else(|| InputError::at("line 1", "the header has no `step` column"))?;
+    let names = scenario.model.state_names();
+    let mut state_cols = Vec::with_capacity(names.len());
+    for name in &names {
+        state_cols.push(find(name).ok_or_else(|| {
+            InputError::at(
+                "line 1",
+                format!("the header has no column for state `{name}` (header: {header})"),
+            )
+        })?);
+    }
+    let meas = scenario.model.measurement_names();
+    for c in &cols {
+        let known = c == "run" || c == "step" || c == "t" || names.contains(c) || meas.contains(c);
+        if !known {
+            return Err(InputError::at(
+                "line 1",
+                format!(
+                    "unknown column `{c}`: expected run, step, an optional t, the states {names:?} and the measurements {meas:?}"
+                ),
+            ));
+        }
+    }
+    let steps = scenario.grid.steps();
+    let mut x = vec![0.0; names.len()];
+    for (i, line) in lines.enumerate() {
+        let lineno = i + 2;
+        let line = line
+            .map_err(|e| InputError::at(format!("line {lineno}"), format!("cannot read: {e}")))?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+        if fields.len() != cols.len() {
+            return Err(InputError::at(
+                format!("line {lineno}"),
+                format!("has {} fields, the header has {}", fields.len(), cols.len()),
+            ));
+        }
+        let run: u64 = fields[run_col].parse().map_err(|_| {
+            InputError::at(
+                format!("line {lineno}.run"),
+                format!("not a run index: {:?}", fields[run_col]),
+            )
+        })?;
+        let step: usize = fields[step_col].parse().map_err(|_| {
+            InputError::at(
+                format!("line {lineno}.step"),
+                format!("not a step index: {:?}", fields[step_col]),
+            )
+        })?;
+        if step > steps {
+            return Err(InputError::at(
+                format!("line {lineno}.step"),
+                format!("step {step} is beyond the scenario's last step {steps}"),
+            ));
+        }
+        for (j, &c) in state_cols.iter().enumerate() {
+            let v: f64 = fields[c].parse().map_err(|_| {
+                InputError::at(
+                    format!("line {lineno}.{}", names[j]),
+                    format!("not a number: {:?}", fields[c]),
+                )
+            })?;
+            if !v.is_finite() {
+                return Err(InputError::at(
+                    format!("line {lineno}.{}", names[j]),
+                    format!("must be finite, got {v}"),
+                ));
+            }
+            x[j] = v;
+        }
+        visit(run, step, &x);
+    }
+    Ok(())
+}
