@@ -103,7 +103,8 @@ impl DiscreteModel {
     /// step; they only refine how a known input is sampled). A time-varying model gets one step
     /// per grid step, each the chain of `grid.substeps()` sub-steps with F held at
     /// `grid.evaluate()`. A known input u is sampled at the same points (the left end or the
-    /// midpoint of each sub-step) and held over the sub-step (zero-order hold).
+    /// midpoint of each sub-step) and held over the sub-step (zero-order hold). The report lists
+    /// each distinct exact path once, in order of first use.
     ///
     /// # Errors
     /// A non-finite Φ or Qd (the model grows by more than ~e^709 over a step), or a Qd that is
@@ -221,7 +222,9 @@ impl Structure {
     pub fn of_model(model: &LinearModel) -> Self {
         let n = model.n();
         let f0 = model.f0();
-        let mut fpat: Vec<bool> = (0..n * n).map(|idx| f0[(idx / n, idx % n)] != 0.0).collect();
+        let mut fpat: Vec<bool> = (0..n * n)
+            .map(|idx| f0[(idx / n, idx % n)] != 0.0)
+            .collect();
         for e in model.f_varying() {
             if e.scale != 0.0 {
                 fpat[e.row * n + e.col] = true;
@@ -249,7 +252,9 @@ impl Structure {
     /// row-major n·n.
     pub fn covariance_pattern(&self, p0: MatRef<'_, f64>) -> Vec<bool> {
         let n = self.n;
-        let ppat: Vec<bool> = (0..n * n).map(|idx| p0[(idx / n, idx % n)] != 0.0).collect();
+        let ppat: Vec<bool> = (0..n * n)
+            .map(|idx| p0[(idx / n, idx % n)] != 0.0)
+            .collect();
         let mut pat = congruence_pattern(n, &self.reach, &ppat);
         for (p, q) in pat.iter_mut().zip(&self.qd) {
             *p |= *q;
@@ -376,7 +381,8 @@ fn series_converged(term: &Dense, sum: &Dense) -> bool {
                 continue;
             }
             let scale = (sum[(i, i)].abs() * sum[(j, j)].abs()).sqrt();
-            if !(t <= TOL * scale) {
+            // A NaN term (overflow) never counts as converged.
+            if t.is_nan() || t > TOL * scale {
                 return false;
             }
         }
@@ -442,9 +448,12 @@ pub(crate) fn van_loan_dense(f: &Dense, w: &Dense, t: f64, phi: &Dense) -> Dense
 /// The doubling path sums positive semi-definite terms only, so its error stays at a few units
 /// of roundoff on the covariance scale for stable, unstable, stiff, non-normal and long steps
 /// alike; Van Loan's error grows with ‖e^{−FT}‖·‖e^{FT}‖ (the product Φ·Υ₁₂ cancels e^{−FT}) and
-/// with the squarings of a 2n×2n exponential. On every reference case the doubling path is at
-/// least as accurate as Van Loan and it is cheaper (n×n instead of 2n×2n products), so
-/// [`ExactChoice::Auto`] always takes it.
+/// with the squarings of a 2n×2n exponential. Measured against 60-digit and double-double
+/// references: doubling ≤ 3e-15 covariance-scaled on every case (golden and stress); Van Loan
+/// is within 1e-15 of it on the benign cases, 10–100× worse on long Schuler steps (1.8e-14 at
+/// 60 s, 1.4e-12 at 5000 s) and garbage (6.6e4) on a stiff non-normal F. Doubling is also about
+/// twice as fast (n×n instead of 2n×2n products). So [`ExactChoice::Auto`] always takes it; no
+/// threshold on ‖FT‖ has to be tuned.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ExactChoice {
     /// The engine's choice (see above).
@@ -650,7 +659,12 @@ fn check_finite(k: usize, what: &str, a: &Dense, h: f64, f: &Dense) -> Result<()
 
 /// The factor of a Qd; the audit methods' truncated Qd may be indefinite, then the factor of its
 /// positive part is used and the report says so.
-fn factor_of(qd: &Dense, method: QdMethod, k: usize, notes: &mut Vec<String>) -> Result<Dense, NumericalError> {
+fn factor_of(
+    qd: &Dense,
+    method: QdMethod,
+    k: usize,
+    notes: &mut Vec<String>,
+) -> Result<Dense, NumericalError> {
     match psd_factor_dense(qd) {
         Ok(l) => Ok(l),
         Err(e) if method == QdMethod::Exact => Err(NumericalError::new(

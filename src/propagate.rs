@@ -132,7 +132,11 @@ pub fn propagate_from(
     x0_mean: &[f64],
     p0: MatRef<'_, f64>,
 ) -> Analytic {
-    assert_eq!(dm.n_steps(), grid.steps(), "grid and discrete model disagree");
+    assert_eq!(
+        dm.n_steps(),
+        grid.steps(),
+        "grid and discrete model disagree"
+    );
     let mut prop = Propagator::new(dm, x0_mean, p0);
     let k_max = dm.n_steps();
     let mut out = Analytic {
@@ -254,9 +258,8 @@ impl<'m> Rhs<'m> {
         }
         let (mu, pv) = y.split_at(n);
         let (dmu, dp) = dy.split_at_mut(n);
-        for i in 0..n {
-            let row = &self.f.data()[i * n..(i + 1) * n];
-            dmu[i] = row.iter().zip(mu).map(|(a, b)| a * b).sum();
+        for (d, row) in dmu.iter_mut().zip(self.f.data().chunks_exact(n)) {
+            *d = row.iter().zip(mu).map(|(a, b)| a * b).sum();
         }
         if let (Some(b), Some(inp)) = (&self.b, self.model.input()) {
             for (c, prof) in inp.u.iter().enumerate() {
@@ -444,7 +447,11 @@ pub fn continuous_moments(
                 };
                 // A clipped step says little about the natural step size: keep h unless the
                 // clipped step itself asked for a smaller one.
-                h = if clipped { h.min(hs * fac).max(hs) } else { hs * fac };
+                h = if clipped {
+                    h.min(hs * fac).max(hs)
+                } else {
+                    hs * fac
+                };
             } else {
                 h = hs * (0.9 * err.powf(-0.2)).clamp(0.2, 1.0);
             }
@@ -461,14 +468,7 @@ pub fn continuous_moments(
 }
 
 /// Tolerance scale of every component (see [`OdeOptions`]).
-fn error_norm(
-    k: &[Vec<f64>],
-    y: &[f64],
-    ynew: &[f64],
-    h: f64,
-    opts: &OdeOptions,
-    n: usize,
-) -> f64 {
+fn error_norm(k: &[Vec<f64>], y: &[f64], ynew: &[f64], h: f64, opts: &OdeOptions, n: usize) -> f64 {
     let s: Vec<f64> = (0..n)
         .map(|i| {
             let p_old = y[n + i * n + i].abs().sqrt();
@@ -601,7 +601,8 @@ pub fn lyapunov(f: MatRef<'_, f64>, w: MatRef<'_, f64>) -> Result<Mat<f64>, Nume
         .eigenvalues()
         .map_err(|e| NumericalError::new(ctx, format!("eigenvalues of F failed: {e:?}")))?;
     let worst = ev.iter().map(|z| z.re).fold(f64::NEG_INFINITY, f64::max);
-    if !(worst < -1e-12 * fnorm) {
+    // NaN real parts (failed eigensolver) count as not Hurwitz too.
+    if worst.is_nan() || worst >= -1e-12 * fnorm {
         return Err(NumericalError::new(
             ctx,
             format!(

@@ -169,7 +169,11 @@ pub mod dd {
         pub fn norm1(&self) -> f64 {
             let n = self.n;
             (0..n)
-                .map(|j| (0..n).map(|i| self.a[i * n + j].to_f64().abs()).sum::<f64>())
+                .map(|j| {
+                    (0..n)
+                        .map(|i| self.a[i * n + j].to_f64().abs())
+                        .sum::<f64>()
+                })
                 .fold(0.0, f64::max)
         }
     }
@@ -356,8 +360,11 @@ fn golden() -> Vec<Case> {
     g.cases
 }
 
-/// Constructed hard cases (name, n, F row-major, W row-major, T).
-pub fn hard_cases() -> Vec<(String, usize, Vec<f64>, Vec<f64>, f64)> {
+/// A constructed hard case: (name, n, F row-major, W row-major, T).
+pub type HardCase = (String, usize, Vec<f64>, Vec<f64>, f64);
+
+/// Constructed hard cases.
+pub fn hard_cases() -> Vec<HardCase> {
     let mut out = Vec::new();
     // Stiff non-normal, eigenvalues −50, −0.1, +0.2: F = S Λ S⁻¹ (rounded to double; the
     // reference is computed for the rounded F).
@@ -376,7 +383,13 @@ pub fn hard_cases() -> Vec<(String, usize, Vec<f64>, Vec<f64>, f64)> {
         let f = &s * &lam * &sinv;
         let g = mat(&[vec![1.0], vec![0.5], vec![-1.0]]);
         let w = gqgt(&g, &mat(&[vec![0.04]]));
-        out.push(("stiff_mixed3_T1".to_string(), 3, row_major(&f), row_major(&w), 1.0));
+        out.push((
+            "stiff_mixed3_T1".to_string(),
+            3,
+            row_major(&f),
+            row_major(&w),
+            1.0,
+        ));
     }
     // Upper-triangular stiff and unstable, strongly non-normal.
     {
@@ -386,9 +399,20 @@ pub fn hard_cases() -> Vec<(String, usize, Vec<f64>, Vec<f64>, f64)> {
             vec![0.0, 0.0, -1.0, 5.0],
             vec![0.0, 0.0, 0.0, 0.2],
         ]);
-        let g = mat(&[vec![0.0, 1.0], vec![1.0, 0.0], vec![0.0, 0.0], vec![0.3, 0.2]]);
+        let g = mat(&[
+            vec![0.0, 1.0],
+            vec![1.0, 0.0],
+            vec![0.0, 0.0],
+            vec![0.3, 0.2],
+        ]);
         let w = gqgt(&g, &mat(&[vec![1.0, 0.0], vec![0.0, 0.25]]));
-        out.push(("stiff_unstable_tri4_T1".to_string(), 4, row_major(&f), row_major(&w), 1.0));
+        out.push((
+            "stiff_unstable_tri4_T1".to_string(),
+            4,
+            row_major(&f),
+            row_major(&w),
+            1.0,
+        ));
     }
     // Unstable with complex eigenvalues 0.3 ± 1.41i and 0.8, growth e^8 over the step.
     {
@@ -399,7 +423,13 @@ pub fn hard_cases() -> Vec<(String, usize, Vec<f64>, Vec<f64>, f64)> {
         ]);
         let g = mat(&[vec![0.0], vec![0.0], vec![1.0]]);
         let w = gqgt(&g, &mat(&[vec![2.0]]));
-        out.push(("unstable3_T10".to_string(), 3, row_major(&f), row_major(&w), 10.0));
+        out.push((
+            "unstable3_T10".to_string(),
+            3,
+            row_major(&f),
+            row_major(&w),
+            10.0,
+        ));
     }
     // Schuler loop at T = 5000 s (‖FT‖₁ = 4.9e4), MEMS-like noise.
     {
@@ -411,7 +441,13 @@ pub fn hard_cases() -> Vec<(String, usize, Vec<f64>, Vec<f64>, f64)> {
         ]);
         let g = mat(&[vec![0.0, 0.0], vec![1.0, 0.0], vec![0.0, 1.0]]);
         let w = gqgt(&g, &mat(&[vec![2.5e-5, 0.0], vec![0.0, 8.5e-10]]));
-        out.push(("schuler_T5000".to_string(), 3, row_major(&f), row_major(&w), 5000.0));
+        out.push((
+            "schuler_T5000".to_string(),
+            3,
+            row_major(&f),
+            row_major(&w),
+            5000.0,
+        ));
     }
     // Rank-deficient 10×10: a 4-dimensional controllable subspace hidden by a dense similarity
     // (Qd has rank 4 up to rounding, with no structural zeros).
@@ -442,11 +478,16 @@ pub fn hard_cases() -> Vec<(String, usize, Vec<f64>, Vec<f64>, f64)> {
         }
         let g = &s * &g1;
         let w = gqgt(&g, &Mat::<f64>::identity(2, 2));
-        out.push(("rank4_dense10_T2".to_string(), n, row_major(&f), row_major(&w), 2.0));
+        out.push((
+            "rank4_dense10_T2".to_string(),
+            n,
+            row_major(&f),
+            row_major(&w),
+            2.0,
+        ));
     }
     out
 }
-
 
 // ------------------------------------------------------------------------------------------------
 // Model builders shared with tests/propagation.rs
@@ -528,19 +569,41 @@ fn golden_cases_meet_reference_accuracy() {
         let dm = step0(&m, c.T, QdMethod::Exact);
         assert!(dm.is_constant());
         assert_eq!(dm.report().method, QdMethod::Exact);
-        assert!(matches!(dm.report().paths[..], [ExactPath::Doubling { .. }]));
+        assert!(matches!(
+            dm.report().paths[..],
+            [ExactPath::Doubling { .. }]
+        ));
         let s = dm.step(0);
         let (phi_ref, qd_ref) = (mat(&c.Phi), mat(&c.Qd));
         let e_phi = normrel(s.phi.as_ref(), phi_ref.as_ref());
         let e_qd = covrel(s.qd.as_ref(), qd_ref.as_ref());
         assert!(e_phi <= 1e-14, "{}: Φ normrel {e_phi:e}", c.name);
         assert!(e_qd <= 1e-12, "{}: Qd covrel {e_qd:e}", c.name);
-        assert_eq!(zero_abs(s.phi.as_ref(), phi_ref.as_ref()), 0.0, "{}: Φ zeros", c.name);
-        assert_eq!(zero_abs(s.qd.as_ref(), qd_ref.as_ref()), 0.0, "{}: Qd zeros", c.name);
+        assert_eq!(
+            zero_abs(s.phi.as_ref(), phi_ref.as_ref()),
+            0.0,
+            "{}: Φ zeros",
+            c.name
+        );
+        assert_eq!(
+            zero_abs(s.qd.as_ref(), qd_ref.as_ref()),
+            0.0,
+            "{}: Qd zeros",
+            c.name
+        );
         assert!(is_exactly_symmetric(&s.qd), "{}", c.name);
         let llt = &s.factor * s.factor.transpose();
-        assert!(covrel(llt.as_ref(), qd_ref.as_ref()) <= 1e-12, "{}: L Lᵀ", c.name);
-        assert_eq!(zero_abs(llt.as_ref(), qd_ref.as_ref()), 0.0, "{}: L zeros", c.name);
+        assert!(
+            covrel(llt.as_ref(), qd_ref.as_ref()) <= 1e-12,
+            "{}: L Lᵀ",
+            c.name
+        );
+        assert_eq!(
+            zero_abs(llt.as_ref(), qd_ref.as_ref()),
+            0.0,
+            "{}: L zeros",
+            c.name
+        );
         // The golden W is G Q Gᵀ as the reference computed it; the direct entry points agree.
         let w = mat(&c.W);
         let (phi2, qd2, _) = exact_qd(mat(&c.F).as_ref(), w.as_ref(), c.T, ExactChoice::Auto);
@@ -548,20 +611,32 @@ fn golden_cases_meet_reference_accuracy() {
         assert!(covrel(qd2.as_ref(), qd_ref.as_ref()) <= 1e-12);
         // Van Loan is fine on these non-stiff cases too (it is kept for comparisons).
         let qd_vl = van_loan_qd(mat(&c.F).as_ref(), w.as_ref(), c.T);
-        assert!(covrel(qd_vl.as_ref(), qd_ref.as_ref()) <= 1e-12, "{}: Van Loan", c.name);
+        assert!(
+            covrel(qd_vl.as_ref(), qd_ref.as_ref()) <= 1e-12,
+            "{}: Van Loan",
+            c.name
+        );
         worst = (worst.0.max(e_phi), worst.1.max(e_qd));
     }
-    println!("golden: worst Φ normrel {:.2e}, worst Qd covrel {:.2e}", worst.0, worst.1);
+    println!(
+        "golden: worst Φ normrel {:.2e}, worst Qd covrel {:.2e}",
+        worst.0, worst.1
+    );
 }
 
 #[test]
 fn double_double_reference_reproduces_golden() {
     for c in golden() {
-        let (phi_r, qd_r) = dd::discretize(c.n, &row_major(&mat(&c.F)), &row_major(&mat(&c.W)), c.T);
+        let (phi_r, qd_r) =
+            dd::discretize(c.n, &row_major(&mat(&c.F)), &row_major(&mat(&c.W)), c.T);
         let e_phi = normrel(mat_rm(c.n, c.n, &phi_r).as_ref(), mat(&c.Phi).as_ref());
         let e_qd = covrel(mat_rm(c.n, c.n, &qd_r).as_ref(), mat(&c.Qd).as_ref());
         // The golden values are correctly rounded: the reference must agree to rounding.
-        assert!(e_phi <= 4e-16 && e_qd <= 4e-16, "{}: {e_phi:e} {e_qd:e}", c.name);
+        assert!(
+            e_phi <= 4e-16 && e_qd <= 4e-16,
+            "{}: {e_phi:e} {e_qd:e}",
+            c.name
+        );
     }
 }
 
@@ -572,19 +647,31 @@ fn hard_cases_match_double_double_reference() {
         let (phi_r, qd_r) = (mat_rm(n, n, &phi_r), mat_rm(n, n, &qd_r));
         let (fm, wm) = (mat_rm(n, n, &f), mat_rm(n, n, &w));
         // Through the model: G = I, Q = W.
-        let m = model(fm.clone(), Mat::identity(n, n), wm.clone(), Mat::zeros(n, n));
+        let m = model(
+            fm.clone(),
+            Mat::identity(n, n),
+            wm.clone(),
+            Mat::zeros(n, n),
+        );
         let dm = step0(&m, t, QdMethod::Exact);
         let s = dm.step(0);
         let e_phi = normrel(s.phi.as_ref(), phi_r.as_ref());
         let e_qd = covrel(s.qd.as_ref(), qd_r.as_ref());
         // expm of the badly scaled 5000 s Schuler step is the one place where Padé rounding
         // shows (the reference implementation reports 1.4e-13 there); elsewhere 1e-14.
-        let phi_bound = if name == "schuler_T5000" { 2e-13 } else { 1e-14 };
+        let phi_bound = if name == "schuler_T5000" {
+            2e-13
+        } else {
+            1e-14
+        };
         assert!(e_phi <= phi_bound, "{name}: Φ normrel {e_phi:e}");
         assert!(e_qd <= 1e-13, "{name}: Qd covrel {e_qd:e}");
         let llt = &s.factor * s.factor.transpose();
         assert!(covrel(llt.as_ref(), qd_r.as_ref()) <= 1e-13, "{name}: L Lᵀ");
-        println!("{name:24} Φ {e_phi:.2e}  Qd {e_qd:.2e}  {:?}", dm.report().paths);
+        println!(
+            "{name:24} Φ {e_phi:.2e}  Qd {e_qd:.2e}  {:?}",
+            dm.report().paths
+        );
     }
 }
 
@@ -628,9 +715,17 @@ fn book_examples_4_21_to_4_23() {
     assert!(covrel(taylor.step(0).qd.as_ref(), want.as_ref()) <= 2e-16);
     // The free functions agree.
     let w = mat(&[vec![0.0, 0.0], vec![0.0, 0.01]]);
-    assert_eq!(row_major(&first_order_qd(w.as_ref(), 1.0)), vec![0.0, 0.0, 0.0, 0.01]);
+    assert_eq!(
+        row_major(&first_order_qd(w.as_ref(), 1.0)),
+        vec![0.0, 0.0, 0.0, 0.01]
+    );
     let fm = mat(&[vec![0.0, 1.0], vec![0.0, 0.0]]);
-    assert!(covrel(taylor_qd(fm.as_ref(), w.as_ref(), 1.0).as_ref(), want.as_ref()) <= 2e-16);
+    assert!(
+        covrel(
+            taylor_qd(fm.as_ref(), w.as_ref(), 1.0).as_ref(),
+            want.as_ref()
+        ) <= 2e-16
+    );
 }
 
 #[test]
@@ -638,7 +733,13 @@ fn example_4_20_block_triangular_phi() {
     // Position, velocity and a first-order Gauss–Markov acceleration: F = [[0,1,0],[0,0,1],[0,0,−β]]
     // is block upper-triangular and Φ has the closed form (4.105–4.106)
     // Φ = [[1, T, (βT − 1 + e^{−βT})/β²], [0, 1, (1 − e^{−βT})/β], [0, 0, e^{−βT}]].
-    for &(beta, t) in &[(0.5, 0.1), (0.5, 1.0), (0.5, 3.0), (0.05, 20.0), (2.0, 30.0)] {
+    for &(beta, t) in &[
+        (0.5, 0.1),
+        (0.5, 1.0),
+        (0.5, 3.0),
+        (0.05, 20.0),
+        (2.0, 30.0),
+    ] {
         let f = mat(&[
             vec![0.0, 1.0, 0.0],
             vec![0.0, 0.0, 1.0],
@@ -651,13 +752,21 @@ fn example_4_20_block_triangular_phi() {
             vec![0.0, 0.0, e],
         ]);
         let got = expm((&f * faer::Scale(t)).as_ref());
-        assert!(normrel(got.as_ref(), want.as_ref()) <= 1e-14, "β = {beta}, T = {t}");
+        assert!(
+            normrel(got.as_ref(), want.as_ref()) <= 1e-14,
+            "β = {beta}, T = {t}"
+        );
         assert_eq!(got[(1, 0)], 0.0);
         assert_eq!(got[(2, 0)], 0.0);
         assert_eq!(got[(2, 1)], 0.0);
     }
     // General 2×2 block triangle [[a, c], [0, b]]: Φ₁₂ = c (e^{bT} − e^{aT})/(b − a).
-    for &(a, b, c) in &[(-1.0, 0.5, 2.0), (-50.0, 0.1, 30.0), (0.3, 0.3, -1.5), (-2.0, -2.0 + 1e-9, 1.0)] {
+    for &(a, b, c) in &[
+        (-1.0, 0.5, 2.0),
+        (-50.0, 0.1, 30.0),
+        (0.3, 0.3, -1.5),
+        (-2.0, -2.0 + 1e-9, 1.0),
+    ] {
         let t = 1.0;
         let f = mat(&[vec![a, c], vec![0.0, b]]);
         let phi12 = if a == b {
@@ -669,7 +778,10 @@ fn example_4_20_block_triangular_phi() {
         };
         let want = mat(&[vec![(a * t).exp(), phi12], vec![0.0, (b * t).exp()]]);
         let got = expm((&f * faer::Scale(t)).as_ref());
-        assert!(normrel(got.as_ref(), want.as_ref()) <= 1e-15, "a = {a}, b = {b}");
+        assert!(
+            normrel(got.as_ref(), want.as_ref()) <= 1e-15,
+            "a = {a}, b = {b}"
+        );
     }
 }
 
@@ -677,7 +789,12 @@ fn example_4_20_block_triangular_phi() {
 fn building_block_closed_forms() {
     // Random walk: Qd = q T.
     for &t in &[0.01, 1.0, 1e4] {
-        let m = model(mat(&[vec![0.0]]), mat(&[vec![1.0]]), mat(&[vec![0.3]]), mat(&[vec![0.0]]));
+        let m = model(
+            mat(&[vec![0.0]]),
+            mat(&[vec![1.0]]),
+            mat(&[vec![0.3]]),
+            mat(&[vec![0.0]]),
+        );
         let s = step0(&m, t, QdMethod::Exact);
         assert_eq!(s.step(0).phi[(0, 0)], 1.0);
         assert!((s.step(0).qd[(0, 0)] / (0.3 * t) - 1.0).abs() <= 2e-16);
@@ -686,22 +803,36 @@ fn building_block_closed_forms() {
     for &(tau, t) in &[(60.0, 0.01), (60.0, 1.0), (60.0, 600.0), (2.0, 1000.0)] {
         let beta = 1.0 / tau;
         let q = 2.0 * beta * 0.25;
-        let m = model(mat(&[vec![-beta]]), mat(&[vec![1.0]]), mat(&[vec![q]]), mat(&[vec![0.0]]));
+        let m = model(
+            mat(&[vec![-beta]]),
+            mat(&[vec![1.0]]),
+            mat(&[vec![q]]),
+            mat(&[vec![0.0]]),
+        );
         let s = step0(&m, t, QdMethod::Exact);
         let want_qd = -q / (2.0 * beta) * (-2.0 * beta * t).exp_m1();
         assert!((s.step(0).phi[(0, 0)] / (-beta * t).exp() - 1.0).abs() <= 2.3e-16);
-        assert!((s.step(0).qd[(0, 0)] / want_qd - 1.0).abs() <= 1e-15, "τ {tau} T {t}");
+        assert!(
+            (s.step(0).qd[(0, 0)] / want_qd - 1.0).abs() <= 1e-15,
+            "τ {tau} T {t}"
+        );
     }
     // Double integrator: q [[T³/3, T²/2], [T²/2, T]] from T = 1e-3 to 1e3.
     for &t in &[1e-3, 0.7, 100.0, 1e3] {
         let f = mat(&[vec![0.0, 1.0], vec![0.0, 0.0]]);
-        let m = model(f, mat(&[vec![0.0], vec![1.0]]), mat(&[vec![2.0]]), Mat::zeros(2, 2));
+        let m = model(
+            f,
+            mat(&[vec![0.0], vec![1.0]]),
+            mat(&[vec![2.0]]),
+            Mat::zeros(2, 2),
+        );
         let s = step0(&m, t, QdMethod::Exact);
-        let want = mat(&[
-            vec![t * t * t / 3.0, t * t / 2.0],
-            vec![t * t / 2.0, t],
-        ]) * faer::Scale(2.0);
-        assert!(covrel(s.step(0).qd.as_ref(), want.as_ref()) <= 1e-15, "T {t}");
+        let want =
+            mat(&[vec![t * t * t / 3.0, t * t / 2.0], vec![t * t / 2.0, t]]) * faer::Scale(2.0);
+        assert!(
+            covrel(s.step(0).qd.as_ref(), want.as_ref()) <= 1e-15,
+            "T {t}"
+        );
     }
 }
 
@@ -718,7 +849,10 @@ fn taylor_qd_misses_gyro_to_position_term_of_the_ins_at_60s() {
     let xx = exact.step(0).qd[(0, 0)];
     // Leading terms: q_a T³/3 + g² q_g T⁵/20 (Schuler corrections are O(ω²T²) ≈ 6e-3).
     let lead = q_a * t.powi(3) / 3.0 + 9.81f64.powi(2) * q_g * t.powi(5) / 20.0;
-    assert!((xx / lead - 1.0).abs() < 0.01, "exact {xx:e} vs leading {lead:e}");
+    assert!(
+        (xx / lead - 1.0).abs() < 0.01,
+        "exact {xx:e} vs leading {lead:e}"
+    );
     let xx_taylor = taylor.step(0).qd[(0, 0)];
     let rel = (xx_taylor - xx).abs() / xx;
     assert!(rel > 0.99, "Taylor position variance is only {rel:.3} off");
@@ -739,11 +873,20 @@ fn taylor_qd_misses_gyro_to_position_term_of_the_ins_at_60s() {
 #[test]
 fn taylor_indefinite_qd_is_reported_and_sampled_from_its_positive_part() {
     // GM with βT = 10: the truncated series 1 − βT + (2/3)(βT)² − (1/3)(βT)³ is negative.
-    let m = model(mat(&[vec![-10.0]]), mat(&[vec![1.0]]), mat(&[vec![1.0]]), mat(&[vec![0.0]]));
+    let m = model(
+        mat(&[vec![-10.0]]),
+        mat(&[vec![1.0]]),
+        mat(&[vec![1.0]]),
+        mat(&[vec![0.0]]),
+    );
     let dm = step0(&m, 1.0, QdMethod::Taylor);
     assert!(dm.step(0).qd[(0, 0)] < 0.0);
     assert_eq!(dm.step(0).factor[(0, 0)], 0.0);
-    assert!(dm.report().description.contains("positive part"), "{}", dm.report().description);
+    assert!(
+        dm.report().description.contains("positive part"),
+        "{}",
+        dm.report().description
+    );
 }
 
 // ------------------------------------------------------------------------------------------------
@@ -759,8 +902,18 @@ fn structural_zeros_are_exact() {
         vec![0.0, 1.0 / 6.378e6, 0.0, 0.0],
         vec![0.0; 4],
     ]);
-    let g = mat(&[vec![0.0, 0.0], vec![1.0, 0.0], vec![0.0, 1.0], vec![0.0, 0.0]]);
-    let m = model(f, g, diag(&[2.5e-5, 8.5e-10]), diag(&[1.0, 0.01, 1e-6, 0.0]));
+    let g = mat(&[
+        vec![0.0, 0.0],
+        vec![1.0, 0.0],
+        vec![0.0, 1.0],
+        vec![0.0, 0.0],
+    ]);
+    let m = model(
+        f,
+        g,
+        diag(&[2.5e-5, 8.5e-10]),
+        diag(&[1.0, 0.01, 1e-6, 0.0]),
+    );
     for &t in &[1.0, 60.0, 600.0] {
         let s = step0(&m, t, QdMethod::Exact);
         let st = s.step(0);
@@ -832,15 +985,23 @@ fn structure_of_an_integrator_chain() {
         assert!(!s.qd_nonzero(i, 3));
     }
     let p = s.covariance_pattern(diag(&[0.0, 0.0, 0.0, 1.0]).as_ref());
-    assert!(p[3 * 4 + 3] && !p[3 * 4 + 0] && p[0]);
+    assert!(p[3 * 4 + 3] && !p[3 * 4] && p[0]);
 }
 
 #[test]
 fn psd_factor_of_rank_deficient_10x10() {
-    let (_, n, f, w, t) = hard_cases().into_iter().find(|c| c.0 == "rank4_dense10_T2").unwrap();
+    let (_, n, f, w, t) = hard_cases()
+        .into_iter()
+        .find(|c| c.0 == "rank4_dense10_T2")
+        .unwrap();
     let (_, qd_r) = dd::discretize(n, &f, &w, t);
     let qd_r = mat_rm(n, n, &qd_r);
-    let (_, qd, _) = exact_qd(mat_rm(n, n, &f).as_ref(), mat_rm(n, n, &w).as_ref(), t, ExactChoice::Auto);
+    let (_, qd, _) = exact_qd(
+        mat_rm(n, n, &f).as_ref(),
+        mat_rm(n, n, &w).as_ref(),
+        t,
+        ExactChoice::Auto,
+    );
     let l = psd_factor(qd.as_ref()).expect("semi-definite Qd factors");
     let llt = &l * l.transpose();
     assert!(covrel(llt.as_ref(), qd_r.as_ref()) <= 1e-13);
@@ -889,7 +1050,12 @@ fn known_input_is_held_at_the_evaluation_points() {
         phase_rad: 0.3,
         offset: 0.2,
     };
-    let mut p = parts(f.clone(), mat(&[vec![0.0], vec![1.0]]), mat(&[vec![0.1]]), Mat::zeros(2, 2));
+    let mut p = parts(
+        f.clone(),
+        mat(&[vec![0.0], vec![1.0]]),
+        mat(&[vec![0.1]]),
+        Mat::zeros(2, 2),
+    );
     p.input = Some(KnownInput {
         b: b.clone(),
         u: vec![u.clone()],
@@ -897,7 +1063,12 @@ fn known_input_is_held_at_the_evaluation_points() {
     });
     let m = LinearModel::new(p).unwrap();
     let dt = 0.5;
-    for &(eval, subs) in &[(Evaluate::Left, 1), (Evaluate::Midpoint, 1), (Evaluate::Left, 4), (Evaluate::Midpoint, 3)] {
+    for &(eval, subs) in &[
+        (Evaluate::Left, 1),
+        (Evaluate::Midpoint, 1),
+        (Evaluate::Left, 4),
+        (Evaluate::Midpoint, 3),
+    ] {
         let grid = TimeGrid::new(dt, 5.0, eval, subs).unwrap();
         let dm = DiscreteModel::new(&m, &grid, QdMethod::Exact).unwrap();
         assert!(dm.is_constant());
@@ -916,7 +1087,10 @@ fn known_input_is_held_at_the_evaluation_points() {
             }
             let got = dm.input(k).unwrap();
             for r in 0..2 {
-                assert!((got[r] - g[r]).abs() <= 1e-15 * g[r].abs().max(1e-3), "{eval:?} {subs} k {k}");
+                assert!(
+                    (got[r] - g[r]).abs() <= 1e-15 * g[r].abs().max(1e-3),
+                    "{eval:?} {subs} k {k}"
+                );
             }
         }
     }
@@ -1003,7 +1177,12 @@ fn tv_errors(m: &LinearModel, eval: Evaluate, ms: &[usize]) -> Vec<(f64, f64, f6
 /// the driven states, so Qd (not only Φ) depends on the evaluation rule.
 fn varying_oscillator() -> LinearModel {
     let f = mat(&[vec![0.0, 1.0], vec![-1.0, -0.4]]);
-    let mut p = parts(f, mat(&[vec![0.0], vec![1.0]]), mat(&[vec![0.5]]), diag(&[1.0, 0.5]));
+    let mut p = parts(
+        f,
+        mat(&[vec![0.0], vec![1.0]]),
+        mat(&[vec![0.5]]),
+        diag(&[1.0, 0.5]),
+    );
     p.f_varying = vec![VaryingEntry {
         row: 1,
         col: 0,
@@ -1033,7 +1212,11 @@ fn time_varying_convergence_order_left_and_midpoint() {
                 ("osc Qd", osc[i].1 / osc[i + 1].1),
             ];
             for (what, r) in ratios {
-                println!("{eval:?} m = {} → {}: {what} ratio {r:.3}", ms[i], ms[i + 1]);
+                println!(
+                    "{eval:?} m = {} → {}: {what} ratio {r:.3}",
+                    ms[i],
+                    ms[i + 1]
+                );
                 assert!((r / order - 1.0).abs() < 0.1, "{eval:?} {what} ratio {r}");
             }
         }
@@ -1043,7 +1226,11 @@ fn time_varying_convergence_order_left_and_midpoint() {
     let m = example_4_18();
     let qd_of = |eval, subs| {
         let grid = TimeGrid::new(1.0, 5.0, eval, subs).unwrap();
-        DiscreteModel::new(&m, &grid, QdMethod::Exact).unwrap().step(3).qd.clone()
+        DiscreteModel::new(&m, &grid, QdMethod::Exact)
+            .unwrap()
+            .step(3)
+            .qd
+            .clone()
     };
     let (a, b) = (qd_of(Evaluate::Left, 1), qd_of(Evaluate::Midpoint, 64));
     assert!(covrel(a.as_ref(), b.as_ref()) < 1e-14);
@@ -1062,15 +1249,27 @@ fn report_names_the_path() {
         panic!("{:?}", dm.report().paths)
     };
     assert!(levels > 0);
-    assert!(dm.report().description.contains("doublings"), "{}", dm.report().description);
+    assert!(
+        dm.report().description.contains("doublings"),
+        "{}",
+        dm.report().description
+    );
     let small = step0(&m, 0.01, QdMethod::Exact);
-    assert_eq!(small.report().paths, vec![ExactPath::Doubling { levels: 0 }]);
+    assert_eq!(
+        small.report().paths,
+        vec![ExactPath::Doubling { levels: 0 }]
+    );
     assert!(step0(&m, 1.0, QdMethod::Taylor).report().paths.is_empty());
 }
 
 #[test]
 fn overflowing_step_is_a_numerical_error() {
-    let m = model(mat(&[vec![800.0]]), mat(&[vec![1.0]]), mat(&[vec![1.0]]), mat(&[vec![0.0]]));
+    let m = model(
+        mat(&[vec![800.0]]),
+        mat(&[vec![1.0]]),
+        mat(&[vec![1.0]]),
+        mat(&[vec![0.0]]),
+    );
     let e = DiscreteModel::new(&m, &lti_grid(1.0, 1), QdMethod::Exact).unwrap_err();
     assert!(e.reason.contains("not finite"), "{e}");
 }

@@ -9,9 +9,7 @@ use truthsim::propagate::{
     steady_state, transition,
 };
 
-use crate::discretization::{
-    Lcg, diag, example_4_18, lti_grid, mat, model, parts, schuler_f,
-};
+use crate::discretization::{Lcg, diag, example_4_18, lti_grid, mat, model, parts, schuler_f};
 
 fn discretize(m: &LinearModel, grid: &TimeGrid) -> DiscreteModel {
     DiscreteModel::new(m, grid, QdMethod::Exact).expect("discretizes")
@@ -55,7 +53,12 @@ fn random_constant_keeps_p0() {
     let mut rng = Lcg::new(3);
     let a = Mat::from_fn(3, 3, |_, _| rng.next());
     let p0 = &a * a.transpose();
-    let m = model(Mat::zeros(3, 3), Mat::zeros(3, 1), mat(&[vec![0.0]]), p0.clone());
+    let m = model(
+        Mat::zeros(3, 3),
+        Mat::zeros(3, 1),
+        mat(&[vec![0.0]]),
+        p0.clone(),
+    );
     let grid = lti_grid(0.5, 200);
     let dm = discretize(&m, &grid);
     let an = propagate(&m, &grid, &dm);
@@ -71,7 +74,12 @@ fn random_walk_variance_grows_linearly() {
     // ARW 4.0 deg/√hr → σ = 4/60 deg/√s, PSD (4/60)² deg²/s; constant + random walk (Ex. 4.17).
     let q = (4.0f64 / 60.0).powi(2);
     let p0 = 0.3;
-    let m = model(mat(&[vec![0.0]]), mat(&[vec![1.0]]), mat(&[vec![q]]), mat(&[vec![p0]]));
+    let m = model(
+        mat(&[vec![0.0]]),
+        mat(&[vec![1.0]]),
+        mat(&[vec![q]]),
+        mat(&[vec![p0]]),
+    );
     let grid = lti_grid(0.01, 5000);
     let an = propagate(&m, &grid, &discretize(&m, &grid));
     let ode = continuous_on_grid(&m, &grid, tight()).unwrap();
@@ -91,7 +99,12 @@ fn gauss_markov_transient_and_steady_state() {
     for &(tau, p0, dt) in &[(60.0, 2.0, 1.0), (60.0, 0.0, 0.01), (5.0, 10.0, 0.5)] {
         let beta = 1.0 / tau;
         let q = 2.0 * beta * 0.25; // P∞ = 0.25
-        let m = model(mat(&[vec![-beta]]), mat(&[vec![1.0]]), mat(&[vec![q]]), mat(&[vec![p0]]));
+        let m = model(
+            mat(&[vec![-beta]]),
+            mat(&[vec![1.0]]),
+            mat(&[vec![q]]),
+            mat(&[vec![p0]]),
+        );
         let steps = (5.0 * tau / dt) as usize;
         let grid = lti_grid(dt, steps);
         let an = propagate(&m, &grid, &discretize(&m, &grid));
@@ -102,7 +115,10 @@ fn gauss_markov_transient_and_steady_state() {
             let want = p_inf + (p0 - p_inf) * (-2.0 * beta * t).exp();
             let bound = (1e-15 + (k as f64) * f64::EPSILON) * want.max(p_inf);
             assert!((an.cov[k][(0, 0)] - want).abs() <= bound, "τ {tau} k {k}");
-            assert!((ode.cov[k][(0, 0)] - want).abs() <= 1e-10 * want.max(p_inf), "τ {tau} k {k}");
+            assert!(
+                (ode.cov[k][(0, 0)] - want).abs() <= 1e-10 * want.max(p_inf),
+                "τ {tau} k {k}"
+            );
         }
         let ss = steady_state(&m).unwrap();
         assert!((ss[(0, 0)] / p_inf - 1.0).abs() <= 1e-15);
@@ -113,12 +129,18 @@ fn gauss_markov_transient_and_steady_state() {
 fn book_example_double_integrator_covariance() {
     // P_k = Σ Φ^j Qd Φ^jᵀ = q [[t³/3, t²/2], [t²/2, t]] exactly for the double integrator.
     let f = mat(&[vec![0.0, 1.0], vec![0.0, 0.0]]);
-    let m = model(f, mat(&[vec![0.0], vec![1.0]]), mat(&[vec![0.01]]), Mat::zeros(2, 2));
+    let m = model(
+        f,
+        mat(&[vec![0.0], vec![1.0]]),
+        mat(&[vec![0.01]]),
+        Mat::zeros(2, 2),
+    );
     let grid = lti_grid(1.0, 100);
     let an = propagate(&m, &grid, &discretize(&m, &grid));
     for k in [1usize, 2, 10, 100] {
         let t = k as f64;
-        let want = mat(&[vec![t * t * t / 3.0, t * t / 2.0], vec![t * t / 2.0, t]]) * faer::Scale(0.01);
+        let want =
+            mat(&[vec![t * t * t / 3.0, t * t / 2.0], vec![t * t / 2.0, t]]) * faer::Scale(0.01);
         assert!(covrel(an.cov[k].as_ref(), want.as_ref()) <= 1e-13, "k {k}");
     }
 }
@@ -139,10 +161,17 @@ fn schuler_period_of_an_initial_tilt() {
     for k in (0..=2000).step_by(50) {
         let t = grid.time(k);
         let (c, s) = ((omega * t).cos(), (omega * t).sin());
-        let want = [-g0 * phi0 * (1.0 - c) / (omega * omega), -g0 * phi0 * s / omega, phi0 * c];
+        let want = [
+            -g0 * phi0 * (1.0 - c) / (omega * omega),
+            -g0 * phi0 * s / omega,
+            phi0 * c,
+        ];
         let scale = [2.0 * g0 * phi0 / (omega * omega), g0 * phi0 / omega, phi0];
         for i in 0..3 {
-            assert!((an.mean[k][i] - want[i]).abs() <= 1e-12 * scale[i], "k {k} state {i}");
+            assert!(
+                (an.mean[k][i] - want[i]).abs() <= 1e-12 * scale[i],
+                "k {k} state {i}"
+            );
         }
     }
     // The period from the tilt's upward zero crossings.
@@ -155,8 +184,12 @@ fn schuler_period_of_an_initial_tilt() {
         })
         .collect();
     assert!(crossings.len() >= 3);
-    let period_min = (crossings[crossings.len() - 1] - crossings[0]) / (crossings.len() - 1) as f64 / 60.0;
-    assert!((period_min - 84.39).abs() < 0.05, "Schuler period {period_min} min");
+    let period_min =
+        (crossings[crossings.len() - 1] - crossings[0]) / (crossings.len() - 1) as f64 / 60.0;
+    assert!(
+        (period_min - 84.39).abs() < 0.05,
+        "Schuler period {period_min} min"
+    );
     assert!((period_min * 60.0 / (std::f64::consts::TAU / omega) - 1.0).abs() < 1e-4);
 }
 
@@ -182,7 +215,10 @@ fn known_input_moves_the_mean() {
         assert!((an.mean[k][1] - 0.5 * t).abs() <= 1e-13 * (0.5 * t).max(1.0));
     }
     let (cov_gap, mean_gap) = route_gap(&an, &ode);
-    assert!(cov_gap <= 1e-9 && mean_gap <= 1e-9, "{cov_gap:e} {mean_gap:e}");
+    assert!(
+        cov_gap <= 1e-9 && mean_gap <= 1e-9,
+        "{cov_gap:e} {mean_gap:e}"
+    );
 }
 
 // ------------------------------------------------------------------------------------------------
@@ -195,7 +231,12 @@ fn chapter_models() -> Vec<(&'static str, LinearModel, f64, usize)> {
     let di = mat(&[vec![0.0, 1.0], vec![0.0, 0.0]]);
     out.push((
         "double_integrator",
-        model(di, mat(&[vec![0.0], vec![1.0]]), mat(&[vec![0.01]]), diag(&[1.0, 0.1])),
+        model(
+            di,
+            mat(&[vec![0.0], vec![1.0]]),
+            mat(&[vec![0.01]]),
+            diag(&[1.0, 0.1]),
+        ),
         1.0,
         50,
     ));
@@ -214,7 +255,12 @@ fn chapter_models() -> Vec<(&'static str, LinearModel, f64, usize)> {
     let gi = mat(&[vec![0.0, 0.0], vec![1.0, 0.0], vec![0.0, 1.0]]);
     out.push((
         "schuler_ins",
-        model(schuler_f(), gi, diag(&[2.5e-5, 8.5e-10]), diag(&[100.0, 0.01, 1e-8])),
+        model(
+            schuler_f(),
+            gi,
+            diag(&[2.5e-5, 8.5e-10]),
+            diag(&[100.0, 0.01, 1e-8]),
+        ),
         10.0,
         1000,
     ));
@@ -224,10 +270,20 @@ fn chapter_models() -> Vec<(&'static str, LinearModel, f64, usize)> {
         vec![0.0, 1.0 / 6.378e6, 0.0, 0.0],
         vec![0.0; 4],
     ]);
-    let g16 = mat(&[vec![0.0, 0.0], vec![1.0, 0.0], vec![0.0, 1.0], vec![0.0, 0.0]]);
+    let g16 = mat(&[
+        vec![0.0, 0.0],
+        vec![1.0, 0.0],
+        vec![0.0, 1.0],
+        vec![0.0, 0.0],
+    ]);
     out.push((
         "ex4_16_bias",
-        model(f16, g16, diag(&[2.5e-5, 8.5e-10]), diag(&[1.0, 0.01, 1e-6, 4e-4])),
+        model(
+            f16,
+            g16,
+            diag(&[2.5e-5, 8.5e-10]),
+            diag(&[1.0, 0.01, 1e-6, 4e-4]),
+        ),
         1.0,
         600,
     ));
@@ -238,7 +294,12 @@ fn chapter_models() -> Vec<(&'static str, LinearModel, f64, usize)> {
     ]);
     out.push((
         "ex4_17_rw_bias",
-        model(f17, mat(&[vec![0.0], vec![0.0], vec![1.0]]), mat(&[vec![1e-6]]), diag(&[4.0, 0.25, 1e-4])),
+        model(
+            f17,
+            mat(&[vec![0.0], vec![0.0], vec![1.0]]),
+            mat(&[vec![1e-6]]),
+            diag(&[4.0, 0.25, 1e-4]),
+        ),
         0.1,
         1000,
     ));
@@ -258,7 +319,15 @@ fn discrete_and_continuous_routes_agree_on_the_chapter_models() {
         assert!(cov_gap <= 1e-9, "{name}: {cov_gap:e}");
         assert!(mean_gap <= 1e-9, "{name}: {mean_gap:e}");
         // And tolerance-proportional: a 100× looser ODE is further away.
-        let loose = continuous_on_grid(&m, &grid, OdeOptions { rtol: 1e-7, ..tight() }).unwrap();
+        let loose = continuous_on_grid(
+            &m,
+            &grid,
+            OdeOptions {
+                rtol: 1e-7,
+                ..tight()
+            },
+        )
+        .unwrap();
         assert!(route_gap(&an, &loose).0 <= 1e-5, "{name}");
     }
 }
@@ -279,7 +348,10 @@ fn time_varying_discrete_route_converges_to_the_continuous_one() {
         }
         for w in errs.windows(2) {
             let r = w[0] / w[1];
-            assert!((r / order - 1.0).abs() < 0.1, "{eval:?}: ratio {r} ({errs:?})");
+            assert!(
+                (r / order - 1.0).abs() < 0.1,
+                "{eval:?}: ratio {r} ({errs:?})"
+            );
         }
         println!("{eval:?}: covariance gap to the ODE at m = 5..40: {errs:?}");
         if eval == Evaluate::Midpoint {
@@ -311,7 +383,8 @@ fn steady_state_solves_lyapunov_and_is_the_limit_of_the_recursion() {
         let w = m.gqgt();
         let fp = m.f0() * &p;
         let res = &fp + fp.transpose() + &w;
-        let scale = truthsim::linalg::norm_max(fp.as_ref()).max(truthsim::linalg::norm_max(w.as_ref()));
+        let scale =
+            truthsim::linalg::norm_max(fp.as_ref()).max(truthsim::linalg::norm_max(w.as_ref()));
         assert!(truthsim::linalg::norm_max(res.as_ref()) <= 1e-14 * scale);
         // Long enough for e^{2 λ_max t} ≈ 1e-30.
         let grid = lti_grid(1.0, 1200);
@@ -343,7 +416,12 @@ fn cross_covariance_is_transition_times_p() {
     // Stationary GM: Cov(x_j, x_i) = e^{−β(t_j − t_i)} P∞.
     let beta = 0.1;
     let q = 2.0 * beta;
-    let m = model(mat(&[vec![-beta]]), mat(&[vec![1.0]]), mat(&[vec![q]]), mat(&[vec![1.0]]));
+    let m = model(
+        mat(&[vec![-beta]]),
+        mat(&[vec![1.0]]),
+        mat(&[vec![q]]),
+        mat(&[vec![1.0]]),
+    );
     let grid = lti_grid(0.5, 100);
     let dm = discretize(&m, &grid);
     let an = propagate(&m, &grid, &dm);
@@ -385,13 +463,23 @@ fn long_horizon_stays_symmetric_psd_with_exact_zeros() {
         vec![0.0, 1.0 / 6.378e6, 0.0, 0.0],
         vec![0.0; 4],
     ]);
-    let g16 = mat(&[vec![0.0, 0.0], vec![1.0, 0.0], vec![0.0, 1.0], vec![0.0, 0.0]]);
-    let m = model(f16, g16, diag(&[2.5e-5, 8.5e-10]), diag(&[1.0, 0.01, 1e-6, 0.0]));
+    let g16 = mat(&[
+        vec![0.0, 0.0],
+        vec![1.0, 0.0],
+        vec![0.0, 1.0],
+        vec![0.0, 0.0],
+    ]);
+    let m = model(
+        f16,
+        g16,
+        diag(&[2.5e-5, 8.5e-10]),
+        diag(&[1.0, 0.01, 1e-6, 0.0]),
+    );
     let grid = lti_grid(1.0, 100_000);
     let dm = discretize(&m, &grid);
     let mut prop = Propagator::new(&dm, m.x0_mean(), m.p0().as_ref());
     loop {
-        if prop.epoch() % 10_000 == 0 {
+        if prop.epoch().is_multiple_of(10_000) {
             let p = prop.cov();
             for j in 0..4 {
                 assert_eq!(p[(3, j)], 0.0);
