@@ -103,7 +103,8 @@ impl DiscreteModel {
     /// step; they only refine how a known input is sampled). A time-varying model gets one step
     /// per grid step, each the chain of `grid.substeps()` sub-steps with F held at
     /// `grid.evaluate()`. A known input u is sampled at the same points (the left end or the
-    /// midpoint of each sub-step) and held over the sub-step (zero-order hold).
+    /// midpoint of each sub-step) and held over the sub-step (zero-order hold). The report lists
+    /// each distinct exact path once, in order of first use.
     ///
     /// # Errors
     /// A non-finite Φ or Qd (the model grows by more than ~e^709 over a step), or a Qd that is
@@ -380,7 +381,8 @@ fn series_converged(term: &Dense, sum: &Dense) -> bool {
                 continue;
             }
             let scale = (sum[(i, i)].abs() * sum[(j, j)].abs()).sqrt();
-            if !(t <= TOL * scale) {
+            // A NaN term (overflow) never counts as converged.
+            if t.is_nan() || t > TOL * scale {
                 return false;
             }
         }
@@ -446,9 +448,12 @@ pub(crate) fn van_loan_dense(f: &Dense, w: &Dense, t: f64, phi: &Dense) -> Dense
 /// The doubling path sums positive semi-definite terms only, so its error stays at a few units
 /// of roundoff on the covariance scale for stable, unstable, stiff, non-normal and long steps
 /// alike; Van Loan's error grows with ‖e^{−FT}‖·‖e^{FT}‖ (the product Φ·Υ₁₂ cancels e^{−FT}) and
-/// with the squarings of a 2n×2n exponential. On every reference case the doubling path is at
-/// least as accurate as Van Loan and it is cheaper (n×n instead of 2n×2n products), so
-/// [`ExactChoice::Auto`] always takes it.
+/// with the squarings of a 2n×2n exponential. Measured against 60-digit and double-double
+/// references: doubling ≤ 3e-15 covariance-scaled on every case (golden and stress); Van Loan
+/// is within 1e-15 of it on the benign cases, 10–100× worse on long Schuler steps (1.8e-14 at
+/// 60 s, 1.4e-12 at 5000 s) and garbage (6.6e4) on a stiff non-normal F. Doubling is also about
+/// twice as fast (n×n instead of 2n×2n products). So [`ExactChoice::Auto`] always takes it; no
+/// threshold on ‖FT‖ has to be tuned.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ExactChoice {
     /// The engine's choice (see above).

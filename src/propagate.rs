@@ -258,9 +258,8 @@ impl<'m> Rhs<'m> {
         }
         let (mu, pv) = y.split_at(n);
         let (dmu, dp) = dy.split_at_mut(n);
-        for i in 0..n {
-            let row = &self.f.data()[i * n..(i + 1) * n];
-            dmu[i] = row.iter().zip(mu).map(|(a, b)| a * b).sum();
+        for (d, row) in dmu.iter_mut().zip(self.f.data().chunks_exact(n)) {
+            *d = row.iter().zip(mu).map(|(a, b)| a * b).sum();
         }
         if let (Some(b), Some(inp)) = (&self.b, self.model.input()) {
             for (c, prof) in inp.u.iter().enumerate() {
@@ -602,7 +601,8 @@ pub fn lyapunov(f: MatRef<'_, f64>, w: MatRef<'_, f64>) -> Result<Mat<f64>, Nume
         .eigenvalues()
         .map_err(|e| NumericalError::new(ctx, format!("eigenvalues of F failed: {e:?}")))?;
     let worst = ev.iter().map(|z| z.re).fold(f64::NEG_INFINITY, f64::max);
-    if !(worst < -1e-12 * fnorm) {
+    // NaN real parts (failed eigensolver) count as not Hurwitz too.
+    if worst.is_nan() || worst >= -1e-12 * fnorm {
         return Err(NumericalError::new(
             ctx,
             format!(

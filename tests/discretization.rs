@@ -360,8 +360,11 @@ fn golden() -> Vec<Case> {
     g.cases
 }
 
-/// Constructed hard cases (name, n, F row-major, W row-major, T).
-pub fn hard_cases() -> Vec<(String, usize, Vec<f64>, Vec<f64>, f64)> {
+/// A constructed hard case: (name, n, F row-major, W row-major, T).
+pub type HardCase = (String, usize, Vec<f64>, Vec<f64>, f64);
+
+/// Constructed hard cases.
+pub fn hard_cases() -> Vec<HardCase> {
     let mut out = Vec::new();
     // Stiff non-normal, eigenvalues −50, −0.1, +0.2: F = S Λ S⁻¹ (rounded to double; the
     // reference is computed for the rounded F).
@@ -982,7 +985,7 @@ fn structure_of_an_integrator_chain() {
         assert!(!s.qd_nonzero(i, 3));
     }
     let p = s.covariance_pattern(diag(&[0.0, 0.0, 0.0, 1.0]).as_ref());
-    assert!(p[3 * 4 + 3] && !p[3 * 4 + 0] && p[0]);
+    assert!(p[3 * 4 + 3] && !p[3 * 4] && p[0]);
 }
 
 #[test]

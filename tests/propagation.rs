@@ -479,7 +479,7 @@ fn long_horizon_stays_symmetric_psd_with_exact_zeros() {
     let dm = discretize(&m, &grid);
     let mut prop = Propagator::new(&dm, m.x0_mean(), m.p0().as_ref());
     loop {
-        if prop.epoch() % 10_000 == 0 {
+        if prop.epoch().is_multiple_of(10_000) {
             let p = prop.cov();
             for j in 0..4 {
                 assert_eq!(p[(3, j)], 0.0);
