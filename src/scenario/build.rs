@@ -183,6 +183,32 @@ impl Ctx<'_> {
     }
 
     /// Converts a quantity into the unit `meaning` implies for a state in `state`.
+    /// [`Ctx::quantity`] for a value that must be >= 0 (a σ, a density, a PSD); a negative value
+    /// is reported as written, before conversion.
+    fn nonneg_quantity(
+        &mut self,
+        key: &str,
+        q: &Quantity,
+        state: Option<&Unit>,
+        meaning: Meaning,
+    ) -> Result<f64, InputError> {
+        finite(key, q.value)?;
+        if q.value < 0.0 {
+            return Err(err(
+                key,
+                format!(
+                    "must be >= 0, got {}{}",
+                    q.value,
+                    q.unit
+                        .as_deref()
+                        .map(|u| format!(" {u}"))
+                        .unwrap_or_default()
+                ),
+            ));
+        }
+        self.quantity(key, q, state, meaning)
+    }
+
     fn quantity(
         &mut self,
         key: &str,
@@ -218,13 +244,25 @@ impl Ctx<'_> {
             };
             err(key, format!("{e}: expected {hint}"))
         })?;
+        let shown = |u: &Unit| {
+            if u.text == "1" {
+                "(dimensionless)".to_string()
+            } else {
+                u.text.clone()
+            }
+        };
+        // A value already in the state's unit needs no note unless a PSD is derived from it.
+        let derived = matches!(meaning, Meaning::Density);
+        if from.text == to.text && !derived {
+            return Ok(v);
+        }
         let mut note = format!(
             "{key} = {} {text} → {} {}",
             fmt_num(q.value),
             fmt_num(v),
-            to.text
+            shown(&to)
         );
-        if let Meaning::Density = meaning {
+        if derived {
             note.push_str(&format!(
                 " → PSD Q = {} {}",
                 fmt_num(v * v),
@@ -627,8 +665,9 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
                 let mut p0 = Mat::zeros(n_nom, n_nom);
                 for (i, q) in s.iter().enumerate() {
                     let key = format!("model.sigma0[{i}]");
-                    let sd = cx.quantity(&key, q, all_states[i].unit.as_ref(), Meaning::Level)?;
-                    p0[(i, i)] = nonneg(&key, sd)?.powi(2);
+                    let sd =
+                        cx.nonneg_quantity(&key, q, all_states[i].unit.as_ref(), Meaning::Level)?;
+                    p0[(i, i)] = sd * sd;
                 }
                 p0
             }
@@ -944,21 +983,17 @@ fn build_block(
     ];
     let sigma0 = |cx: &mut Ctx<'_>, q: &Option<Quantity>, name: &str, u: Option<&Unit>| {
         q.as_ref()
-            .map(|q| {
-                let sd = cx.quantity(&k(name), q, u, Meaning::Level)?;
-                nonneg(&k(name), sd)
-            })
+            .map(|q| cx.nonneg_quantity(&k(name), q, u, Meaning::Level))
             .transpose()
     };
     // Noise of a block's own state in `u` (random walk, GM: the state; GM2: the rate state).
     let noise_psd = |cx: &mut Ctx<'_>, u: Option<&Unit>| -> Result<Option<f64>, InputError> {
         if let Some(q) = &b.psd {
-            let v = cx.quantity(&k("psd"), q, u, Meaning::Psd)?;
-            return nonneg(&k("psd"), v).map(Some);
+            return cx.nonneg_quantity(&k("psd"), q, u, Meaning::Psd).map(Some);
         }
         if let Some(q) = &b.density {
-            let v = cx.quantity(&k("density"), q, u, Meaning::Density)?;
-            return nonneg(&k("density"), v).map(|d| Some(d * d));
+            let d = cx.nonneg_quantity(&k("density"), q, u, Meaning::Density)?;
+            return Ok(Some(d * d));
         }
         Ok(None)
     };
@@ -1038,10 +1073,12 @@ fn build_block(
                     let s = sigma0(cx, &b.sigma, "sigma", unit)?.unwrap_or(0.0);
                     let q = 2.0 * beta * s * s;
                     cx.notes.push(format!(
-                        "{key}: stationary sigma {} with tau {} s → PSD Q = 2σ²/τ = {}",
+                        "{key}: stationary σ = {} {}, τ = {} s → PSD Q = 2σ²/τ = {} {}",
                         fmt_num(s),
+                        unit.map_or("", |u| u.text.as_str()),
                         fmt_num(1.0 / beta),
-                        fmt_num(q)
+                        fmt_num(q),
+                        unit.map_or(String::new(), |u| u.squared_per_second().text)
                     ));
                     q
                 }
@@ -1097,7 +1134,16 @@ fn build_block(
             let psd = match one_of(key, &noise_keys)? {
                 Some(0) => {
                     let s = sigma0(cx, &b.sigma, "sigma", unit)?.unwrap_or(0.0);
-                    4.0 * zeta * omega0.powi(3) * s * s
+                    let q = 4.0 * zeta * omega0.powi(3) * s * s;
+                    cx.notes.push(format!(
+                        "{key}: stationary σ = {} {}, ω₀ = {} rad/s, ζ = {} → PSD Q = 4ζω₀³σ² = {}",
+                        fmt_num(s),
+                        unit.map_or("", |u| u.text.as_str()),
+                        fmt_num(omega0),
+                        fmt_num(zeta),
+                        fmt_num(q)
+                    ));
+                    q
                 }
                 Some(_) => noise_psd(cx, rate_unit.as_ref())?.expect("one noise key is given"),
                 None => {
@@ -1361,13 +1407,13 @@ fn build_channels(
             ],
         )? {
             Some(0) => {
-                let sd = cx.quantity(
+                let sd = cx.nonneg_quantity(
                     &format!("{key}.sigma"),
                     c.sigma.as_ref().expect("checked"),
                     cu.as_ref(),
                     Meaning::Level,
                 )?;
-                nonneg(&format!("{key}.sigma"), sd)?.powi(2)
+                sd * sd
             }
             Some(_) => nonneg(&format!("{key}.variance"), c.variance.unwrap_or(0.0))?,
             None => {

@@ -379,29 +379,35 @@ fn parse_raw(text: &str) -> Result<raw::RawScenario, InputError> {
                 format!(" at line {l}, column {c}")
             })
             .unwrap_or_default();
-        InputError::at("", format!("TOML syntax error{at}: {}", e.message().trim()))
+        InputError::at(
+            "",
+            format!("TOML syntax error{at}: {}", one_line(e.message())),
+        )
     })?;
     let tree = root.clone();
     raw::RawScenario::deserialize(toml::de::Deserializer::from(root)).map_err(|e| {
-        let msg = e.message().trim().to_string();
+        let msg = one_line(e.message());
         let Some(span) = e.span() else {
             return InputError::at("", msg);
         };
         let (l, c) = keypath::line_col(text, span.start);
-        let key = match missing_field(&msg) {
-            // The span of a "missing field" error is the table that lacks it.
-            Some(field) => {
-                let table = keypath::table_path_with_span(tree.get_ref(), &span);
-                if table.is_empty() {
-                    field.to_string()
-                } else {
-                    format!("{table}.{field}")
-                }
-            }
-            None => keypath::key_path_at(tree.get_ref(), span.start),
+        let at = format!(" (line {l}, column {c})");
+        let (key, at) = match missing_field(&msg) {
+            // The span of a "missing field" error is the table that lacks it; the document
+            // itself has no useful position.
+            Some(field) => match keypath::table_path_with_span(tree.get_ref(), &span) {
+                table if table.is_empty() => (field.to_string(), String::new()),
+                table => (format!("{table}.{field}"), at),
+            },
+            None => (keypath::key_path_at(tree.get_ref(), span.start), at),
         };
-        InputError::at(key, format!("{msg} (line {l}, column {c})"))
+        InputError::at(key, format!("{msg}{at}"))
     })
+}
+
+/// Error text on one line (the CLI prints one paragraph).
+fn one_line(s: &str) -> String {
+    s.split_whitespace().collect::<Vec<_>>().join(" ")
 }
 
 /// `missing field `dt_s`` → `dt_s`.
