@@ -692,7 +692,15 @@ pub fn try_evaluate_with(
             sample_mean: cp.sample_mean.iter().map(|&x| sanitize(x)).collect(),
             analytic_std: (0..n).map(|i| cp.analytic_cov[i * n + i].sqrt()).collect(),
             sample_std: (0..n)
-                .map(|i| sanitize(cp.sample_cov[i * n + i].max(0.0).sqrt()))
+                .map(|i| {
+                    let v = cp.sample_cov[i * n + i];
+                    // NaN.max(0) would be 0: keep non-finite visible.
+                    if v.is_nan() {
+                        f64::MAX
+                    } else {
+                        sanitize(v.max(0.0).sqrt())
+                    }
+                })
                 .collect(),
         });
         structural.extend(st.findings);

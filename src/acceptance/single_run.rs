@@ -55,7 +55,7 @@ pub struct Ar1Model {
 
 impl Ar1Model {
     pub fn new(phi: f64, p_inf: f64) -> Result<Self, InputError> {
-        if !(phi.abs() < 1.0) {
+        if phi.is_nan() || phi.abs() >= 1.0 {
             return Err(InputError::at(
                 "phi",
                 format!("must satisfy |φ| < 1, got {phi}"),

@@ -82,7 +82,7 @@ pub fn mean_chi2(runs: usize, whitened_mean: &[f64]) -> Statistic {
 ///
 /// L = n [tr S − ln det S − p]; with `bartlett`, ρL with ρ = 1 − (2p² + 3p − 1)/(6n(p + 1));
 /// the result is referred to χ²_f, f = p(p + 1)/2, upper tail. A singular or indefinite S (a
-/// range direction with no sample variance) gives L = +∞ and p = 0. Returns `None` when the
+/// range direction with no sample variance, eigenvalues ≤ 1e-12 λ_max) gives L = +∞, p = 0. Returns `None` when the
 /// test is degenerate: p = 0 or n ≤ p (S is then singular by construction).
 pub fn cov_lrt(s: &[f64], p: usize, n: f64, bartlett: bool) -> Option<Statistic> {
     assert_eq!(s.len(), p * p);
@@ -91,8 +91,14 @@ pub fn cov_lrt(s: &[f64], p: usize, n: f64, bartlett: bool) -> Option<Statistic>
     }
     let pf = p as f64;
     let f = pf * (pf + 1.0) / 2.0;
+    // Eigenvalues below 1e-12 λ_max are rounding of an exactly singular S (a Wishart sample
+    // with n > p never comes near that); treat them as 0 rather than report ln(rounding).
+    let nonsingular = |ev: &[f64]| {
+        let max = ev.iter().copied().fold(0.0, f64::max);
+        max.is_finite() && ev.iter().all(|&l| l > 1e-12 * max)
+    };
     let stat = match symmetric_eigenvalues(s, p) {
-        Some(ev) if ev.iter().all(|&l| l > 0.0 && l.is_finite()) => {
+        Some(ev) if nonsingular(&ev) => {
             // Σ (λ − 1 − ln λ) is tr S − ln det S − p, summed termwise: each term ≥ 0 and
             // computed without cancellation between a large trace and a large log-determinant.
             let l: f64 = ev.iter().map(|&l| (l - 1.0) - l.ln()).sum();

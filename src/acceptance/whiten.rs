@@ -81,7 +81,7 @@ impl Whitening {
         }
         let lambda_max = eigenvalues[0];
         let lambda_min = eigenvalues[a - 1];
-        if !(lambda_max > 0.0) || lambda_min < -1e-8 * lambda_max {
+        if lambda_max.is_nan() || lambda_max <= 0.0 || lambda_min < -1e-8 * lambda_max {
             return Err(format!(
                 "the analytic covariance is not positive semi-definite: its correlation matrix \
                  has eigenvalues {lambda_min:.3e} … {lambda_max:.3e}"

@@ -1,0 +1,2 @@
+//! The one integration-test binary: each module below holds one area's tests.
+mod acceptance;
