@@ -468,162 +468,218 @@ fn family_wise_error_of_the_whole_suite_is_at_most_alpha() {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Power: known-wrong ensembles are rejected.
+// Power: known-wrong ensembles are rejected. Each mutant is a function of (generator, N, α)
+// so the quick tests below and the ignored power study share it.
 
-/// Variance 10 % high on one of two states, N = 10⁴, α = 1e-3. The exact power of the
-/// single χ²_N variance test at the Bonferroni level α/8 is 0.998; assert ≥ 18 of 20 seeds
-/// (P(fewer) < 1e-3 at that power).
-#[test]
-fn power_variance_ten_percent_high() {
+/// M1: variance `ratio` × P₀₀ on state 0 of a correlated 2-state ensemble (correlation kept),
+/// one checkpoint. Returns whether a variance test on state 0 is rejected.
+fn mutant_variance(g: &mut Xoshiro256PlusPlus, runs: usize, alpha: f64, ratio: f64) -> bool {
     let p = [4.0, 1.0, 1.0, 2.0];
     let mu = [1.0, 2.0];
     let mut wrong = p;
-    wrong[0] *= 1.1;
-    wrong[1] *= 1.1f64.sqrt();
-    wrong[2] *= 1.1f64.sqrt();
-    let l = factor(&wrong, 2);
-    let mut g = rng(0x5eed_0005);
-    let mut hits = 0;
-    for _ in 0..20 {
-        let x = draw(&mut g, &mu, &l, 10_000);
-        let r = evaluate(
-            &AcceptanceInput {
-                states: states(2),
-                checkpoints: vec![checkpoint(1, &mu, &p, &x)],
-                ..Default::default()
-            },
-            1e-3,
-        );
-        if r.tests
-            .iter()
-            .any(|t| t.test.starts_with("var_chi2") && t.state == 0 && !t.passed)
-        {
-            hits += 1;
+    wrong[0] *= ratio;
+    wrong[1] *= ratio.sqrt();
+    wrong[2] *= ratio.sqrt();
+    let x = draw(g, &mu, &factor(&wrong, 2), runs);
+    let r = evaluate(
+        &AcceptanceInput {
+            states: states(2),
+            checkpoints: vec![checkpoint(1, &mu, &p, &x)],
+            ..Default::default()
+        },
+        alpha,
+    );
+    r.tests
+        .iter()
+        .any(|t| t.test.starts_with("var_chi2") && t.state == 0 && !t.passed)
+}
+
+/// M4: the double integrator (q = 1, T = 1, P0 = 0) at k = 1 with w ~ N(0, diag Qd) instead of
+/// N(0, Qd) (Qd correlation 0.866): the per-state variances are exactly right. Returns
+/// (verdict rejected, the LRT rejected).
+fn mutant_missing_cross_covariance(
+    g: &mut Xoshiro256PlusPlus,
+    runs: usize,
+    alpha: f64,
+) -> (bool, bool) {
+    let qd = [1.0 / 3.0, 0.5, 0.5, 1.0];
+    let diag = [1.0 / 3.0, 0.0, 0.0, 1.0];
+    let x = draw(g, &[0.0, 0.0], &factor(&diag, 2), runs);
+    let r = evaluate(
+        &AcceptanceInput {
+            states: states(2),
+            checkpoints: vec![checkpoint(1, &[0.0, 0.0], &qd, &x)],
+            ..Default::default()
+        },
+        alpha,
+    );
+    (!r.accepted(), rejected_by(&r, "cov_lrt_bartlett"))
+}
+
+/// M5: the double integrator at k = 1 (P0 = 0) with uniform noise of the correct covariance,
+/// x = L u, u_i = √3 U(−1, 1). Returns whether Anderson–Darling rejects.
+fn mutant_uniform_noise(g: &mut Xoshiro256PlusPlus, runs: usize, alpha: f64) -> bool {
+    let qd = [1.0 / 3.0, 0.5, 0.5, 1.0];
+    let l = factor(&qd, 2);
+    let mut x = Vec::with_capacity(2 * runs);
+    for _ in 0..runs {
+        let u: Vec<f64> = (0..2)
+            .map(|_| 3f64.sqrt() * (2.0 * g.random::<f64>() - 1.0))
+            .collect();
+        for i in 0..2 {
+            x.push(l[i * 2] * u[0] + l[i * 2 + 1] * u[1]);
         }
     }
+    let r = evaluate(
+        &AcceptanceInput {
+            states: states(2),
+            checkpoints: vec![checkpoint(1, &[0.0, 0.0], &qd, &x)],
+            normality: vec![NormalitySample { step: 1, states: x }],
+            ..Default::default()
+        },
+        alpha,
+    );
+    rejected_by(&r, "normality_ad")
+}
+
+/// M3: β off by 10 % with P∞ kept (only the correlation changes): scalar GM, τ = 100 s,
+/// T = 1 s, P0 = P∞, checkpoints at 0, 100, 200 s plus the joint LRT over them. The stacked
+/// ensemble is drawn exactly from the mutant's joint law. Returns whether the joint LRT rejects.
+fn mutant_wrong_correlation_time(g: &mut Xoshiro256PlusPlus, runs: usize, alpha: f64) -> bool {
+    let p_inf = 2.0;
+    let steps = [0usize, 100, 200];
+    let stack = |beta: f64| -> Vec<f64> {
+        (0..9)
+            .map(|k| p_inf * (-beta * steps[k / 3].abs_diff(steps[k % 3]) as f64).exp())
+            .collect()
+    };
+    let truth = stack(0.01);
+    let x = draw(g, &[0.0; 3], &factor(&stack(0.011), 3), runs);
+    let (m, c) = moments(&x, 3);
+    let checkpoints = (0..3)
+        .map(|i| CheckpointMoments {
+            step: steps[i],
+            runs,
+            analytic_mean: vec![0.0],
+            analytic_cov: vec![p_inf],
+            sample_mean: vec![m[i]],
+            sample_cov: vec![c[i * 3 + i]],
+        })
+        .collect();
+    let r = evaluate(
+        &AcceptanceInput {
+            states: states(1),
+            checkpoints,
+            joint: vec![JointMoments {
+                steps: steps.to_vec(),
+                runs,
+                analytic_mean: vec![0.0; 3],
+                analytic_cov: truth,
+                sample_mean: m,
+                sample_cov: c,
+            }],
+            ..Default::default()
+        },
+        alpha,
+    );
+    rejected_by(&r, "joint_lrt")
+}
+
+/// M1 with +10 %, N = 10⁴, α = 1e-3. The exact power of one χ²_N variance test at the
+/// Bonferroni level α/8 is 0.998; assert ≥ 18 of 20 seeds (P(fewer) < 1e-3 at that power).
+#[test]
+fn power_variance_ten_percent_high() {
+    let mut g = rng(0x5eed_0005);
+    let hits = (0..20)
+        .filter(|_| mutant_variance(&mut g, 10_000, 1e-3, 1.1))
+        .count();
+    println!("variance +10 %, N = 10⁴: rejected {hits}/20");
     assert!(hits >= 18, "variance +10 % detected in {hits}/20");
 }
 
-/// Missing cross-covariance (w ~ N(0, diag Qd), Qd correlation 0.866) on the double
-/// integrator at k = 1 with P0 = 0, N = 1000, α = 1e-3: the LRT rejects every seed (power ≈ 1),
-/// while the per-state variances are exactly right.
+/// M4 at N = 1000, α = 1e-3: the LRT rejects every seed (power ≈ 1).
 #[test]
 fn power_missing_cross_covariance_via_lrt_at_step_one() {
-    let qd = [1.0 / 3.0, 0.5, 0.5, 1.0];
-    let diag = [1.0 / 3.0, 0.0, 0.0, 1.0];
-    let l = factor(&diag, 2);
-    let mu = [0.0, 0.0];
     let mut g = rng(0x5eed_0006);
     for _ in 0..20 {
-        let x = draw(&mut g, &mu, &l, 1000);
-        let r = evaluate(
-            &AcceptanceInput {
-                states: states(2),
-                checkpoints: vec![checkpoint(1, &mu, &qd, &x)],
-                ..Default::default()
-            },
-            1e-3,
-        );
-        assert_eq!(r.verdict, Verdict::Rejected);
-        assert!(rejected_by(&r, "cov_lrt_bartlett"), "{}", r.table());
+        let (verdict, lrt) = mutant_missing_cross_covariance(&mut g, 1000, 1e-3);
+        assert!(verdict && lrt);
     }
 }
 
-/// Uniform noise with the correct covariance (x = L u, u_i = √3 U(−1, 1)) at k = 1 (P0 = 0),
-/// N = 1000, α = 1e-3, caught by Anderson–Darling on the whitened components. STATISTICS §5
-/// measured power 0.995 at α = 0.01; assert ≥ 18 of 20 seeds.
+/// M5 at N = 1000, α = 1e-3. STATISTICS §5 measured power 0.995 at α = 0.01; assert ≥ 18 of
+/// 20 seeds.
 #[test]
 fn power_uniform_noise_via_anderson_darling_at_step_one() {
-    let qd = [1.0 / 3.0, 0.5, 0.5, 1.0];
-    let l = factor(&qd, 2);
     let mut g = rng(0x5eed_0007);
-    let mut hits = 0;
-    for _ in 0..20 {
-        let mut x = Vec::with_capacity(2000);
-        for _ in 0..1000 {
-            let u: Vec<f64> = (0..2)
-                .map(|_| 3f64.sqrt() * (2.0 * g.random::<f64>() - 1.0))
-                .collect();
-            for i in 0..2 {
-                x.push(l[i * 2] * u[0] + l[i * 2 + 1] * u[1]);
-            }
-        }
-        let r = evaluate(
-            &AcceptanceInput {
-                states: states(2),
-                checkpoints: vec![checkpoint(1, &[0.0, 0.0], &qd, &x)],
-                normality: vec![NormalitySample { step: 1, states: x }],
-                ..Default::default()
-            },
-            1e-3,
-        );
-        if rejected_by(&r, "normality_ad") {
-            hits += 1;
-        }
-    }
+    let hits = (0..20)
+        .filter(|_| mutant_uniform_noise(&mut g, 1000, 1e-3))
+        .count();
     println!("uniform noise: AD rejects {hits}/20");
     assert!(hits >= 18, "uniform noise detected in {hits}/20");
 }
 
-/// β off by 10 % with P∞ kept (only the correlation changes): scalar GM, τ = 100 s, T = 1 s,
-/// P0 = P∞, checkpoints at 0, 100, 200 s plus the joint LRT over them, N = 10⁴, α = 0.01.
-/// STATISTICS §8 measured power 0.96 (joint LRT only). Assert ≥ 15 of 20 seeds (at power 0.96
-/// P(fewer) < 1e-3).
+/// M3 at N = 10⁴, α = 0.01. STATISTICS §8 measured power 0.96 (joint LRT only); assert ≥ 15
+/// of 20 seeds (at power 0.96, P(fewer) < 1e-3). The marginals are exactly right: only the
+/// joint test can see this mutant.
 #[test]
 fn power_wrong_correlation_time_via_joint_in_time_lrt() {
-    let p_inf = 2.0;
-    let steps = [0usize, 100, 200];
-    let rho = |beta: f64, d: usize| (-beta * d as f64).exp();
-    let stack = |beta: f64| -> Vec<f64> {
-        (0..9)
-            .map(|k| {
-                let (a, b) = (steps[k / 3], steps[k % 3]);
-                p_inf * rho(beta, a.abs_diff(b))
-            })
-            .collect()
-    };
-    let truth = stack(0.01);
-    let wrong = stack(0.011);
-    let l = factor(&wrong, 3);
-    let mu = [0.0; 3];
     let mut g = rng(0x5eed_0008);
-    let mut hits = 0;
-    for _ in 0..20 {
-        let x = draw(&mut g, &mu, &l, 10_000);
-        let (m, c) = moments(&x, 3);
-        let checkpoints = (0..3)
-            .map(|i| CheckpointMoments {
-                step: steps[i],
-                runs: 10_000,
-                analytic_mean: vec![0.0],
-                analytic_cov: vec![p_inf],
-                sample_mean: vec![m[i]],
-                sample_cov: vec![c[i * 3 + i]],
-            })
-            .collect();
-        let r = evaluate(
-            &AcceptanceInput {
-                states: states(1),
-                checkpoints,
-                joint: vec![JointMoments {
-                    steps: steps.to_vec(),
-                    runs: 10_000,
-                    analytic_mean: mu.to_vec(),
-                    analytic_cov: truth.clone(),
-                    sample_mean: m,
-                    sample_cov: c,
-                }],
-                ..Default::default()
-            },
-            0.01,
-        );
-        // The marginals are exactly right; only the joint test can see this.
-        if rejected_by(&r, "joint_lrt") {
-            hits += 1;
-        }
-    }
+    let hits = (0..20)
+        .filter(|_| mutant_wrong_correlation_time(&mut g, 10_000, 0.01))
+        .count();
     println!("β +10 % (P∞ kept): joint LRT rejects {hits}/20");
     assert!(hits >= 15, "wrong correlation time detected in {hits}/20");
+}
+
+/// The power table of docs/statistics.md: 200 seeds per cell, α = 0.01 (print it with
+/// `cargo test --release --test main acceptance::power_study -- --nocapture`). Asserts the
+/// claims the table supports: power ≥ 0.9 at the N where STATISTICS §8 reports ≥ 0.94.
+#[test]
+fn power_study() {
+    let seeds = 200;
+    let alpha = 0.01;
+    let mut g = rng(0x5eed_0100);
+    let rate = |hits: usize| hits as f64 / seeds as f64;
+    println!("| mutant | N | power | 95 % interval |");
+    println!("| --- | --- | --- | --- |");
+    let row = |name: &str, n: usize, hits: usize| {
+        let (lo, hi) = clopper_pearson(hits as u64, seeds as u64, 0.95);
+        println!("| {name} | {n} | {:.3} | [{lo:.3}, {hi:.3}] |", rate(hits));
+        rate(hits)
+    };
+    let mut m4 = Vec::new();
+    for n in [10usize, 30, 100] {
+        let hits = (0..seeds)
+            .filter(|_| mutant_missing_cross_covariance(&mut g, n, alpha).0)
+            .count();
+        m4.push(row("M4 missing cross-covariance, k = 1", n, hits));
+    }
+    let mut m5 = Vec::new();
+    for n in [300usize, 1000] {
+        let hits = (0..seeds)
+            .filter(|_| mutant_uniform_noise(&mut g, n, alpha))
+            .count();
+        m5.push(row("M5 uniform noise, AD at k = 1", n, hits));
+    }
+    let mut m3 = Vec::new();
+    for n in [1000usize, 3000, 10_000] {
+        let hits = (0..seeds)
+            .filter(|_| mutant_wrong_correlation_time(&mut g, n, alpha))
+            .count();
+        m3.push(row("M3 β +10 % (P∞ kept), joint LRT", n, hits));
+    }
+    let mut m1 = Vec::new();
+    for n in [3000usize, 10_000, 20_000] {
+        let hits = (0..seeds)
+            .filter(|_| mutant_variance(&mut g, n, alpha, 1.05))
+            .count();
+        m1.push(row("M1 variance +5 %", n, hits));
+    }
+    assert!(m4[1] >= 0.9, "M4 at N = 30: {}", m4[1]);
+    assert!(m5[1] >= 0.9, "M5 at N = 1000: {}", m5[1]);
+    assert!(m3[2] >= 0.9, "M3 at N = 10⁴: {}", m3[2]);
+    assert!(m1[2] >= 0.9, "M1 at N = 2·10⁴: {}", m1[2]);
 }
 
 // ---------------------------------------------------------------------------------------------

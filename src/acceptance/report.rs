@@ -209,7 +209,7 @@ pub fn format_table(r: &AcceptanceReport) -> String {
             };
             let _ = writeln!(
                 out,
-                "  step {} {} [{}]: {} > {:.3e}: {}",
+                "  step {} {} [{}]: {:.3e} > {:.3e}: {}",
                 f.step, who, f.check, f.value, f.tolerance, f.detail
             );
         }
