@@ -222,6 +222,12 @@ fn finite(xs: &[f64], field: &str, context: impl FnOnce() -> String) -> Result<(
     }
 }
 
+/// Serializes `msg` into the reused buffer `json`.
+fn to_json<T: Serialize>(json: &mut Vec<u8>, msg: &T) {
+    json.clear();
+    serde_json::to_writer(json, msg).expect("finite plain data serializes");
+}
+
 /// Media type of an attachment, from its file name.
 fn media_type(name: &str) -> &'static str {
     match Path::new(name).extension().and_then(|e| e.to_str()) {
@@ -403,11 +409,6 @@ impl LogWriter {
         r
     }
 
-    fn serialize<T: Serialize>(&mut self, msg: &T) {
-        self.json.clear();
-        serde_json::to_writer(&mut self.json, msg).expect("finite plain data serializes");
-    }
-
     /// Moments message on a fixed topic; `dim` is n (states) or m (measurements).
     fn moments(
         &mut self,
@@ -432,33 +433,32 @@ impl LogWriter {
             cov.len(),
             dim * dim
         );
+        assert!(
+            which == Fixed::Analytic || runs >= 2,
+            "{topic}: a sample covariance needs at least 2 runs, got {runs}"
+        );
         let context = || format!("log {topic} at step {step}");
         finite(mean, "mean", context)?;
         finite(cov, "cov", context)?;
-        let mut std = std::mem::take(&mut self.std);
-        std.clear();
-        for i in 0..dim {
-            let var = cov[i * dim + i];
-            if var < 0.0 {
-                self.std = std;
-                return Err(NumericalError::new(
-                    context(),
-                    format!("variance cov[{i}][{i}] = {} is negative", f64_text(var)),
-                )
-                .into());
-            }
-            std.push(var.sqrt());
+        if let Some(i) = (0..dim).find(|&i| cov[i * dim + i] < 0.0) {
+            let var = f64_text(cov[i * dim + i]);
+            return Err(NumericalError::new(
+                context(),
+                format!("variance cov[{i}][{i}] = {var} is negative"),
+            )
+            .into());
         }
+        self.std.clear();
+        self.std.extend((0..dim).map(|i| cov[i * dim + i].sqrt()));
         let msg = MomentsMsg {
             t: self.config.time(step),
             step,
             runs,
             mean,
-            std: &std,
+            std: &self.std,
             cov,
         };
-        self.serialize(&msg);
-        self.std = std;
+        to_json(&mut self.json, &msg);
         self.emit_fixed(which, step)
     }
 
@@ -542,6 +542,10 @@ impl LogWriter {
             cov.len(),
             d * d
         );
+        assert!(
+            runs >= 2,
+            "joint: a sample covariance needs at least 2 runs, got {runs}"
+        );
         let step = *steps.iter().max().expect("a joint set has steps");
         let context = || format!("log {} {steps:?}", schema::TOPIC_CHECKPOINT_JOINT);
         finite(mean, "mean", context)?;
@@ -554,7 +558,7 @@ impl LogWriter {
             mean,
             cov,
         };
-        self.serialize(&msg);
+        to_json(&mut self.json, &msg);
         self.emit_fixed(Fixed::CheckpointJoint, step)
     }
 
@@ -635,7 +639,7 @@ impl LogWriter {
             runs: (x.len() / self.config.n()) as u64,
             x,
         };
-        self.serialize(&msg);
+        to_json(&mut self.json, &msg);
         self.emit_fixed(Fixed::CheckpointSamples, step)
     }
 
@@ -678,7 +682,7 @@ impl LogWriter {
             x,
             y,
         };
-        self.serialize(&msg);
+        to_json(&mut self.json, &msg);
         let mut channel = match self.runs.get(&run) {
             Some(c) => *c,
             None => self.add_channel(Kind::RunState, &schema::run_topic(run))?,
@@ -738,7 +742,7 @@ impl LogWriter {
                 p_adjusted: r.p_adjusted,
                 passed: r.passed,
             };
-            self.serialize(&msg);
+            to_json(&mut self.json, &msg);
             self.emit_fixed(Fixed::Acceptance, r.step)?;
         }
         self.acceptance_written = true;
