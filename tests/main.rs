@@ -5,4 +5,3 @@ mod engine;
 mod log;
 mod propagation;
 mod scenarios;
-//! The one integration-test binary: each module below holds one area's tests.
