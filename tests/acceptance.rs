@@ -307,6 +307,8 @@ fn null_p_values_are_uniform_for_the_joint_in_time_lrt() {
         ps.push(p_values(&r, "joint_lrt").next().unwrap().2);
     }
     let (d, pks) = ks_uniform(&ps);
+    let k = ps.iter().filter(|&&p| p <= 0.01).count();
+    println!("joint_lrt: KS p = {pks:.3}, rate at 0.01 = {k}/2000");
     assert!(pks > 1e-3, "joint_lrt: KS D = {d:.4}, p = {pks:.2e}");
 }
 
@@ -1011,6 +1013,7 @@ fn anderson_darling_p_values_are_uniform_at_small_and_large_n() {
         assert!(p > 1e-3, "AD n = {n}: KS D = {d:.4}, p = {p:.2e}");
         // The upper tail, which is what decisions use: rate at 0.01 in its interval.
         let k = ps.iter().filter(|&&x| x <= 0.01).count() as u64;
+        println!("AD n = {n}: KS p = {p:.3}, rate at 0.01 = {k}/{reps}");
         assert!(
             rate_consistent(k, reps as u64, 0.01),
             "AD n = {n}: {k}/{reps} at 0.01"
@@ -1246,6 +1249,7 @@ fn welch_psd_matches_the_exact_sampled_expectation() {
     let continuous = 2.0 * 2.0 * beta * 1.0 / (beta * beta + w * w);
     let ratio = expected[l / 2 - 1] / continuous;
     assert!((2.3..2.6).contains(&ratio), "{ratio}");
+    println!("welch_global: {global_rej}/{reps} at 0.05");
     let (lo, _) = clopper_pearson(global_rej, reps as u64, 1.0 - 1e-3);
     assert!(lo <= 0.05, "Welch global rate {global_rej}/{reps}");
 }

@@ -11,8 +11,10 @@
 //!
 //! Fill an [`AcceptanceInput`] with the moments at each checkpoint (pick the steps with
 //! [`default_checkpoints`]), optionally one or more stacked joint-in-time moment sets
-//! ([`default_joint_steps`]), the raw states of the first runs at early checkpoints for the
-//! normality test, and any single-run p-values ([`ExternalTest`]); call [`evaluate`].
+//! ([`default_joint_steps`], cut out of a stack over all checkpoints with [`select_stack`]),
+//! the raw states of the first runs at early checkpoints for the normality test
+//! ([`split_checkpoint_sample`]), and any single-run p-values ([`ExternalTest`]); call
+//! [`evaluate`].
 //!
 //! # Algorithm
 //!
@@ -349,6 +351,56 @@ pub fn default_joint_steps(checkpoints: &[usize]) -> Vec<usize> {
     out.extend(mid);
     out.push(last);
     out
+}
+
+/// Rows/columns of a stack over `all_steps` (each block `n` wide) restricted to the steps in
+/// `subset`, in `subset` order: returns (mean, cov) of the sub-stack, or `None` when a step of
+/// `subset` is not in `all_steps` or the lengths do not match. Use it to cut the joint-in-time
+/// subset out of moments stacked over every checkpoint (analytic and sample alike).
+pub fn select_stack(
+    all_steps: &[usize],
+    n: usize,
+    mean: &[f64],
+    cov: &[f64],
+    subset: &[usize],
+) -> Option<(Vec<f64>, Vec<f64>)> {
+    let dim = all_steps.len() * n;
+    if mean.len() != dim || cov.len() != dim * dim {
+        return None;
+    }
+    let mut rows = Vec::with_capacity(subset.len() * n);
+    for s in subset {
+        let b = all_steps.iter().position(|k| k == s)?;
+        rows.extend(b * n..(b + 1) * n);
+    }
+    let m = rows.iter().map(|&i| mean[i]).collect();
+    let c = rows
+        .iter()
+        .flat_map(|&i| rows.iter().map(move |&j| cov[i * dim + j]))
+        .collect();
+    Some((m, c))
+}
+
+/// Splits states laid out `[run][checkpoint][state]` (runs × steps.len() × n) into one
+/// [`NormalitySample`] per checkpoint step.
+pub fn split_checkpoint_sample(steps: &[usize], n: usize, states: &[f64]) -> Vec<NormalitySample> {
+    let c = steps.len();
+    assert!(
+        c > 0 && n > 0 && states.len() % (c * n) == 0,
+        "split_checkpoint_sample: {} values are not runs × {c} × {n}",
+        states.len()
+    );
+    let runs = states.len() / (c * n);
+    steps
+        .iter()
+        .enumerate()
+        .map(|(b, &step)| NormalitySample {
+            step,
+            states: (0..runs)
+                .flat_map(|r| states[(r * c + b) * n..(r * c + b + 1) * n].iter().copied())
+                .collect(),
+        })
+        .collect()
 }
 
 impl AcceptanceInput {
@@ -969,6 +1021,27 @@ mod tests {
         assert_eq!(c.len(), 11);
         assert_eq!(*c.last().unwrap(), 1_000_000);
         assert_eq!(default_checkpoints(12), vec![1, 2, 5, 10, 11, 12]);
+    }
+
+    #[test]
+    fn stack_selection_and_sample_split() {
+        // Two states over steps [1, 5, 9]: entry (i, j) of the stacked cov is 100 i + j.
+        let steps = [1usize, 5, 9];
+        let dim = 6;
+        let mean: Vec<f64> = (0..dim).map(|i| i as f64).collect();
+        let cov: Vec<f64> = (0..dim * dim)
+            .map(|k| (100 * (k / dim) + k % dim) as f64)
+            .collect();
+        let (m, c) = select_stack(&steps, 2, &mean, &cov, &[9, 1]).unwrap();
+        assert_eq!(m, vec![4.0, 5.0, 0.0, 1.0]);
+        assert_eq!(c[0..4], [404.0, 405.0, 400.0, 401.0]);
+        assert_eq!(c[8..12], [4.0, 5.0, 0.0, 1.0]);
+        assert!(select_stack(&steps, 2, &mean, &cov, &[2]).is_none());
+        // [run][checkpoint][state] with 2 runs, 3 checkpoints, 2 states.
+        let states: Vec<f64> = (0..12).map(|v| v as f64).collect();
+        let s = split_checkpoint_sample(&steps, 2, &states);
+        assert_eq!(s[1].step, 5);
+        assert_eq!(s[1].states, vec![2.0, 3.0, 8.0, 9.0]);
     }
 
     #[test]
