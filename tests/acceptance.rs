@@ -1176,6 +1176,47 @@ fn allan_variance_matches_closed_forms_and_is_calibrated() {
     }
 }
 
+/// White noise, n = 2¹⁴, 2000 seeds: the per-cluster-size rejection rate at 0.05 (two-sided,
+/// Satterthwaite χ²_ν) is consistent with 0.05 at every octave m = 1 … 1024 (ν from 10⁴ down
+/// to 22), judged by its interval at confidence 1 − 1e-3, and the Holm family rate is ≤ 0.05.
+#[test]
+fn allan_per_cluster_size_rates_are_calibrated_for_white_noise() {
+    let dt = 0.01;
+    let n = 1 << 14;
+    let noise = [AllanNoise::white(0.02, dt).unwrap()];
+    let AllanNoise::White { var } = noise[0] else {
+        unreachable!()
+    };
+    let ms = octave_cluster_sizes(n, 16);
+    let mut g = rng(0x5eed_0016);
+    let reps = 2000u64;
+    let mut rejections = vec![0u64; ms.len()];
+    let mut family = 0u64;
+    for _ in 0..reps {
+        let y = white(&mut g, n, var);
+        let ps: Vec<f64> = allan_tests(&y, &noise, &ms)
+            .iter()
+            .map(|t| t.p_value)
+            .collect();
+        for (r, p) in rejections.iter_mut().zip(&ps) {
+            if *p <= 0.05 {
+                *r += 1;
+            }
+        }
+        if holm_family_p(&ps) <= 0.05 {
+            family += 1;
+        }
+    }
+    for (m, k) in ms.iter().zip(&rejections) {
+        let edf = allan_moments(&noise, n, *m).edf;
+        println!("allan white m = {m}: ν = {edf:.1}, {k}/{reps} at 0.05");
+        assert!(rate_consistent(*k, reps, 0.05), "m = {m}: {k}/{reps}");
+    }
+    println!("allan white: Holm family {family}/{reps} at 0.05");
+    let (lo, _) = clopper_pearson(family, reps, 1.0 - 1e-3);
+    assert!(lo <= 0.05);
+}
+
 /// A white-noise coefficient 5 % high (σ² 10.25 % high), n = 2·10⁴: rejected at α = 1e-3
 /// (Holm over the octaves) in every one of 10 seeds (STATISTICS §7: power 1.00 at 2·10⁴).
 #[test]
