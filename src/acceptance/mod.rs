@@ -386,7 +386,7 @@ pub fn select_stack(
 pub fn split_checkpoint_sample(steps: &[usize], n: usize, states: &[f64]) -> Vec<NormalitySample> {
     let c = steps.len();
     assert!(
-        c > 0 && n > 0 && states.len() % (c * n) == 0,
+        c > 0 && n > 0 && states.len().is_multiple_of(c * n),
         "split_checkpoint_sample: {} values are not runs × {c} × {n}",
         states.len()
     );
