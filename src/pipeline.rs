@@ -206,6 +206,10 @@ fn mutated(
     Ok(DiscreteModel::from_parts(n_steps, steps, input, report))
 }
 
+/// A source of trajectory rows: called once with a visitor `visit(run, step, x)`.
+pub type RowSource<'a> =
+    dyn FnMut(&mut dyn FnMut(u64, usize, &[f64])) -> Result<(), InputError> + 'a;
+
 /// What the acceptance tests need from an ensemble, whether it comes straight from the engine
 /// ([`Evidence::from_result`]) or back from a log (`check`).
 #[derive(Debug, Clone, PartialEq)]
@@ -241,20 +245,14 @@ impl Evidence {
                 r.joint.cov.clone(),
             )
         });
-        let runs_s = r.sample.runs;
-        let samples = r
-            .checkpoint_steps
-            .iter()
-            .enumerate()
-            .map(|(ci, &k)| {
-                let mut x = Vec::with_capacity(runs_s * n);
-                for run in 0..runs_s {
-                    let at = (run * c + ci) * n;
-                    x.extend_from_slice(&r.sample.states[at..at + n]);
-                }
-                (k, x)
-            })
-            .collect();
+        let samples = if r.sample.runs > 0 && c > 0 && n > 0 {
+            crate::acceptance::split_checkpoint_sample(&r.checkpoint_steps, n, &r.sample.states)
+                .into_iter()
+                .map(|s| (s.step, s.states))
+                .collect()
+        } else {
+            Vec::new()
+        };
         Evidence {
             runs: r.runs_completed,
             checkpoints,
@@ -323,31 +321,19 @@ impl Prepared {
             .collect();
         let mut joint = Vec::new();
         if let Some((all_steps, mean, cov)) = &ev.joint {
-            let idx: Vec<usize> = joint_steps
+            let steps: Vec<usize> = joint_steps
                 .iter()
-                .filter_map(|k| all_steps.iter().position(|s| s == k))
+                .copied()
+                .filter(|k| all_steps.contains(k))
                 .collect();
-            if idx.len() >= 2 {
-                let c_all = all_steps.len();
-                let d = idx.len() * n;
-                let mut s_mean = vec![0.0; d];
-                let mut s_cov = vec![0.0; d * d];
+            let sub = crate::acceptance::select_stack(all_steps, n, mean, cov, &steps);
+            if let (true, Some((s_mean, s_cov))) = (steps.len() >= 2, sub) {
+                let d = steps.len() * n;
                 let mut a_mean = vec![0.0; d];
                 let mut a_cov = vec![0.0; d * d];
-                for (bi, &ci) in idx.iter().enumerate() {
-                    let ki = all_steps[ci];
-                    for i in 0..n {
-                        s_mean[bi * n + i] = mean[ci * n + i];
-                        a_mean[bi * n + i] = self.analytic.mean[ki][i];
-                    }
-                    for (bj, &cj) in idx.iter().enumerate() {
-                        let kj = all_steps[cj];
-                        for i in 0..n {
-                            for j in 0..n {
-                                s_cov[(bi * n + i) * d + bj * n + j] =
-                                    cov[(ci * n + i) * (c_all * n) + cj * n + j];
-                            }
-                        }
+                for (bi, &ki) in steps.iter().enumerate() {
+                    a_mean[bi * n..(bi + 1) * n].copy_from_slice(&self.analytic.mean[ki]);
+                    for (bj, &kj) in steps.iter().enumerate() {
                         // Cov(x_ki, x_kj): Φ(ki, kj) P_kj when ki ≥ kj, else its transpose.
                         let block = if ki >= kj {
                             crate::propagate::cross_covariance(
@@ -357,13 +343,14 @@ impl Prepared {
                                 ki,
                             )
                         } else {
-                            let b = crate::propagate::cross_covariance(
+                            crate::propagate::cross_covariance(
                                 &self.dm,
                                 self.analytic.cov[ki].as_ref(),
                                 ki,
                                 kj,
-                            );
-                            b.transpose().to_owned()
+                            )
+                            .transpose()
+                            .to_owned()
                         };
                         for i in 0..n {
                             for j in 0..n {
@@ -381,7 +368,7 @@ impl Prepared {
                     }
                 }
                 joint.push(JointMoments {
-                    steps: idx.iter().map(|&c| all_steps[c]).collect(),
+                    steps,
                     runs,
                     analytic_mean: a_mean,
                     analytic_cov: a_cov,
@@ -445,7 +432,7 @@ impl Evidence {
         n: usize,
         checkpoints: &[usize],
         sample_cap: usize,
-        rows: &mut dyn FnMut(&mut dyn FnMut(u64, usize, &[f64])) -> Result<(), InputError>,
+        rows: &mut RowSource<'_>,
     ) -> Result<Evidence, InputError> {
         use std::collections::BTreeMap;
         let c = checkpoints.len();
