@@ -186,22 +186,24 @@ fn json<T: serde::de::DeserializeOwned>(
     })
 }
 
-/// Where in the log a problem is: `topic step k` (or the topic alone).
-fn at(topic: &str, step: Option<u64>) -> String {
-    match step {
-        Some(k) => format!("{topic} step {k}"),
-        None => topic.to_string(),
-    }
+/// Where in the log a message is (`topic step k`); builds the error key only on failure.
+#[derive(Clone, Copy)]
+struct At<'a> {
+    topic: &'a str,
+    step: u64,
 }
 
-fn expect_len(key: &str, field: &str, got: usize, want: usize) -> Result<(), InputError> {
-    if got == want {
-        Ok(())
-    } else {
-        Err(InputError::at(
-            key,
-            format!("{field} has {got} entries, expected {want}"),
-        ))
+impl At<'_> {
+    fn err(self, reason: impl Into<String>) -> InputError {
+        InputError::at(format!("{} step {}", self.topic, self.step), reason)
+    }
+
+    fn len(self, field: &str, got: usize, want: usize) -> Result<(), InputError> {
+        if got == want {
+            Ok(())
+        } else {
+            Err(self.err(format!("{field} has {got} entries, expected {want}")))
+        }
     }
 }
 
@@ -225,23 +227,25 @@ impl Collected {
     /// Checks and stores one message of `channel`.
     fn add(
         &mut self,
-        cx: &Context,
+        cfg: &RunConfig,
         channel: &mcap::Channel,
         h: &MessageHeader,
         data: &[u8],
     ) -> Result<(), InputError> {
-        let (n, m) = (cx.config.n(), cx.config.m());
+        let (n, m) = (cfg.n(), cfg.m());
         let topic = channel.topic.as_str();
         let schema_name = channel
             .schema
             .as_ref()
             .map(|s| s.name.as_str())
             .unwrap_or("");
-        let entry = self
-            .counts
-            .entry(topic.to_string())
-            .or_insert_with(|| (schema_name.to_string(), 0));
-        entry.1 += 1;
+        match self.counts.get_mut(topic) {
+            Some(entry) => entry.1 += 1,
+            None => {
+                self.counts
+                    .insert(topic.to_string(), (schema_name.to_string(), 1));
+            }
+        }
         self.time_range = Some(match self.time_range {
             None => (h.log_time, h.log_time),
             Some((a, b)) => (a.min(h.log_time), b.max(h.log_time)),
@@ -269,35 +273,30 @@ impl Collected {
                 ),
             ));
         }
-        let (lt, pt) = (h.log_time, h.publish_time);
         match topic {
             schema::TOPIC_ANALYTIC
             | schema::TOPIC_ENSEMBLE
             | schema::TOPIC_CHECKPOINT_MOMENTS
             | schema::TOPIC_MEASUREMENTS => {
                 let v: MomentsMsg = json(topic, h.sequence, data)?;
-                cx.epoch(topic, v.step, Some(v.t), lt, pt)?;
+                let at = epoch(cfg, topic, v.step, Some(v.t), h)?;
                 let (dim, list) = match topic {
                     schema::TOPIC_ANALYTIC => (n, &mut self.analytic),
                     schema::TOPIC_ENSEMBLE => (n, &mut self.ensemble),
                     schema::TOPIC_CHECKPOINT_MOMENTS => (n, &mut self.checkpoints),
                     _ => (m, &mut self.measurements),
                 };
-                list.push(cx.moments(topic, dim, topic == schema::TOPIC_ANALYTIC, v)?);
+                list.push(moments(at, dim, topic == schema::TOPIC_ANALYTIC, v)?);
             }
             schema::TOPIC_CHECKPOINT_JOINT => {
                 let v: JointMsg = json(topic, h.sequence, data)?;
-                cx.epoch(topic, v.step, Some(v.t), lt, pt)?;
-                let key = at(topic, Some(v.step));
+                let at = epoch(cfg, topic, v.step, Some(v.t), h)?;
                 if v.steps.iter().max() != Some(&v.step) {
-                    return Err(InputError::at(
-                        key,
-                        format!("step is not the last of steps {:?}", v.steps),
-                    ));
+                    return Err(at.err(format!("step is not the last of steps {:?}", v.steps)));
                 }
                 let d = v.steps.len() * n;
-                expect_len(&key, "mean", v.mean.len(), d)?;
-                expect_len(&key, "cov", v.cov.len(), d * d)?;
+                at.len("mean", v.mean.len(), d)?;
+                at.len("cov", v.cov.len(), d * d)?;
                 self.joint.push(JointMoments {
                     steps: v.steps,
                     runs: v.runs,
@@ -307,22 +306,18 @@ impl Collected {
             }
             schema::TOPIC_CHECKPOINT_SAMPLES => {
                 let v: SamplesMsg = json(topic, h.sequence, data)?;
-                cx.epoch(topic, v.step, Some(v.t), lt, pt)?;
-                let key = at(topic, Some(v.step));
-                expect_len(&key, "x", v.x.len(), (v.runs as usize).saturating_mul(n))?;
+                let at = epoch(cfg, topic, v.step, Some(v.t), h)?;
+                at.len("x", v.x.len(), (v.runs as usize).saturating_mul(n))?;
                 self.sample_blocks.entry(v.step).or_default().push(v);
             }
             schema::TOPIC_ACCEPTANCE => {
                 let v: AcceptanceMsg = json(topic, h.sequence, data)?;
-                cx.epoch(topic, v.step, None, lt, pt)?;
+                let at = epoch(cfg, topic, v.step, None, h)?;
                 if !(-1..n as i64).contains(&v.state) {
-                    return Err(InputError::at(
-                        at(topic, Some(v.step)),
-                        format!(
-                            "test `{}` has state {}, not −1 or an index < {n}",
-                            v.test, v.state
-                        ),
-                    ));
+                    return Err(at.err(format!(
+                        "test `{}` has state {}, not −1 or an index < {n}",
+                        v.test, v.state
+                    )));
                 }
                 self.acceptance.push(AcceptanceRecord {
                     test: v.test,
@@ -338,14 +333,13 @@ impl Collected {
             _ => {
                 let run = run.expect("matched as a run topic above");
                 let v: RunStateMsg = json(topic, h.sequence, data)?;
-                cx.epoch(topic, v.step, Some(v.t), lt, pt)?;
-                let key = at(topic, Some(v.step));
+                let at = epoch(cfg, topic, v.step, Some(v.t), h)?;
                 if v.run != run {
-                    return Err(InputError::at(key, format!("says run {}", v.run)));
+                    return Err(at.err(format!("says run {}", v.run)));
                 }
-                expect_len(&key, "x", v.x.len(), n)?;
+                at.len("x", v.x.len(), n)?;
                 if let Some(y) = &v.y {
-                    expect_len(&key, "y", y.len(), m)?;
+                    at.len("y", y.len(), m)?;
                 }
                 self.runs.entry(run).or_default().push(RunState {
                     step: v.step,
@@ -359,76 +353,54 @@ impl Collected {
     }
 }
 
-struct Context<'a> {
-    config: &'a RunConfig,
+/// The checks every message shares: step in range, log_time = publish_time = step · dt_ns,
+/// t = step · dt_s (`None` for messages without `t`). Returns where the message is.
+fn epoch<'t>(
+    cfg: &RunConfig,
+    topic: &'t str,
+    step: u64,
+    t: Option<f64>,
+    h: &MessageHeader,
+) -> Result<At<'t>, InputError> {
+    let at = At { topic, step };
+    if step > cfg.steps {
+        return Err(at.err(format!("is beyond the last step {}", cfg.steps)));
+    }
+    let want = step * cfg.dt_ns;
+    if h.log_time != want || h.publish_time != want {
+        return Err(at.err(format!(
+            "log_time {} / publish_time {} ns, expected step * dt_ns = {want}",
+            h.log_time, h.publish_time
+        )));
+    }
+    if let Some(t) = t.filter(|&t| t != cfg.time(step)) {
+        return Err(at.err(format!(
+            "t = {t} s, expected step * dt_s = {}",
+            f64_text(cfg.time(step))
+        )));
+    }
+    Ok(at)
 }
 
-impl Context<'_> {
-    /// The checks every message shares: step in range, log_time = publish_time = step · dt_ns,
-    /// t = step · dt_s.
-    fn epoch(
-        &self,
-        topic: &str,
-        step: u64,
-        t: Option<f64>,
-        log_time: u64,
-        publish_time: u64,
-    ) -> Result<(), InputError> {
-        let key = at(topic, Some(step));
-        let cfg = self.config;
-        if step > cfg.steps {
-            return Err(InputError::at(
-                key,
-                format!("is beyond the last step {}", cfg.steps),
-            ));
-        }
-        let want = step * cfg.dt_ns;
-        if log_time != want || publish_time != want {
-            return Err(InputError::at(
-                key,
-                format!(
-                    "log_time {log_time} / publish_time {publish_time} ns, expected step * dt_ns = {want}"
-                ),
-            ));
-        }
-        if let Some(t) = t.filter(|&t| t != cfg.time(step)) {
-            return Err(InputError::at(
-                key,
-                format!(
-                    "t = {t} s, expected step * dt_s = {}",
-                    f64_text(cfg.time(step))
-                ),
-            ));
-        }
-        Ok(())
+/// Checks a moments message of dimension `dim` (`runs` is 0 exactly for analytic moments).
+fn moments(at: At, dim: usize, analytic: bool, m: MomentsMsg) -> Result<Moments, InputError> {
+    at.len("mean", m.mean.len(), dim)?;
+    at.len("std", m.std.len(), dim)?;
+    at.len("cov", m.cov.len(), dim * dim)?;
+    if analytic != (m.runs == 0) {
+        return Err(at.err(format!(
+            "runs = {} (0 exactly for analytic moments)",
+            m.runs
+        )));
     }
-
-    fn moments(
-        &self,
-        topic: &str,
-        dim: usize,
-        analytic: bool,
-        m: MomentsMsg,
-    ) -> Result<Moments, InputError> {
-        let key = at(topic, Some(m.step));
-        expect_len(&key, "mean", m.mean.len(), dim)?;
-        expect_len(&key, "std", m.std.len(), dim)?;
-        expect_len(&key, "cov", m.cov.len(), dim * dim)?;
-        if analytic != (m.runs == 0) {
-            return Err(InputError::at(
-                key,
-                format!("runs = {} (0 exactly for analytic moments)", m.runs),
-            ));
-        }
-        Ok(Moments {
-            step: m.step,
-            t: m.t,
-            runs: m.runs,
-            mean: m.mean,
-            std: m.std,
-            cov: m.cov,
-        })
-    }
+    Ok(Moments {
+        step: m.step,
+        t: m.t,
+        runs: m.runs,
+        mean: m.mean,
+        std: m.std,
+        cov: m.cov,
+    })
 }
 
 /// Largest record or decompressed chunk the reader accepts: a corrupt length field must give an
@@ -499,10 +471,11 @@ fn read_messages(
 fn by_step<T>(topic: &str, mut v: Vec<T>, step: impl Fn(&T) -> u64) -> Result<Vec<T>, InputError> {
     v.sort_by_key(&step);
     if let Some(w) = v.windows(2).find(|w| step(&w[0]) == step(&w[1])) {
-        return Err(InputError::at(
-            at(topic, Some(step(&w[0]))),
-            "appears twice",
-        ));
+        let at = At {
+            topic,
+            step: step(&w[0]),
+        };
+        return Err(at.err("appears twice"));
     }
     Ok(v)
 }
@@ -594,10 +567,9 @@ impl RunLog {
             });
         }
 
-        let cx = Context { config: &config };
         let mut got = Collected::default();
         read_messages(bytes, &summary, |channel, header, data| {
-            got.add(&cx, channel, header, data)
+            got.add(&config, channel, header, data)
         })?;
         let counts = got.counts;
         let time_range = got.time_range;
@@ -610,25 +582,19 @@ impl RunLog {
             let mut next_run = 0;
             for b in blocks {
                 if b.first_run != next_run {
-                    return Err(InputError::at(
-                        at(topic, Some(step)),
-                        format!(
-                            "block starts at run {} where run {next_run} was expected",
-                            b.first_run
-                        ),
-                    ));
+                    return Err(At { topic, step }.err(format!(
+                        "block starts at run {} where run {next_run} was expected",
+                        b.first_run
+                    )));
                 }
                 next_run += b.runs;
                 x.extend_from_slice(&b.x);
             }
             if next_run > config.sample_runs {
-                return Err(InputError::at(
-                    at(topic, Some(step)),
-                    format!(
-                        "holds {next_run} runs, more than sample_runs = {}",
-                        config.sample_runs
-                    ),
-                ));
+                return Err(At { topic, step }.err(format!(
+                    "holds {next_run} runs, more than sample_runs = {}",
+                    config.sample_runs
+                )));
             }
             samples.push(CheckpointSample {
                 step,
