@@ -823,7 +823,7 @@ fn truncated_damaged_and_foreign_files_are_input_errors() {
             "{len}: {e}"
         );
     }
-    // One flipped byte in the data section or the summary: an InputError, never a panic.
+    // One flipped byte anywhere: an InputError naming the file, never a panic or an abort.
     let flip = dir.join("flip.mcap");
     let (mut tried, mut refused) = (0, 0);
     for at in (16..bytes.len() - 16).step_by(bytes.len() / 97) {
@@ -836,7 +836,8 @@ fn truncated_damaged_and_foreign_files_are_input_errors() {
             refused += 1;
         }
     }
-    eprintln!("flipped bytes: {refused} of {tried} refused");
+    // Every record is under a CRC (chunks, data section, summary section, attachments).
+    assert_eq!(refused, tried, "a flipped byte went unnoticed");
     // Not MCAP at all.
     let text = dir.join("notes.mcap");
     std::fs::write(&text, "just some text\n").unwrap();

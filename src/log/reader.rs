@@ -410,7 +410,8 @@ fn record_limit(file_len: usize) -> usize {
 }
 
 /// Calls `each` for every message in the data section, in file order, with its channel from the
-/// summary. Chunk CRCs are checked.
+/// summary. The chunk, data-section and summary-section CRCs are checked on the way to the end
+/// magic.
 ///
 /// mcap's `MessageStream` would do, but it sets no record-length limit, so one flipped bit in a
 /// chunk header makes it try to allocate the corrupt length and abort the process; the
@@ -425,6 +426,8 @@ fn read_messages(
         LinearReaderOptions::default()
             .with_record_length_limit(record_limit(bytes.len()))
             .with_validate_chunk_crcs(true)
+            .with_validate_data_section_crc(true)
+            .with_validate_summary_section_crc(true)
             .with_emit_chunks(false),
     );
     let mut rest = bytes;
@@ -436,11 +439,6 @@ fn read_messages(
                 reader.notify_read(len);
                 rest = &rest[len..];
             }
-            // The summary section follows; it was read and checked already.
-            LinearReadEvent::Record {
-                opcode: op::DATA_END,
-                ..
-            } => return Ok(()),
             LinearReadEvent::Record {
                 opcode: op::MESSAGE,
                 data,
@@ -464,7 +462,7 @@ fn read_messages(
             LinearReadEvent::Record { .. } => {}
         }
     }
-    Err(InputError::at("", "ends without a data end record"))
+    Ok(())
 }
 
 /// Sorts by step and refuses two messages at one step.
