@@ -132,12 +132,12 @@ impl RunConfig {
         self.measurements.len()
     }
 
-    /// Duration K·dt_s [s].
+    /// Duration K·dt_s, in seconds.
     pub fn duration_s(&self) -> f64 {
         self.steps as f64 * self.dt_s
     }
 
-    /// Time of epoch `step` [s] (the same product as `TimeGrid::time`).
+    /// Time of epoch `step` in seconds (the same product as `TimeGrid::time`).
     pub fn time(&self, step: u64) -> f64 {
         step as f64 * self.dt_s
     }

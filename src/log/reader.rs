@@ -113,7 +113,7 @@ pub struct RunLog {
     pub metadata: BTreeMap<String, BTreeMap<String, String>>,
     /// Topics sorted by name.
     pub topics: Vec<TopicInfo>,
-    /// First and last message log_time [ns] (`None` without messages).
+    /// First and last message log_time in nanoseconds (`None` without messages).
     pub time_range_ns: Option<(u64, u64)>,
 }
 
