@@ -251,18 +251,9 @@ impl Collected {
             Some((a, b)) => (a.min(h.log_time), b.max(h.log_time)),
         });
 
-        let run = schema::parse_run_topic(topic);
-        let want_schema = match topic {
-            schema::TOPIC_ANALYTIC
-            | schema::TOPIC_ENSEMBLE
-            | schema::TOPIC_MEASUREMENTS
-            | schema::TOPIC_CHECKPOINT_MOMENTS => schema::SCHEMA_MOMENTS,
-            schema::TOPIC_CHECKPOINT_JOINT => schema::SCHEMA_JOINT,
-            schema::TOPIC_CHECKPOINT_SAMPLES => schema::SCHEMA_SAMPLES,
-            schema::TOPIC_ACCEPTANCE => schema::SCHEMA_ACCEPTANCE,
-            _ if run.is_some() => schema::SCHEMA_RUN_STATE,
-            // A topic this version does not know: counted and listed, otherwise ignored.
-            _ => return Ok(()),
+        // A topic this version does not know: counted and listed, otherwise ignored.
+        let Some(want_schema) = schema::schema_of(topic) else {
+            return Ok(());
         };
         if channel.message_encoding != MESSAGE_ENCODING || schema_name != want_schema {
             return Err(InputError::at(
@@ -331,7 +322,7 @@ impl Collected {
                 });
             }
             _ => {
-                let run = run.expect("matched as a run topic above");
+                let run = schema::parse_run_topic(topic).expect("schema_of matched a run topic");
                 let v: RunStateMsg = json(topic, h.sequence, data)?;
                 let at = epoch(cfg, topic, v.step, Some(v.t), h)?;
                 if v.run != run {

@@ -35,6 +35,20 @@ pub fn parse_run_topic(topic: &str) -> Option<u64> {
     rest.parse().ok()
 }
 
+/// The schema of a truthsim topic (kept runs included); `None` for any other topic.
+pub fn schema_of(topic: &str) -> Option<&'static str> {
+    match topic {
+        TOPIC_ANALYTIC | TOPIC_ENSEMBLE | TOPIC_MEASUREMENTS | TOPIC_CHECKPOINT_MOMENTS => {
+            Some(SCHEMA_MOMENTS)
+        }
+        TOPIC_CHECKPOINT_JOINT => Some(SCHEMA_JOINT),
+        TOPIC_CHECKPOINT_SAMPLES => Some(SCHEMA_SAMPLES),
+        TOPIC_ACCEPTANCE => Some(SCHEMA_ACCEPTANCE),
+        _ if parse_run_topic(topic).is_some() => Some(SCHEMA_RUN_STATE),
+        _ => None,
+    }
+}
+
 pub const SCHEMA_MOMENTS: &str = "truthsim.Moments";
 pub const SCHEMA_RUN_STATE: &str = "truthsim.RunState";
 pub const SCHEMA_JOINT: &str = "truthsim.JointMoments";

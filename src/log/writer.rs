@@ -91,27 +91,6 @@ impl Fixed {
             Fixed::Acceptance => schema::TOPIC_ACCEPTANCE,
         }
     }
-
-    fn schema(self) -> Kind {
-        match self {
-            Fixed::Analytic | Fixed::Ensemble | Fixed::Measurements | Fixed::CheckpointMoments => {
-                Kind::Moments
-            }
-            Fixed::CheckpointJoint => Kind::Joint,
-            Fixed::CheckpointSamples => Kind::Samples,
-            Fixed::Acceptance => Kind::Acceptance,
-        }
-    }
-}
-
-/// Schema kinds, indexing [`schema::ALL`].
-#[derive(Debug, Clone, Copy)]
-enum Kind {
-    Moments = 0,
-    RunState = 1,
-    Joint = 2,
-    Samples = 3,
-    Acceptance = 4,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -186,7 +165,8 @@ pub struct LogWriter {
     final_path: PathBuf,
     temp_path: PathBuf,
     config: RunConfig,
-    schema_ids: [Option<u16>; 5],
+    /// Schema ids, indexed like [`schema::ALL`].
+    schema_ids: [Option<u16>; schema::ALL.len()],
     fixed: [Option<Channel>; Fixed::COUNT],
     runs: BTreeMap<u64, Channel>,
     attachments: BTreeMap<String, Vec<u8>>,
@@ -293,7 +273,7 @@ impl LogWriter {
             final_path,
             temp_path,
             config: config.clone(),
-            schema_ids: [None; 5],
+            schema_ids: [None; schema::ALL.len()],
             fixed: [None; Fixed::COUNT],
             runs: BTreeMap::new(),
             attachments: BTreeMap::new(),
@@ -348,21 +328,27 @@ impl LogWriter {
         r.map_err(|e| self.err("writing metadata to", e))
     }
 
-    fn schema_id(&mut self, kind: Kind) -> Result<u16> {
-        if let Some(id) = self.schema_ids[kind as usize] {
+    /// The id of `topic`'s schema, adding the schema on first use.
+    fn schema_id(&mut self, topic: &str) -> Result<u16> {
+        let name = schema::schema_of(topic).expect("the writer writes truthsim topics only");
+        let k = schema::ALL
+            .iter()
+            .position(|(n, _)| *n == name)
+            .expect("every schema is in schema::ALL");
+        if let Some(id) = self.schema_ids[k] {
             return Ok(id);
         }
-        let (name, text) = schema::ALL[kind as usize];
+        let text = schema::ALL[k].1;
         let r = self
             .mcap()
             .add_schema(name, SCHEMA_ENCODING, text.as_bytes());
         let id = r.map_err(|e| self.err("adding a schema to", e))?;
-        self.schema_ids[kind as usize] = Some(id);
+        self.schema_ids[k] = Some(id);
         Ok(id)
     }
 
-    fn add_channel(&mut self, kind: Kind, topic: &str) -> Result<Channel> {
-        let schema_id = self.schema_id(kind)?;
+    fn add_channel(&mut self, topic: &str) -> Result<Channel> {
+        let schema_id = self.schema_id(topic)?;
         let r = self
             .mcap()
             .add_channel(schema_id, topic, MESSAGE_ENCODING, &BTreeMap::new());
@@ -402,7 +388,7 @@ impl LogWriter {
     fn emit_fixed(&mut self, which: Fixed, step: u64) -> Result<()> {
         let mut channel = match self.fixed[which as usize] {
             Some(c) => c,
-            None => self.add_channel(which.schema(), which.topic())?,
+            None => self.add_channel(which.topic())?,
         };
         let r = self.emit(&mut channel, step);
         self.fixed[which as usize] = Some(channel);
@@ -685,7 +671,7 @@ impl LogWriter {
         to_json(&mut self.json, &msg);
         let mut channel = match self.runs.get(&run) {
             Some(c) => *c,
-            None => self.add_channel(Kind::RunState, &schema::run_topic(run))?,
+            None => self.add_channel(&schema::run_topic(run))?,
         };
         let r = self.emit(&mut channel, step);
         self.runs.insert(run, channel);
