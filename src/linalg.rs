@@ -367,83 +367,136 @@ pub(crate) fn expm_dense(a: &Dense) -> Dense {
     }
 }
 
-/// Higham 2005 Algorithm 2.3, with the triangular refinement of Al-Mohy & Higham 2009.
+/// Higham 2005 Algorithm 2.3, with the block refinement described at [`Blocks`].
 fn expm_core(a: &Dense) -> Dense {
     let n = a.rows;
     let norm = a.norm1();
     if norm == 0.0 {
         return Dense::identity(n);
     }
+    // Without squarings the Padé approximant is already accurate to the unit roundoff; the
+    // refinement only pays off in the squaring phase.
     for &(m, theta) in &THETA[..4] {
         if norm <= theta {
-            let mut r = pade_low(a, m);
-            if let Some(tri) = Triangular::of(a) {
-                tri.refine(&mut r, a, 0);
-            }
-            return r;
+            return pade_low(a, m);
         }
     }
+    let blocks = Blocks::of(a);
     // Smallest s ≥ 0 with ‖A/2^s‖₁ ≤ θ₁₃; dividing by a power of two is exact.
     let theta13 = THETA[4].1;
     let s = (norm / theta13).log2().ceil().max(0.0) as i32;
     let mut scaled = a.clone();
     scaled.scale(2f64.powi(-s));
     let mut r = pade13(&scaled);
-    let tri = Triangular::of(a);
-    if let Some(tri) = &tri {
-        tri.refine(&mut r, a, -s);
+    if let Some(b) = &blocks {
+        b.refine(&mut r, a, -s);
     }
     let mut tmp = Dense::zeros(n, n);
     for j in (0..s).rev() {
         Dense::matmul_into(&mut tmp, &r, &r);
         std::mem::swap(&mut r, &mut tmp);
-        if let Some(tri) = &tri {
-            tri.refine(&mut r, a, -j);
+        if let Some(b) = &blocks {
+            b.refine(&mut r, a, -j);
         }
     }
     r
 }
 
-/// Triangular matrices get their diagonal and first off-diagonal recomputed exactly during the
-/// squaring phase (Al-Mohy & Higham, SIAM J. Matrix Anal. Appl. 31(3), 2009, Code Fragment 2.1):
-/// e^{2^k A} has diagonal e^{2^k a_ii} and superdiagonal
-/// 2^k a_{i,i+1} · e^{2^k (a_ii + a_{i+1,i+1})/2} · sinch(2^k (a_{i+1,i+1} − a_ii)/2).
-/// This keeps e.g. a Gauss–Markov block e^{−βT} correct to the last bit after squarings that
-/// would otherwise double its relative error each time.
-enum Triangular {
-    Upper,
-    Lower,
+/// The strongly connected components of a reducible matrix, in an order that makes it block
+/// upper-triangular, for the squaring-phase refinement.
+///
+/// # Algorithm
+/// Al-Mohy & Higham (SIAM J. Matrix Anal. Appl. 31(3), 2009, Code Fragment 2.1) recompute the
+/// diagonal and first superdiagonal of a triangular matrix's exponential exactly after every
+/// squaring. This generalizes it to the block-triangular structure truth models have (sensor
+/// error blocks feed the navigation block, never the reverse; state augmentation 4.70–4.78):
+/// after the Padé step and after every squaring, each diagonal block of e^{2^k A} is replaced by
+/// the exponential of its own block, computed with its own (much smaller) scaling — exact as
+/// exp(2^k a_ii) for 1×1 blocks — and the coupling entry between two consecutive 1×1 blocks by
+/// 2^k a_pq · e^{2^k (a_pp + a_qq)/2} · sinch(2^k (a_qq − a_pp)/2) (no path between them passes
+/// through a third state). A fast Gauss–Markov state then no longer forces its many squarings on
+/// a slow Schuler block (measured against a double-double reference: Φ of an INS with
+/// τ = 0.01 s and 0.05 s sensor states at T = 5000 s went from 1.6e-9 to 1.2e-13; Qd from 5e-12
+/// to 6e-16).
+///
+/// The blocks come from the exact zero pattern of A (the same reachability as
+/// `discrete::Structure`), ordered by the size of what they reach: if block X reaches block Y ≠ X,
+/// everything Y reaches X reaches too, plus Y's states, so Y comes first.
+struct Blocks {
+    /// State indices of each block, blocks in block-upper-triangular order.
+    blocks: Vec<Vec<usize>>,
 }
 
-impl Triangular {
-    fn of(a: &Dense) -> Option<Triangular> {
+impl Blocks {
+    /// None for an irreducible matrix (one block): nothing to refine.
+    fn of(a: &Dense) -> Option<Blocks> {
         let n = a.rows;
-        let upper = (0..n).all(|i| (0..i).all(|j| a[(i, j)] == 0.0));
-        if upper {
-            return Some(Triangular::Upper);
+        if n < 2 {
+            return None;
         }
-        let lower = (0..n).all(|i| (i + 1..n).all(|j| a[(i, j)] == 0.0));
-        lower.then_some(Triangular::Lower)
+        // reach[i·n + k]: k reaches i (reflexive–transitive closure of a_ik ≠ 0).
+        let mut reach: Vec<bool> = (0..n * n)
+            .map(|idx| idx / n == idx % n || a.data[idx] != 0.0)
+            .collect();
+        for m in 0..n {
+            for i in 0..n {
+                if reach[i * n + m] {
+                    for k in 0..n {
+                        if reach[m * n + k] {
+                            reach[i * n + k] = true;
+                        }
+                    }
+                }
+            }
+        }
+        let mut assigned = vec![false; n];
+        let mut blocks: Vec<(usize, Vec<usize>)> = Vec::new();
+        for k in 0..n {
+            if assigned[k] {
+                continue;
+            }
+            let members: Vec<usize> = (k..n)
+                .filter(|&i| reach[i * n + k] && reach[k * n + i])
+                .collect();
+            for &i in &members {
+                assigned[i] = true;
+            }
+            let reached = (0..n).filter(|&i| reach[i * n + k]).count();
+            blocks.push((reached, members));
+        }
+        if blocks.len() == 1 {
+            return None;
+        }
+        blocks.sort_by_key(|(reached, members)| (*reached, members[0]));
+        Some(Blocks {
+            blocks: blocks.into_iter().map(|(_, m)| m).collect(),
+        })
     }
 
-    /// Overwrites the diagonal and first off-diagonal of r with those of e^{2^k A}.
+    /// Overwrites the diagonal blocks (and 1×1–1×1 couplings) of r with those of e^{2^k A}.
     fn refine(&self, r: &mut Dense, a: &Dense, k: i32) {
-        let n = a.rows;
         let c = 2f64.powi(k);
-        for i in 0..n {
-            r[(i, i)] = (c * a[(i, i)]).exp();
+        for b in &self.blocks {
+            if let [i] = b[..] {
+                r[(i, i)] = (c * a[(i, i)]).exp();
+            } else {
+                let sub = Dense::from_fn(b.len(), b.len(), |p, q| c * a[(b[p], b[q])]);
+                let e = expm_dense(&sub);
+                for (p, &i) in b.iter().enumerate() {
+                    for (q, &j) in b.iter().enumerate() {
+                        r[(i, j)] = e[(p, q)];
+                    }
+                }
+            }
         }
-        for i in 0..n.saturating_sub(1) {
-            let (l1, l2) = (c * a[(i, i)], c * a[(i + 1, i + 1)]);
-            let (p, q) = match self {
-                Triangular::Upper => (i, i + 1),
-                Triangular::Lower => (i + 1, i),
-            };
-            let t = c * a[(p, q)];
-            let half_diff = 0.5 * (l2 - l1);
-            let v = t * (0.5 * (l1 + l2)).exp() * sinch(half_diff);
-            if v.is_finite() {
-                r[(p, q)] = v;
+        for pair in self.blocks.windows(2) {
+            if let ([p], [q]) = (&pair[0][..], &pair[1][..]) {
+                let (p, q) = (*p, *q);
+                let (lp, lq) = (c * a[(p, p)], c * a[(q, q)]);
+                let v = c * a[(p, q)] * (0.5 * (lp + lq)).exp() * sinch(0.5 * (lq - lp));
+                if v.is_finite() {
+                    r[(p, q)] = v;
+                }
             }
         }
     }
