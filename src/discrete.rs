@@ -449,10 +449,10 @@ pub(crate) fn van_loan_dense(f: &Dense, w: &Dense, t: f64, phi: &Dense) -> Dense
 /// of roundoff on the covariance scale for stable, unstable, stiff, non-normal and long steps
 /// alike; Van Loan's error grows with ‖e^{−FT}‖·‖e^{FT}‖ (the product Φ·Υ₁₂ cancels e^{−FT}) and
 /// with the squarings of a 2n×2n exponential. Measured against 60-digit and double-double
-/// references: doubling ≤ 3e-15 covariance-scaled on every case (golden and stress); Van Loan
-/// is within 1e-15 of it on the benign cases, 10–100× worse on long Schuler steps (1.8e-14 at
-/// 60 s, 1.4e-12 at 5000 s) and garbage (6.6e4) on a stiff non-normal F. Doubling is also about
-/// twice as fast (n×n instead of 2n×2n products). So [`ExactChoice::Auto`] always takes it; no
+/// references: doubling ≤ 7e-15 covariance-scaled on every case (golden and stress); Van Loan
+/// is within 1e-15 of it on the benign cases, ~1000× worse on a 5000 s Schuler step (9e-13),
+/// garbage (6e4) on a stiff non-normal F and overflows when fast modes meet a long step.
+/// Doubling is also about twice as fast (n×n instead of 2n×2n products). So [`ExactChoice::Auto`] always takes it; no
 /// threshold on ‖FT‖ has to be tuned.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ExactChoice {
@@ -767,6 +767,7 @@ fn discretize(
                 .map(|p| match p {
                     ExactPath::VanLoan => "Van Loan".to_string(),
                     ExactPath::Doubling { levels: 0 } => "series".to_string(),
+                    ExactPath::Doubling { levels: 1 } => "series + 1 doubling".to_string(),
                     ExactPath::Doubling { levels } => format!("series + {levels} doublings"),
                 })
                 .collect();

@@ -830,13 +830,18 @@ pub fn norm_max(a: MatRef<'_, f64>) -> f64 {
     m
 }
 
-/// max |A − B| / max |B| (the reference data's metric for Φ). 0 when both are zero.
+/// max |A − B| / max |B| (the reference data's metric for Φ). 0 when both are zero; ∞ when A
+/// has a NaN (so a failed computation never passes a bound).
 pub fn normrel(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> f64 {
     assert!(a.nrows() == b.nrows() && a.ncols() == b.ncols());
     let mut num = 0.0_f64;
     for j in 0..a.ncols() {
         for i in 0..a.nrows() {
-            num = num.max((a[(i, j)] - b[(i, j)]).abs());
+            let d = (a[(i, j)] - b[(i, j)]).abs();
+            if d.is_nan() {
+                return f64::INFINITY;
+            }
+            num = num.max(d);
         }
     }
     let den = norm_max(b);
@@ -849,7 +854,7 @@ pub fn normrel(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> f64 {
 
 /// Covariance-scaled error max |A_ij − B_ij| / √(B_ii B_jj) of A against a reference B (the
 /// reference data's metric for Qd and P). Standard deviations are floored at 1e-6 of the largest
-/// one, so zero-variance states are judged on the scale of the others.
+/// one, so zero-variance states are judged on the scale of the others. ∞ when A has a NaN.
 pub fn covrel(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> f64 {
     let n = b.nrows();
     assert!(a.nrows() == n && a.ncols() == n && b.ncols() == n);
@@ -867,7 +872,11 @@ pub fn covrel(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> f64 {
     let mut worst = 0.0_f64;
     for i in 0..n {
         for j in 0..n {
-            worst = worst.max((a[(i, j)] - b[(i, j)]).abs() / (s[i] * s[j]));
+            let d = (a[(i, j)] - b[(i, j)]).abs() / (s[i] * s[j]);
+            if d.is_nan() {
+                return f64::INFINITY;
+            }
+            worst = worst.max(d);
         }
     }
     worst
@@ -880,6 +889,9 @@ pub fn zero_abs(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> f64 {
     for j in 0..a.ncols() {
         for i in 0..a.nrows() {
             if b[(i, j)] == 0.0 {
+                if a[(i, j)].is_nan() {
+                    return f64::INFINITY;
+                }
                 m = m.max(a[(i, j)].abs());
             }
         }
@@ -993,6 +1005,16 @@ mod tests {
         let l = psd_factor(d.as_ref()).unwrap();
         let r = &l * l.transpose();
         assert!(covrel(r.as_ref(), d.as_ref()) < 1e-13);
+    }
+
+    #[test]
+    fn metrics_never_pass_nan() {
+        let b = mat(&[&[1.0, 0.0], &[0.0, 1.0]]);
+        let a = mat(&[&[f64::NAN, 0.0], &[0.0, 1.0]]);
+        assert_eq!(normrel(a.as_ref(), b.as_ref()), f64::INFINITY);
+        assert_eq!(covrel(a.as_ref(), b.as_ref()), f64::INFINITY);
+        let z = mat(&[&[1.0, f64::NAN], &[0.0, 1.0]]);
+        assert_eq!(zero_abs(z.as_ref(), b.as_ref()), f64::INFINITY);
     }
 
     #[test]

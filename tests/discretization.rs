@@ -583,7 +583,7 @@ fn is_exactly_symmetric(a: &Mat<f64>) -> bool {
 
 #[test]
 fn golden_cases_meet_reference_accuracy() {
-    let mut worst = (0.0_f64, 0.0_f64);
+    let mut worst = (0.0_f64, 0.0_f64, 0.0_f64);
     for c in golden() {
         let m = model(mat(&c.F), mat(&c.G), mat(&c.Q), Mat::zeros(c.n, c.n));
         let dm = step0(&m, c.T, QdMethod::Exact);
@@ -636,11 +636,15 @@ fn golden_cases_meet_reference_accuracy() {
             "{}: Van Loan",
             c.name
         );
-        worst = (worst.0.max(e_phi), worst.1.max(e_qd));
+        worst = (
+            worst.0.max(e_phi),
+            worst.1.max(e_qd),
+            worst.2.max(covrel(qd_vl.as_ref(), qd_ref.as_ref())),
+        );
     }
     println!(
-        "golden: worst Φ normrel {:.2e}, worst Qd covrel {:.2e}",
-        worst.0, worst.1
+        "golden: worst Φ normrel {:.2e}, worst Qd covrel {:.2e} (Van Loan {:.2e})",
+        worst.0, worst.1, worst.2
     );
 }
 
@@ -688,8 +692,12 @@ fn hard_cases_match_double_double_reference() {
         assert!(e_qd <= 1e-13, "{name}: Qd covrel {e_qd:e}");
         let llt = &s.factor * s.factor.transpose();
         assert!(covrel(llt.as_ref(), qd_r.as_ref()) <= 1e-13, "{name}: L Lᵀ");
+        let vl = covrel(
+            van_loan_qd(fm.as_ref(), wm.as_ref(), t).as_ref(),
+            qd_r.as_ref(),
+        );
         println!(
-            "{name:24} Φ {e_phi:.2e}  Qd {e_qd:.2e}  {:?}",
+            "{name:24} Φ {e_phi:.2e}  Qd {e_qd:.2e}  (Van Loan Qd {vl:.2e})  {:?}",
             dm.report().paths
         );
     }
