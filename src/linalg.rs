@@ -1,15 +1,16 @@
 //! Dense linear algebra for the small matrices of truth models (n ≲ 30): the matrix exponential,
 //! the positive-semi-definite sampling factor, and the accuracy metrics used by the tests.
 //!
-//! Owns [`expm`] (Higham 2005 scaling and squaring with Padé approximants up to degree 13),
-//! [`psd_factor`] (L Lᵀ = A for a symmetric positive *semi*-definite A), the diagonal
-//! [`balance`]-ing used before series expansions, and the metrics [`normrel`], [`covrel`] and
-//! [`zero_abs`] of the reference data. It knows nothing about models, time grids or sampling.
+//! Owns [`expm`] (Higham 2005 scaling and squaring with Padé approximants up to degree 13, plus
+//! exact balancing and a block refinement of the squaring phase), [`psd_factor`] (L Lᵀ = A for a
+//! symmetric positive *semi*-definite A), the diagonal balancing used before series expansions,
+//! and the metrics [`normrel`], [`covrel`] and [`zero_abs`] of the reference data. It knows
+//! nothing about models, time grids or sampling.
 //!
-//! The public functions take and return faer matrices. Internally the work is done on
-//! [`Dense`], a plain row-major matrix with hand-written kernels: at these sizes faer's general
-//! matmul spends more time dispatching than computing (measured in `benches/discretize.rs`), and
-//! the discretization of a time-varying model calls these kernels tens of thousands of times.
+//! The public functions take and return faer matrices. Internally the work is done on a plain
+//! row-major `Dense` matrix that owns its buffer: no padding, cheap to clone and index, and the
+//! products run through faer's matmul on row-major views of it (plain loops up to 4×4, where
+//! they are as fast; see `Dense::matmul_into` for the measurements).
 
 use faer::{Mat, MatRef};
 
@@ -583,13 +584,20 @@ fn pade_solve(u: Dense, v: Dense) -> Dense {
 /// Matrix Anal. Appl. 26(4), 2005, Algorithm 2.3: with θ_m from Table 2.3, use the [m/m] Padé
 /// approximant for the smallest m ∈ {3, 5, 7, 9} with ‖A‖₁ ≤ θ_m; otherwise scale A by 2⁻ˢ with
 /// the smallest s ≥ 0 that brings ‖A‖₁ below θ₁₃, apply the [13/13] approximant and square s
-/// times. No balancing (see [`balance`] for why it is applied to series expansions only).
+/// times. Before that, A is balanced by powers of two when this lowers ‖A‖₁ (exact; the Schuler
+/// F goes from ‖F‖₁ ≈ 10 to ≈ 2.5e-3), and for a reducible A the diagonal blocks are recomputed
+/// after every squaring (Al-Mohy & Higham 2009, generalized to blocks; see `Blocks`). A 1×1
+/// matrix is `exp` of its entry.
 ///
 /// # Correctness
 /// θ_m are chosen so that the backward error of r_m(A/2ˢ)^(2ˢ) is below the unit roundoff in
-/// exact arithmetic; the rounding errors of the squaring phase are the remaining error source.
-/// Tested against closed forms (nilpotent, diagonalizable, block-triangular, rotation) and
-/// against double-double references in `tests/discretization.rs`.
+/// exact arithmetic; the rounding errors of the squaring phase are the remaining error source,
+/// which balancing (fewer squarings) and the block refinement (stiff blocks no longer squared
+/// into slow ones) reduce. Tested against closed forms (nilpotent, diagonal, block-triangular,
+/// rotation), the 60-digit golden values (≤ 4.3e-16 normwise) and double-double references in
+/// `tests/discretization.rs` (≤ 1.6e-13 at a 5000 s Schuler step). Known limit: an irreducible,
+/// stiff and strongly non-normal A with ‖A‖₁ ≳ 1e3 keeps the squaring-phase error of plain
+/// scaling and squaring (`docs/models.md` §9).
 ///
 /// A non-finite input yields a matrix of NaN (callers check finiteness and report).
 pub fn expm(a: MatRef<'_, f64>) -> Mat<f64> {
