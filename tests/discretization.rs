@@ -1301,3 +1301,48 @@ fn overflowing_step_is_a_numerical_error() {
     let e = DiscreteModel::new(&m, &lti_grid(1.0, 1), QdMethod::Exact).unwrap_err();
     assert!(e.reason.contains("not finite"), "{e}");
 }
+
+#[test]
+fn golden_example_4_18_steps_through_the_time_varying_path() {
+    // The golden ex4_18 cases are steps k = 0, 1 of F(t) with a(t) = 2 sin(2π t/20) held at the
+    // left end, T = 1: build the time-varying model and compare its steps.
+    let cases: Vec<Case> = golden()
+        .into_iter()
+        .filter(|c| c.name.starts_with("ex4_18_step"))
+        .collect();
+    assert_eq!(cases.len(), 2);
+    let mut f0 = mat(&cases[0].F);
+    f0[(1, 2)] = 0.0;
+    let mut p = parts(f0, mat(&cases[0].G), mat(&cases[0].Q), Mat::zeros(5, 5));
+    p.f_varying = vec![VaryingEntry {
+        row: 1,
+        col: 2,
+        scale: 1.0,
+        profile: Profile::Sinusoid {
+            amplitude: 2.0,
+            frequency_hz: 1.0 / 20.0,
+            phase_rad: 0.0,
+            offset: 0.0,
+        },
+    }];
+    let m = LinearModel::new(p).unwrap();
+    let grid = TimeGrid::new(1.0, 2.0, Evaluate::Left, 1).unwrap();
+    let dm = DiscreteModel::new(&m, &grid, QdMethod::Exact).unwrap();
+    assert!(!dm.is_constant());
+    for (k, c) in cases.iter().enumerate() {
+        assert!(normrel(m.f_at(grid.time(k)).as_ref(), mat(&c.F).as_ref()) <= 2e-16);
+        let s = dm.step(k);
+        assert!(
+            normrel(s.phi.as_ref(), mat(&c.Phi).as_ref()) <= 1e-14,
+            "{}",
+            c.name
+        );
+        assert!(
+            covrel(s.qd.as_ref(), mat(&c.Qd).as_ref()) <= 1e-12,
+            "{}",
+            c.name
+        );
+        assert_eq!(zero_abs(s.qd.as_ref(), mat(&c.Qd).as_ref()), 0.0);
+        assert_eq!(zero_abs(s.phi.as_ref(), mat(&c.Phi).as_ref()), 0.0);
+    }
+}
