@@ -449,6 +449,26 @@ pub fn hard_cases() -> Vec<HardCase> {
             5000.0,
         ));
     }
+    // INS with fast Gauss–Markov sensor errors (τ = 0.01 s accelerometer, 0.05 s gyro) at
+    // T = 5000 s: stiff (‖FT‖₁ = 1e5) and block-triangular, the sensor blocks feeding a Schuler
+    // loop.
+    {
+        let f = mat(&[
+            vec![0.0, 1.0, 0.0, 0.0, 0.0],
+            vec![0.0, 0.0, -9.81, 1.0, 0.0],
+            vec![0.0, 1.0 / 6.378e6, 0.0, 0.0, 1.0],
+            vec![0.0, 0.0, 0.0, -100.0, 0.0],
+            vec![0.0, 0.0, 0.0, 0.0, -20.0],
+        ]);
+        let w = diag(&[0.0, 2.5e-5, 8.5e-10, 200.0 * 1e-6, 40.0 * 1e-10]);
+        out.push((
+            "ins_fast_gm_T5000".to_string(),
+            5,
+            row_major(&f),
+            row_major(&w),
+            5000.0,
+        ));
+    }
     // Rank-deficient 10×10: a 4-dimensional controllable subspace hidden by a dense similarity
     // (Qd has rank 4 up to rounding, with no structural zeros).
     {
@@ -563,7 +583,7 @@ fn is_exactly_symmetric(a: &Mat<f64>) -> bool {
 
 #[test]
 fn golden_cases_meet_reference_accuracy() {
-    let mut worst = (0.0_f64, 0.0_f64);
+    let mut worst = (0.0_f64, 0.0_f64, 0.0_f64);
     for c in golden() {
         let m = model(mat(&c.F), mat(&c.G), mat(&c.Q), Mat::zeros(c.n, c.n));
         let dm = step0(&m, c.T, QdMethod::Exact);
@@ -616,11 +636,15 @@ fn golden_cases_meet_reference_accuracy() {
             "{}: Van Loan",
             c.name
         );
-        worst = (worst.0.max(e_phi), worst.1.max(e_qd));
+        worst = (
+            worst.0.max(e_phi),
+            worst.1.max(e_qd),
+            worst.2.max(covrel(qd_vl.as_ref(), qd_ref.as_ref())),
+        );
     }
     println!(
-        "golden: worst Φ normrel {:.2e}, worst Qd covrel {:.2e}",
-        worst.0, worst.1
+        "golden: worst Φ normrel {:.2e}, worst Qd covrel {:.2e} (Van Loan {:.2e})",
+        worst.0, worst.1, worst.2
     );
 }
 
@@ -659,7 +683,7 @@ fn hard_cases_match_double_double_reference() {
         let e_qd = covrel(s.qd.as_ref(), qd_r.as_ref());
         // expm of the badly scaled 5000 s Schuler step is the one place where Padé rounding
         // shows (the reference implementation reports 1.4e-13 there); elsewhere 1e-14.
-        let phi_bound = if name == "schuler_T5000" {
+        let phi_bound = if name.ends_with("T5000") {
             2e-13
         } else {
             1e-14
@@ -668,8 +692,12 @@ fn hard_cases_match_double_double_reference() {
         assert!(e_qd <= 1e-13, "{name}: Qd covrel {e_qd:e}");
         let llt = &s.factor * s.factor.transpose();
         assert!(covrel(llt.as_ref(), qd_r.as_ref()) <= 1e-13, "{name}: L Lᵀ");
+        let vl = covrel(
+            van_loan_qd(fm.as_ref(), wm.as_ref(), t).as_ref(),
+            qd_r.as_ref(),
+        );
         println!(
-            "{name:24} Φ {e_phi:.2e}  Qd {e_qd:.2e}  {:?}",
+            "{name:24} Φ {e_phi:.2e}  Qd {e_qd:.2e}  (Van Loan Qd {vl:.2e})  {:?}",
             dm.report().paths
         );
     }
@@ -1272,4 +1300,49 @@ fn overflowing_step_is_a_numerical_error() {
     );
     let e = DiscreteModel::new(&m, &lti_grid(1.0, 1), QdMethod::Exact).unwrap_err();
     assert!(e.reason.contains("not finite"), "{e}");
+}
+
+#[test]
+fn golden_example_4_18_steps_through_the_time_varying_path() {
+    // The golden ex4_18 cases are steps k = 0, 1 of F(t) with a(t) = 2 sin(2π t/20) held at the
+    // left end, T = 1: build the time-varying model and compare its steps.
+    let cases: Vec<Case> = golden()
+        .into_iter()
+        .filter(|c| c.name.starts_with("ex4_18_step"))
+        .collect();
+    assert_eq!(cases.len(), 2);
+    let mut f0 = mat(&cases[0].F);
+    f0[(1, 2)] = 0.0;
+    let mut p = parts(f0, mat(&cases[0].G), mat(&cases[0].Q), Mat::zeros(5, 5));
+    p.f_varying = vec![VaryingEntry {
+        row: 1,
+        col: 2,
+        scale: 1.0,
+        profile: Profile::Sinusoid {
+            amplitude: 2.0,
+            frequency_hz: 1.0 / 20.0,
+            phase_rad: 0.0,
+            offset: 0.0,
+        },
+    }];
+    let m = LinearModel::new(p).unwrap();
+    let grid = TimeGrid::new(1.0, 2.0, Evaluate::Left, 1).unwrap();
+    let dm = DiscreteModel::new(&m, &grid, QdMethod::Exact).unwrap();
+    assert!(!dm.is_constant());
+    for (k, c) in cases.iter().enumerate() {
+        assert!(normrel(m.f_at(grid.time(k)).as_ref(), mat(&c.F).as_ref()) <= 2e-16);
+        let s = dm.step(k);
+        assert!(
+            normrel(s.phi.as_ref(), mat(&c.Phi).as_ref()) <= 1e-14,
+            "{}",
+            c.name
+        );
+        assert!(
+            covrel(s.qd.as_ref(), mat(&c.Qd).as_ref()) <= 1e-12,
+            "{}",
+            c.name
+        );
+        assert_eq!(zero_abs(s.qd.as_ref(), mat(&c.Qd).as_ref()), 0.0);
+        assert_eq!(zero_abs(s.phi.as_ref(), mat(&c.Phi).as_ref()), 0.0);
+    }
 }
