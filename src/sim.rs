@@ -41,7 +41,7 @@ use faer::Mat;
 
 use crate::discrete::{DiscreteModel, Step};
 use crate::model::LinearModel;
-use crate::normal::{LANES, LaneNormals, multiversion};
+use crate::normal::{LANES, LaneNormals, SimdPath, multiversion};
 use crate::seed::{Purpose, StreamId};
 use crate::stats::{SUM_LANES, block_moments};
 
@@ -117,6 +117,7 @@ impl SparseRows {
         self.col.clear();
         self.val.clear();
         self.off.push(0);
+
         for i in 0..rows {
             for j in 0..cols {
                 let v = get(i, j);
@@ -336,28 +337,27 @@ fn affine(
     xb: &[f64],
     offset: Option<&[f64]>,
 ) {
-    for i in 0..rows {
-        let c0 = offset.map_or(0.0, |v| v[i]);
-        let (a0, a1) = (a.off[i], a.off[i + 1]);
-        let (b0, b1) = (b.off[i], b.off[i + 1]);
-        let o = &mut out[i * stride..(i + 1) * stride];
-        for t in (0..stride).step_by(SUM_LANES) {
+    // Tiles outermost: the working set of one tile (all source rows × 32 lanes) stays in L1
+    // even for n = 30, and the 32-lane accumulator of a row stays in registers.
+    for t in (0..stride).step_by(SUM_LANES) {
+        for i in 0..rows {
+            let c0 = offset.map_or(0.0, |v| v[i]);
             let mut acc = [c0; SUM_LANES];
-            for e in a0..a1 {
+            for e in a.off[i]..a.off[i + 1] {
                 let c = a.val[e];
                 let src = &xa[a.col[e] * stride + t..][..SUM_LANES];
                 for l in 0..SUM_LANES {
                     acc[l] = c.mul_add(src[l], acc[l]);
                 }
             }
-            for e in b0..b1 {
+            for e in b.off[i]..b.off[i + 1] {
                 let c = b.val[e];
                 let src = &xb[b.col[e] * stride + t..][..SUM_LANES];
                 for l in 0..SUM_LANES {
                     acc[l] = c.mul_add(src[l], acc[l]);
                 }
             }
-            o[t..t + SUM_LANES].copy_from_slice(&acc);
+            out[i * stride + t..][..SUM_LANES].copy_from_slice(&acc);
         }
     }
 }
@@ -369,8 +369,110 @@ const _: () = assert!(BLOCK_QUANTUM.is_multiple_of(LANES));
 /// Steps between two looks at the stop flag inside a block.
 const STOP_POLL_STEPS: usize = 256;
 
+/// Most process-noise normals per lane drawn in one request: the generator serves several
+/// steps at once (same stream, same sequence — only fewer, longer requests).
+const BATCH_NORMALS: usize = 64;
+/// Most steps served by one request.
+const BATCH_STEPS: usize = 16;
+
+/// The buffers of one block and what it has recorded so far.
+struct Work<'p, 'a> {
+    plan: &'p SimPlan<'a>,
+    req: BlockRequest,
+    path: SimdPath,
+    stride: usize,
+    mask: Vec<f64>,
+    x: Vec<f64>,
+    dev: Vec<f64>,
+    y: Vec<f64>,
+    v: Vec<f64>,
+    ck: Vec<f64>,
+    meas_rng: Option<LaneNormals>,
+    out: BlockOut,
+}
+
+impl Work<'_, '_> {
+    /// Records epoch k of the current state `x`.
+    #[inline(always)]
+    fn observe(&mut self, k: usize) {
+        let plan = self.plan;
+        let rec = &plan.rec;
+        let (n, m, stride, runs) = (plan.n, plan.m(), self.stride, self.req.runs);
+        let (np, mp) = (n * (n + 1) / 2, m * (m + 1) / 2);
+        if self.req.stats {
+            let s = rec.epoch_slot[k];
+            if s != NO_SLOT {
+                let s = s as usize;
+                block_moments(
+                    &self.x,
+                    n,
+                    stride,
+                    &self.mask,
+                    runs,
+                    &mut self.out.epoch_mean[s * n..(s + 1) * n],
+                    &mut self.out.epoch_m2[s * np..(s + 1) * np],
+                    &mut self.dev,
+                    self.path,
+                );
+            }
+            let c = rec.checkpoint_slot[k];
+            if c != NO_SLOT {
+                let c = c as usize;
+                self.ck[c * n * stride..(c + 1) * n * stride].copy_from_slice(&self.x);
+            }
+        }
+        for (l, kr) in self.out.kept.iter_mut().enumerate() {
+            for i in 0..n {
+                kr.x[k * n + i] = self.x[i * stride + l];
+            }
+        }
+        if let (Some(mp_plan), Some(mr)) = (plan.meas.as_ref(), self.meas_rng.as_mut())
+            && k.is_multiple_of(rec.meas_every)
+        {
+            let slot = if self.req.stats {
+                rec.meas_slot[k]
+            } else {
+                NO_SLOT
+            };
+            if self.req.keep > 0 || slot != NO_SLOT {
+                mr.fill_inline(mp_plan.r.dim, &mut self.v);
+                affine(
+                    &mut self.y,
+                    m,
+                    stride,
+                    &mp_plan.h,
+                    &self.x,
+                    &mp_plan.r.rows,
+                    &self.v,
+                    None,
+                );
+                if slot != NO_SLOT {
+                    let s = slot as usize;
+                    block_moments(
+                        &self.y,
+                        m,
+                        stride,
+                        &self.mask,
+                        runs,
+                        &mut self.out.meas_mean[s * m..(s + 1) * m],
+                        &mut self.out.meas_m2[s * mp..(s + 1) * mp],
+                        &mut self.dev,
+                        self.path,
+                    );
+                }
+                for (l, kr) in self.out.kept.iter_mut().enumerate() {
+                    kr.y.push((k, (0..m).map(|i| self.y[i * stride + l]).collect()));
+                }
+            } else {
+                mr.skip_inline(mp_plan.r.dim);
+            }
+        }
+    }
+}
+
 #[inline(always)]
 fn simulate_block_generic(
+    path: SimdPath,
     plan: &SimPlan,
     req: BlockRequest,
     stop: Option<&AtomicBool>,
@@ -383,70 +485,68 @@ fn simulate_block_generic(
     let n_ck = rec.checkpoints.len();
     let runs = req.runs;
     assert!(runs >= 1 && req.keep <= runs && req.sample <= runs);
+    assert!(path.available());
     let seed = plan.seed;
-
-    let mut init = LaneNormals::new(
-        seed,
-        req.first_run,
-        runs,
-        BLOCK_QUANTUM,
-        StreamId::of(Purpose::InitialState),
-    );
-    let stride = init.stride();
-    let mut proc = LaneNormals::new(
-        seed,
-        req.first_run,
-        runs,
-        BLOCK_QUANTUM,
-        StreamId::of(Purpose::ProcessNoise),
-    );
-    let mut meas_rng = plan.meas.as_ref().map(|_| {
+    let streams = |purpose| {
         LaneNormals::new(
             seed,
             req.first_run,
             runs,
             BLOCK_QUANTUM,
-            StreamId::of(Purpose::MeasurementNoise),
+            StreamId::of(purpose),
         )
-    });
-    let mask: Vec<f64> = (0..stride)
-        .map(|l| if l < runs { 1.0 } else { 0.0 })
-        .collect();
-
-    let mut x = vec![0.0; n * stride];
-    let mut xn = vec![0.0; n * stride];
-    let mut z = vec![0.0; n.max(1) * stride];
-    let dev_rows = if req.stats { n.max(m).max(n_ck * n) } else { 0 };
-    let mut dev = vec![0.0; dev_rows * stride];
-    let mut y = vec![0.0; m * stride];
-    let mut v = vec![0.0; m * stride];
-    let mut ck = vec![0.0; if req.stats { n_ck * n * stride } else { 0 }];
-
+    };
+    let mut init = streams(Purpose::InitialState);
+    let stride = init.stride();
+    let mut proc = streams(Purpose::ProcessNoise);
     let n_ep = if req.stats { rec.epochs.len() } else { 0 };
     let n_mep = if req.stats { rec.meas_epochs.len() } else { 0 };
-    let mut out = BlockOut {
-        runs,
-        epoch_mean: vec![0.0; n_ep * n],
-        epoch_m2: vec![0.0; n_ep * np],
-        meas_mean: vec![0.0; n_mep * m],
-        meas_m2: vec![0.0; n_mep * mp],
-        joint_mean: Vec::new(),
-        joint_m2: Vec::new(),
-        sample: Vec::new(),
-        kept: (0..req.keep)
-            .map(|l| KeptRun {
-                run: req.first_run + l as u64,
-                x: vec![0.0; (plan.steps + 1) * n],
-                y: Vec::new(),
-            })
+    let dev_rows = if req.stats { n.max(m).max(n_ck * n) } else { 0 };
+    let mut w = Work {
+        plan,
+        req,
+        path,
+        stride,
+        mask: (0..stride)
+            .map(|l| if l < runs { 1.0 } else { 0.0 })
             .collect(),
+        x: vec![0.0; n * stride],
+        dev: vec![0.0; dev_rows * stride],
+        y: vec![0.0; m * stride],
+        v: vec![0.0; m * stride],
+        ck: vec![0.0; if req.stats { n_ck * n * stride } else { 0 }],
+        meas_rng: plan
+            .meas
+            .as_ref()
+            .map(|_| streams(Purpose::MeasurementNoise)),
+        out: BlockOut {
+            runs,
+            epoch_mean: vec![0.0; n_ep * n],
+            epoch_m2: vec![0.0; n_ep * np],
+            meas_mean: vec![0.0; n_mep * m],
+            meas_m2: vec![0.0; n_mep * mp],
+            joint_mean: Vec::new(),
+            joint_m2: Vec::new(),
+            sample: Vec::new(),
+            kept: (0..req.keep)
+                .map(|l| KeptRun {
+                    run: req.first_run + l as u64,
+                    x: vec![0.0; (plan.steps + 1) * n],
+                    y: Vec::new(),
+                })
+                .collect(),
+        },
     };
+    let mut xn = vec![0.0; n * stride];
+    // Steps served per generator request; each step draws at most n normals.
+    let batch = (BATCH_NORMALS / n.max(1)).clamp(1, BATCH_STEPS);
+    let mut z = vec![0.0; batch * n.max(1) * stride];
 
     // x_0 = μ0 + L0 z.
     init.fill_inline(plan.p0.dim, &mut z);
     let empty = SparseRows::empty(n);
     affine(
-        &mut x,
+        &mut w.x,
         n,
         stride,
         &plan.p0.rows,
@@ -455,119 +555,82 @@ fn simulate_block_generic(
         &z,
         Some(&plan.x0_mean),
     );
+    w.observe(0);
 
-    let mut packed = PackedStep::default();
+    let mut packed: Vec<PackedStep> = if plan.lti.is_some() {
+        Vec::new()
+    } else {
+        (0..batch).map(|_| PackedStep::default()).collect()
+    };
+    let mut offsets = vec![0usize; batch];
     let k_end = plan.steps;
     let mut k = 0usize;
-    loop {
-        // Observe epoch k.
-        if req.stats {
-            let s = rec.epoch_slot[k];
-            if s != NO_SLOT {
-                let s = s as usize;
-                block_moments(
-                    &x,
-                    n,
-                    stride,
-                    &mask,
-                    runs,
-                    &mut out.epoch_mean[s * n..(s + 1) * n],
-                    &mut out.epoch_m2[s * np..(s + 1) * np],
-                    &mut dev,
-                );
+    let mut next_poll = 0usize;
+    while k < k_end {
+        if k >= next_poll {
+            if let Some(flag) = stop
+                && flag.load(Ordering::Relaxed)
+            {
+                return None;
             }
-            let c = rec.checkpoint_slot[k];
-            if c != NO_SLOT {
-                let c = c as usize;
-                ck[c * n * stride..(c + 1) * n * stride].copy_from_slice(&x);
-            }
+            next_poll = k + STOP_POLL_STEPS;
         }
-        for (l, kr) in out.kept.iter_mut().enumerate() {
-            for i in 0..n {
-                kr.x[k * n + i] = x[i * stride + l];
-            }
-        }
-        if let (Some(mp_plan), Some(mr)) = (plan.meas.as_ref(), meas_rng.as_mut())
-            && k.is_multiple_of(rec.meas_every)
-        {
-            let slot = if req.stats { rec.meas_slot[k] } else { NO_SLOT };
-            if req.keep > 0 || slot != NO_SLOT {
-                mr.fill_inline(mp_plan.r.dim, &mut v);
-                affine(&mut y, m, stride, &mp_plan.h, &x, &mp_plan.r.rows, &v, None);
-                if slot != NO_SLOT {
-                    let s = slot as usize;
-                    block_moments(
-                        &y,
-                        m,
-                        stride,
-                        &mask,
-                        runs,
-                        &mut out.meas_mean[s * m..(s + 1) * m],
-                        &mut out.meas_m2[s * mp..(s + 1) * mp],
-                        &mut dev,
-                    );
+        let count = batch.min(k_end - k);
+        let mut total = 0;
+        for s in 0..count {
+            let dim = match &plan.lti {
+                Some(p) => p.factor.dim,
+                None => {
+                    packed[s].fill_from(plan.dm.step(k + s));
+                    packed[s].factor.dim
                 }
-                for (l, kr) in out.kept.iter_mut().enumerate() {
-                    kr.y.push((k, (0..m).map(|i| y[i * stride + l]).collect()));
-                }
-            } else {
-                mr.skip_inline(mp_plan.r.dim);
-            }
+            };
+            offsets[s] = total;
+            total += dim;
         }
-        if k == k_end {
-            break;
+        proc.fill_inline(total, &mut z);
+        for s in 0..count {
+            let step = match &plan.lti {
+                Some(p) => p,
+                None => &packed[s],
+            };
+            let zs = &z[offsets[s] * stride..];
+            affine(
+                &mut xn,
+                n,
+                stride,
+                &step.phi,
+                &w.x,
+                &step.factor.rows,
+                zs,
+                plan.dm.input(k),
+            );
+            std::mem::swap(&mut w.x, &mut xn);
+            k += 1;
+            w.observe(k);
         }
-        if k.is_multiple_of(STOP_POLL_STEPS)
-            && let Some(flag) = stop
-            && flag.load(Ordering::Relaxed)
-        {
-            return None;
-        }
-        // Step k → k+1.
-        let step = match &plan.lti {
-            Some(p) => p,
-            None => {
-                packed.fill_from(plan.dm.step(k));
-                &packed
-            }
-        };
-        let nz = step.factor.dim;
-        if z.len() < nz * stride {
-            z.resize(nz * stride, 0.0);
-        }
-        proc.fill_inline(nz, &mut z);
-        affine(
-            &mut xn,
-            n,
-            stride,
-            &step.phi,
-            &x,
-            &step.factor.rows,
-            &z,
-            plan.dm.input(k),
-        );
-        std::mem::swap(&mut x, &mut xn);
-        k += 1;
     }
 
+    let mut out = w.out;
     if req.stats && n_ck > 0 {
         let cn = n_ck * n;
         out.joint_mean = vec![0.0; cn];
         out.joint_m2 = vec![0.0; cn * (cn + 1) / 2];
         block_moments(
-            &ck,
+            &w.ck,
             cn,
             stride,
-            &mask,
+            &w.mask,
             runs,
             &mut out.joint_mean,
             &mut out.joint_m2,
-            &mut dev,
+            &mut w.dev,
+            path,
         );
         out.sample.reserve(req.sample * cn);
         for l in 0..req.sample {
             for r in 0..cn {
-                out.sample.push(ck[r * stride + l]);
+                out.sample.push(w.ck[r * stride + l]);
             }
         }
     }
@@ -575,10 +638,22 @@ fn simulate_block_generic(
 }
 
 multiversion!(
-    /// Simulates one block of runs with the kernel compiled for `path`; None when `stop` was
-    /// raised before the block finished (its partial results are discarded).
-    pub(crate) fn simulate_block(plan: &SimPlan, req: BlockRequest, stop: Option<&AtomicBool>) -> Option<BlockOut> => simulate_block_generic
+    /// The multiversioned kernel; the second path argument is threaded to the reductions.
+
+
+    pub(crate) fn simulate_block_on(path_again: SimdPath, plan: &SimPlan, req: BlockRequest, stop: Option<&AtomicBool>) -> Option<BlockOut> => simulate_block_generic
 );
+
+/// Simulates one block of runs with the kernel compiled for `path`; None when `stop` was
+/// raised before the block finished (its partial results are discarded).
+pub(crate) fn simulate_block(
+    path: SimdPath,
+    plan: &SimPlan,
+    req: BlockRequest,
+    stop: Option<&AtomicBool>,
+) -> Option<BlockOut> {
+    simulate_block_on(path, path, plan, req, stop)
+}
 
 #[cfg(test)]
 mod tests {
@@ -605,3 +680,27 @@ mod tests {
         assert_eq!(ld[(1, 0)], 0.0);
     }
 }
+
+#[inline(always)]
+fn dense_affine_generic(
+    n: usize,
+    stride: usize,
+    phi: &[f64],
+    x: &[f64],
+    l: &[f64],
+    z: &[f64],
+    out: &mut [f64],
+) {
+    let mut a = SparseRows::default();
+    a.fill_from(n, n, |i, j| phi[i * n + j], None);
+    let mut b = SparseRows::default();
+    b.fill_from(n, n, |i, j| l[i * n + j], None);
+    affine(out, n, stride, &a, x, &b, z, None);
+}
+
+multiversion!(
+    /// out = Φ x + L z over `stride` lanes (row-major n × n matrices, n × stride lane rows) with
+    /// the kernel's arithmetic: exposed for the kernel-vs-faer benchmark only.
+    #[doc(hidden)]
+    pub fn dense_affine_for_bench(n: usize, stride: usize, phi: &[f64], x: &[f64], l: &[f64], z: &[f64], out: &mut [f64]) => dense_affine_generic
+);

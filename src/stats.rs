@@ -23,6 +23,8 @@
 // Lane loops index several same-length arrays at once; an index is the clearest form.
 #![allow(clippy::needless_range_loop)]
 
+use crate::normal::SimdPath;
+
 /// Runs per reduction block: a constant of the statistics contract (SPEC §2.1), not a
 /// scheduling knob. Changing it changes the bits of every statistic (not their meaning).
 pub const REDUCTION_BLOCK_RUNS: usize = 256;
@@ -208,28 +210,81 @@ pub(crate) fn tree32(a: &[f64; SUM_LANES]) -> f64 {
     v[0]
 }
 
-/// Σ_l x[l]·mask[l] over a row of `stride` lanes (a multiple of [`SUM_LANES`]), fixed order.
+/// Σ_l a[l]·b[l] over a row of `stride` lanes (a multiple of [`SUM_LANES`]), fixed order:
+/// lane l goes to accumulator l mod 32 (a fused multiply-add per chunk of 32 lanes, chunks in
+/// order), then [`tree32`]. Every path computes exactly these operations; the AVX copies exist
+/// because LLVM vectorizes this reduction only 2-wide on its own.
 #[inline(always)]
-pub(crate) fn masked_sum(x: &[f64], mask: &[f64]) -> f64 {
-    let mut acc = [0.0; SUM_LANES];
-    for (xc, mc) in x.chunks_exact(SUM_LANES).zip(mask.chunks_exact(SUM_LANES)) {
-        for l in 0..SUM_LANES {
-            acc[l] = xc[l].mul_add(mc[l], acc[l]);
-        }
-    }
+pub(crate) fn dot_lanes(path: SimdPath, a: &[f64], b: &[f64]) -> f64 {
+    assert!(a.len() == b.len() && a.len().is_multiple_of(SUM_LANES));
+    let acc = match path {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: a path is only ever chosen when the CPU has its features (SimdPath::available
+        // is asserted by every dispatcher that hands a path to the kernels).
+        SimdPath::Avx512 => unsafe { dot32_avx512(a, b) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: as above.
+        SimdPath::Avx2 => unsafe { dot32_avx2(a, b) },
+        _ => dot32_portable(a, b),
+    };
     tree32(&acc)
 }
 
-/// Σ_l a[l]·b[l] over a row of `stride` lanes, fixed order.
 #[inline(always)]
-pub(crate) fn dot_lanes(a: &[f64], b: &[f64]) -> f64 {
-    let mut acc = [0.0; SUM_LANES];
+fn dot32_portable(a: &[f64], b: &[f64]) -> [f64; SUM_LANES] {
+    let mut r = [0.0; SUM_LANES];
     for (ac, bc) in a.chunks_exact(SUM_LANES).zip(b.chunks_exact(SUM_LANES)) {
         for l in 0..SUM_LANES {
-            acc[l] = ac[l].mul_add(bc[l], acc[l]);
+            r[l] = ac[l].mul_add(bc[l], r[l]);
         }
     }
-    tree32(&acc)
+    r
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn dot32_avx512(a: &[f64], b: &[f64]) -> [f64; SUM_LANES] {
+    use std::arch::x86_64::*;
+    let mut r = [_mm512_setzero_pd(); 4];
+    for (ac, bc) in a.chunks_exact(SUM_LANES).zip(b.chunks_exact(SUM_LANES)) {
+        for q in 0..4 {
+            // SAFETY: chunks of 32 f64 hold 4 unaligned 8-lane loads.
+            unsafe {
+                let x = _mm512_loadu_pd(ac.as_ptr().add(8 * q));
+                let y = _mm512_loadu_pd(bc.as_ptr().add(8 * q));
+                r[q] = _mm512_fmadd_pd(x, y, r[q]);
+            }
+        }
+    }
+    let mut out = [0.0; SUM_LANES];
+    for q in 0..4 {
+        // SAFETY: out has 32 slots.
+        unsafe { _mm512_storeu_pd(out.as_mut_ptr().add(8 * q), r[q]) };
+    }
+    out
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn dot32_avx2(a: &[f64], b: &[f64]) -> [f64; SUM_LANES] {
+    use std::arch::x86_64::*;
+    let mut r = [_mm256_setzero_pd(); 8];
+    for (ac, bc) in a.chunks_exact(SUM_LANES).zip(b.chunks_exact(SUM_LANES)) {
+        for q in 0..8 {
+            // SAFETY: chunks of 32 f64 hold 8 unaligned 4-lane loads.
+            unsafe {
+                let x = _mm256_loadu_pd(ac.as_ptr().add(4 * q));
+                let y = _mm256_loadu_pd(bc.as_ptr().add(4 * q));
+                r[q] = _mm256_fmadd_pd(x, y, r[q]);
+            }
+        }
+    }
+    let mut out = [0.0; SUM_LANES];
+    for q in 0..8 {
+        // SAFETY: out has 32 slots.
+        unsafe { _mm256_storeu_pd(out.as_mut_ptr().add(4 * q), r[q]) };
+    }
+    out
 }
 
 /// Two-pass block moments of `rows` vectors laid out row-major over `stride` lanes
@@ -246,12 +301,13 @@ pub(crate) fn block_moments(
     mean: &mut [f64],
     m2: &mut [f64],
     dev: &mut [f64],
+    path: SimdPath,
 ) {
     debug_assert!(stride.is_multiple_of(SUM_LANES));
     let inv = 1.0 / active as f64;
     for i in 0..rows {
         let xi = &x[i * stride..(i + 1) * stride];
-        let mu = masked_sum(xi, mask) * inv;
+        let mu = dot_lanes(path, xi, mask) * inv;
         mean[i] = mu;
         let di = &mut dev[i * stride..(i + 1) * stride];
         for l in 0..stride {
@@ -262,7 +318,7 @@ pub(crate) fn block_moments(
         let di = &dev[i * stride..(i + 1) * stride];
         for j in 0..=i {
             let dj = &dev[j * stride..(j + 1) * stride];
-            m2[tri(i, j)] = dot_lanes(di, dj);
+            m2[tri(i, j)] = dot_lanes(path, di, dj);
         }
     }
 }
@@ -367,7 +423,17 @@ mod tests {
         let mut mean = vec![0.0; dim];
         let mut m2 = vec![0.0; dim * (dim + 1) / 2];
         let mut dev = vec![0.0; dim * stride];
-        block_moments(&x, dim, stride, &mask, active, &mut mean, &mut m2, &mut dev);
+        block_moments(
+            &x,
+            dim,
+            stride,
+            &mask,
+            active,
+            &mut mean,
+            &mut m2,
+            &mut dev,
+            SimdPath::detect(),
+        );
         let (nm, nc) = naive(&xs[..active]);
         close(&mean, &nm, 1e-13);
         let m = Moments::from_parts(active as u64, mean, m2);
