@@ -14,7 +14,9 @@ use faer::Mat;
 
 use truthsim::discrete::{DiscreteModel, DiscretizationReport, QdMethod, Step};
 use truthsim::ensemble::{EnsembleConfig, Execution, run_ensemble};
-use truthsim::model::{LinearModel, ModelParts, StateInfo};
+use truthsim::model::{
+    Evaluate, LinearModel, ModelParts, Profile, StateInfo, TimeGrid, VaryingEntry,
+};
 use truthsim::normal::{LaneNormals, SimdPath};
 use truthsim::seed::{Purpose, StreamId, mix64};
 use truthsim::sim::{dense_affine_for_bench, psd_factor};
@@ -127,6 +129,30 @@ fn w2_model() -> LinearModel {
     .unwrap()
 }
 
+/// W2 as ModelParts with a(t) = sin(0.1 t) as a varying F entry, discretized by
+/// `DiscreteModel::new` (exact, F frozen at the left end of each step).
+fn w2_exact() -> (LinearModel, TimeGrid) {
+    let model = w2_model()
+        .with_parts(|p| {
+            p.f_varying = vec![VaryingEntry {
+                row: 1,
+                col: 2,
+                scale: 1.0,
+                profile: Profile::Sinusoid {
+                    amplitude: 1.0,
+                    frequency_hz: 0.1 / std::f64::consts::TAU,
+                    phase_rad: 0.0,
+                    offset: 0.0,
+                },
+            }];
+        })
+        .unwrap();
+    (
+        model,
+        TimeGrid::new(0.01, 100.0, Evaluate::Left, 1).unwrap(),
+    )
+}
+
 fn uniform(seed: u64, i: u64) -> f64 {
     (mix64(seed ^ mix64(i.wrapping_add(0x9E37_79B9_7F4A_7C15))) >> 11) as f64 * 2f64.powi(-53) * 2.0
         - 1.0
@@ -185,6 +211,14 @@ fn process_cpu_s() -> f64 {
     (ticks(11) + ticks(12)) / 100.0
 }
 
+/// CPU seconds used by the calling thread (ns resolution, from the scheduler's accounting).
+fn thread_cpu_s() -> f64 {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse::<f64>().ok())
+        .map_or(0.0, |ns| ns * 1e-9)
+}
+
 fn best_of<T>(reps: usize, mut f: impl FnMut() -> T) -> (f64, T) {
     let mut best = f64::INFINITY;
     let mut last = None;
@@ -227,16 +261,21 @@ fn bench_normals() {
         let mut g = LaneNormals::new(1, 0, 256, 32, StreamId::of(Purpose::ProcessNoise));
         let mut buf = vec![0.0; 64 * 256];
         let fills = if path == SimdPath::Portable { 50 } else { 2000 };
+        let mut best_cpu = f64::INFINITY;
         let (t, _) = best_of(3, || {
+            let c0 = thread_cpu_s();
             for _ in 0..fills {
                 g.fill(path, 64, &mut buf);
             }
+            best_cpu = best_cpu.min(thread_cpu_s() - c0);
             black_box(buf[7])
         });
+        let count = (fills * 64 * 256) as f64;
         println!(
-            "normals/s  {:<9} {:.3e}",
+            "normals/s  {:<9} wall {:.3e}, per CPU-s {:.3e}",
             path.as_str(),
-            (fills * 64 * 256) as f64 / t
+            count / t,
+            count / best_cpu
         );
     }
 }
@@ -344,6 +383,18 @@ fn main() {
         let total = 1e7 / (1e7 / r2 + t_disc);
         println!(
             "W2 closed-form discretization {:.1} ms; 2 threads incl. it: {total:.3e} run-steps/s",
+            t_disc * 1e3
+        );
+    }
+    if want("w2") {
+        let (model, grid) = w2_exact();
+        let (t_disc, dm) = best_of(2, || {
+            DiscreteModel::new(&model, &grid, QdMethod::Exact).unwrap()
+        });
+        let (r2, _) = ensemble_rate(&dm, &model, 1_000, 2, 3);
+        let total = 1e7 / (1e7 / r2 + t_disc);
+        println!(
+            "W2 with DiscreteModel::new: discretization {:.1} ms; engine 2 thr {r2:.3e}; incl. discretization {total:.3e} run-steps/s",
             t_disc * 1e3
         );
     }

@@ -370,16 +370,16 @@ impl LaneNormals {
     /// Writes the next `count` normals of every lane: normal r of lane l goes to
     /// `out[r·stride + l]`.
     pub fn fill(&mut self, path: SimdPath, count: usize, out: &mut [f64]) {
-        fill_dispatch(path, self, count, out);
+        fill_dispatch(path, path, self, count, out);
     }
 
     /// Advances every lane's stream by `count` normals without producing them.
     pub fn skip(&mut self, path: SimdPath, count: usize) {
-        skip_dispatch(path, self, count);
+        skip_dispatch(path, path, self, count);
     }
 
     #[inline(always)]
-    pub(crate) fn fill_inline(&mut self, count: usize, out: &mut [f64]) {
+    pub(crate) fn fill_inline(&mut self, path: SimdPath, count: usize, out: &mut [f64]) {
         let stride = self.stride;
         assert!(out.len() >= count * stride);
         if count == 0 {
@@ -397,14 +397,14 @@ impl LaneNormals {
         for g in (0..stride).step_by(LANES) {
             let mut st = load_state(self, g);
             for p in 0..pairs {
-                let (z0, z1) = pair_lanes(&mut st);
+                let (z0, z1) = pair_lanes(path, &mut st);
                 let r0 = (row + 2 * p) * stride + g;
                 out[r0..r0 + LANES].copy_from_slice(&z0);
                 let r1 = r0 + stride;
                 out[r1..r1 + LANES].copy_from_slice(&z1);
             }
             if odd {
-                let (z0, z1) = pair_lanes(&mut st);
+                let (z0, z1) = pair_lanes(path, &mut st);
                 let r0 = (count - 1) * stride + g;
                 out[r0..r0 + LANES].copy_from_slice(&z0);
                 self.spare[g..g + LANES].copy_from_slice(&z1);
@@ -417,7 +417,7 @@ impl LaneNormals {
     }
 
     #[inline(always)]
-    pub(crate) fn skip_inline(&mut self, count: usize) {
+    pub(crate) fn skip_inline(&mut self, path: SimdPath, count: usize) {
         if count == 0 {
             return;
         }
@@ -431,11 +431,11 @@ impl LaneNormals {
         for g in (0..self.stride).step_by(LANES) {
             let mut st = load_state(self, g);
             for _ in 0..pairs {
-                raw_lanes(&mut st);
-                raw_lanes(&mut st);
+                raw_lanes(path, &mut st);
+                raw_lanes(path, &mut st);
             }
             if odd {
-                let (_, z1) = pair_lanes(&mut st);
+                let (_, z1) = pair_lanes(path, &mut st);
                 self.spare[g..g + LANES].copy_from_slice(&z1);
             }
             store_state(self, g, &st);
@@ -468,7 +468,20 @@ fn store_state(st: &mut LaneNormals, g: usize, s: &LaneState) {
 
 /// One xoshiro256++ output per lane.
 #[inline(always)]
-fn raw_lanes(s: &mut LaneState) -> [u64; LANES] {
+fn raw_lanes(path: SimdPath, s: &mut LaneState) -> [u64; LANES] {
+    #[cfg(target_arch = "x86_64")]
+    if path == SimdPath::Avx2 {
+        // SAFETY: the AVX2 path is only handed out when the CPU has AVX2.
+        return unsafe { raw_lanes_avx2(s) };
+    }
+    let _ = path;
+    raw_lanes_portable(s)
+}
+
+/// The portable lane loop; LLVM vectorizes it with AVX-512 (native 64-bit rotates) but keeps
+/// it scalar for AVX2, hence [`raw_lanes_avx2`], which performs the same integer operations.
+#[inline(always)]
+fn raw_lanes_portable(s: &mut LaneState) -> [u64; LANES] {
     let mut out = [0u64; LANES];
     for l in 0..LANES {
         let mut w = [s[0][l], s[1][l], s[2][l], s[3][l]];
@@ -483,9 +496,9 @@ fn raw_lanes(s: &mut LaneState) -> [u64; LANES] {
 
 /// One Box–Muller pair per lane.
 #[inline(always)]
-fn pair_lanes(s: &mut LaneState) -> ([f64; LANES], [f64; LANES]) {
-    let a = raw_lanes(s);
-    let b = raw_lanes(s);
+fn pair_lanes(path: SimdPath, s: &mut LaneState) -> ([f64; LANES], [f64; LANES]) {
+    let a = raw_lanes(path, s);
+    let b = raw_lanes(path, s);
     let mut z0 = [0.0; LANES];
     let mut z1 = [0.0; LANES];
     for l in 0..LANES {
@@ -496,18 +509,50 @@ fn pair_lanes(s: &mut LaneState) -> ([f64; LANES], [f64; LANES]) {
     (z0, z1)
 }
 
-#[inline(always)]
-fn fill_generic(st: &mut LaneNormals, count: usize, out: &mut [f64]) {
-    st.fill_inline(count, out)
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn raw_lanes_avx2(s: &mut LaneState) -> [u64; LANES] {
+    use std::arch::x86_64::*;
+    let mut out = [0u64; LANES];
+    for h in 0..LANES / 4 {
+        // SAFETY: each state row holds 8 u64 = two unaligned 4-lane loads/stores.
+        unsafe {
+            let ld = |r: &[u64; LANES]| _mm256_loadu_si256(r.as_ptr().add(4 * h).cast());
+            let (mut s0, mut s1, mut s2, mut s3) = (ld(&s[0]), ld(&s[1]), ld(&s[2]), ld(&s[3]));
+            let sum = _mm256_add_epi64(s0, s3);
+            let rot = _mm256_or_si256(_mm256_slli_epi64::<23>(sum), _mm256_srli_epi64::<41>(sum));
+            let res = _mm256_add_epi64(rot, s0);
+            let t = _mm256_slli_epi64::<17>(s1);
+            s2 = _mm256_xor_si256(s2, s0);
+            s3 = _mm256_xor_si256(s3, s1);
+            s1 = _mm256_xor_si256(s1, s2);
+            s0 = _mm256_xor_si256(s0, s3);
+            s2 = _mm256_xor_si256(s2, t);
+            s3 = _mm256_or_si256(_mm256_slli_epi64::<45>(s3), _mm256_srli_epi64::<19>(s3));
+            let st =
+                |r: &mut [u64; LANES], v| _mm256_storeu_si256(r.as_mut_ptr().add(4 * h).cast(), v);
+            st(&mut s[0], s0);
+            st(&mut s[1], s1);
+            st(&mut s[2], s2);
+            st(&mut s[3], s3);
+            _mm256_storeu_si256(out.as_mut_ptr().add(4 * h).cast(), res);
+        }
+    }
+    out
 }
 
 #[inline(always)]
-fn skip_generic(st: &mut LaneNormals, count: usize) {
-    st.skip_inline(count)
+fn fill_generic(path: SimdPath, st: &mut LaneNormals, count: usize, out: &mut [f64]) {
+    st.fill_inline(path, count, out)
 }
 
-multiversion!(fn fill_dispatch(st: &mut LaneNormals, count: usize, out: &mut [f64]) => fill_generic);
-multiversion!(fn skip_dispatch(st: &mut LaneNormals, count: usize) => skip_generic);
+#[inline(always)]
+fn skip_generic(path: SimdPath, st: &mut LaneNormals, count: usize) {
+    st.skip_inline(path, count)
+}
+
+multiversion!(fn fill_dispatch(path_again: SimdPath, st: &mut LaneNormals, count: usize, out: &mut [f64]) => fill_generic);
+multiversion!(fn skip_dispatch(path_again: SimdPath, st: &mut LaneNormals, count: usize) => skip_generic);
 
 #[inline(always)]
 fn ln_slice_generic(x: &[f64], out: &mut [f64]) {

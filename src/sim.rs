@@ -435,7 +435,7 @@ impl Work<'_, '_> {
                 NO_SLOT
             };
             if self.req.keep > 0 || slot != NO_SLOT {
-                mr.fill_inline(mp_plan.r.dim, &mut self.v);
+                mr.fill_inline(self.path, mp_plan.r.dim, &mut self.v);
                 affine(
                     &mut self.y,
                     m,
@@ -464,7 +464,7 @@ impl Work<'_, '_> {
                     kr.y.push((k, (0..m).map(|i| self.y[i * stride + l]).collect()));
                 }
             } else {
-                mr.skip_inline(mp_plan.r.dim);
+                mr.skip_inline(self.path, mp_plan.r.dim);
             }
         }
     }
@@ -543,7 +543,7 @@ fn simulate_block_generic(
     let mut z = vec![0.0; batch * n.max(1) * stride];
 
     // x_0 = μ0 + L0 z.
-    init.fill_inline(plan.p0.dim, &mut z);
+    init.fill_inline(path, plan.p0.dim, &mut z);
     let empty = SparseRows::empty(n);
     affine(
         &mut w.x,
@@ -588,7 +588,7 @@ fn simulate_block_generic(
             offsets[s] = total;
             total += dim;
         }
-        proc.fill_inline(total, &mut z);
+        proc.fill_inline(path, total, &mut z);
         for s in 0..count {
             let step = match &plan.lti {
                 Some(p) => p,
