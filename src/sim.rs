@@ -337,28 +337,50 @@ fn affine(
     xb: &[f64],
     offset: Option<&[f64]>,
 ) {
-    // Tiles outermost: the working set of one tile (all source rows × 32 lanes) stays in L1
-    // even for n = 30, and the 32-lane accumulator of a row stays in registers.
-    for t in (0..stride).step_by(SUM_LANES) {
-        for i in 0..rows {
-            let c0 = offset.map_or(0.0, |v| v[i]);
-            let mut acc = [c0; SUM_LANES];
-            for e in a.off[i]..a.off[i + 1] {
-                let c = a.val[e];
-                let src = &xa[a.col[e] * stride + t..][..SUM_LANES];
-                for l in 0..SUM_LANES {
-                    acc[l] = c.mul_add(src[l], acc[l]);
-                }
+    // Tiles outermost: the working set of one tile (all source rows × W lanes) stays in L1
+    // even for n = 30, and a row's W-lane accumulator stays in registers (W = 64: eight
+    // independent FMA chains on AVX-512). Tiling never changes a lane's operation order.
+    let mut t = 0;
+    while t + 2 * SUM_LANES <= stride {
+        affine_tile::<{ 2 * SUM_LANES }>(out, rows, stride, t, a, xa, b, xb, offset);
+        t += 2 * SUM_LANES;
+    }
+    if t < stride {
+        affine_tile::<SUM_LANES>(out, rows, stride, t, a, xa, b, xb, offset);
+    }
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn affine_tile<const W: usize>(
+    out: &mut [f64],
+    rows: usize,
+    stride: usize,
+    t: usize,
+    a: &SparseRows,
+    xa: &[f64],
+    b: &SparseRows,
+    xb: &[f64],
+    offset: Option<&[f64]>,
+) {
+    for i in 0..rows {
+        let c0 = offset.map_or(0.0, |v| v[i]);
+        let mut acc = [c0; W];
+        for e in a.off[i]..a.off[i + 1] {
+            let c = a.val[e];
+            let src = &xa[a.col[e] * stride + t..][..W];
+            for l in 0..W {
+                acc[l] = c.mul_add(src[l], acc[l]);
             }
-            for e in b.off[i]..b.off[i + 1] {
-                let c = b.val[e];
-                let src = &xb[b.col[e] * stride + t..][..SUM_LANES];
-                for l in 0..SUM_LANES {
-                    acc[l] = c.mul_add(src[l], acc[l]);
-                }
-            }
-            out[i * stride + t..][..SUM_LANES].copy_from_slice(&acc);
         }
+        for e in b.off[i]..b.off[i + 1] {
+            let c = b.val[e];
+            let src = &xb[b.col[e] * stride + t..][..W];
+            for l in 0..W {
+                acc[l] = c.mul_add(src[l], acc[l]);
+            }
+        }
+        out[i * stride + t..][..W].copy_from_slice(&acc);
     }
 }
 
