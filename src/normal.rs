@@ -21,13 +21,16 @@
 //! whatever the request sizes.
 //!
 //! `ln` reduces x = 2^k·m with m ∈ [√½, √2), g = m − 1, s = g/(2+g) and uses the exact identity
-//! ln(1+g) = g − g²/2 + s·(g²/2 + R(s²)), R(z) = Σ_{j=1}^{10} 2zʲ/(2j+1) (the series of
-//! 2·atanh(s) − 2s; |s| ≤ 0.1716, truncation < 10⁻¹⁸ relative), plus k·ln2 split in a 32-bit
-//! head and a tail (the fdlibm arrangement, Sun Microsystems 1993). sin/cos need no argument
-//! reduction in radians: θ is given in quarter turns q + f (q integer, |f| ≤ ½, split exactly
-//! from the integer b), sin(πf/2) and cos(πf/2) are Taylor polynomials in f of degree 17 and 16
-//! (truncation < 10⁻¹⁷), with π/2 carried as head + tail, and the quadrant q only permutes and
-//! negates them. Every kernel is branch-free scalar code written with `f64::mul_add`, so the
+//! ln(1+g) = g − g²/2 + s·(g²/2 + R(s²)), R(z) = Σ_{j≥1} 2zʲ/(2j+1) (the series of
+//! 2·atanh(s) − 2s, |s| ≤ 0.1716), plus k·ln2 split in a 32-bit head and a tail (the fdlibm
+//! arrangement, Sun Microsystems 1993). sin/cos need no argument reduction in radians: θ is
+//! given in quarter turns q + f (q integer, |f| ≤ ½, split exactly from the integer b), and
+//! sin(πf/2), cos(πf/2) are polynomials in w = f², with π/2 and the −π²/8 term carried as
+//! head + tail (cos's leading product and sum with 1 keep their exact rounding errors); the
+//! quadrant q only permutes and negates them. R, and the sin and cos polynomials, are 7-, 6-
+//! and 6-term Chebyshev fits computed at 60 digits (mpmath `chebyfit`), each contributing
+//! < 2·10⁻¹⁷ relative error — the same accuracy as the Taylor series of degree 10, 8 and 8 in
+//! w, with six fewer fused multiply-adds per pair. Every kernel is branch-free scalar code written with `f64::mul_add`, so the
 //! portable, AVX2 and AVX-512 copies (the same Rust source compiled with different
 //! `#[target_feature]`s, lanes = runs) give identical bits: IEEE-754 fixes the result of every
 //! `+ − × ÷ √` and fused multiply-add, and Rust never contracts or reassociates float code.
@@ -58,49 +61,58 @@ const FRAC_MASK: u64 = (1 << 52) - 1;
 const MAGIC: u64 = 0x4330_0000_0000_0000;
 const TWO52: f64 = 4_503_599_627_370_496.0;
 
-/// 2/(2j+1), j = 1..10 (rounded to nearest).
-const LOG_C: [f64; 10] = [
-    f64::from_bits(0x3FE5_5555_5555_5555),
-    f64::from_bits(0x3FD9_9999_9999_999A),
-    f64::from_bits(0x3FD2_4924_9249_2492),
-    f64::from_bits(0x3FCC_71C7_1C71_C71C),
-    f64::from_bits(0x3FC7_45D1_745D_1746),
-    f64::from_bits(0x3FC3_B13B_13B1_3B14),
-    f64::from_bits(0x3FC1_1111_1111_1111),
-    f64::from_bits(0x3FBE_1E1E_1E1E_1E1E),
-    f64::from_bits(0x3FBA_F286_BCA1_AF28),
-    f64::from_bits(0x3FB8_6186_1861_8618),
+/// p(z) ≈ (2·atanh(√z)/√z − 2)/z = Σ_j 2z^(j−1)/(2j+1) on [0, 0.02944] (7-term Chebyshev fit at
+/// 60 digits, max error 3.1e-16 in p, i.e. < 5e-18 relative in ln; ascending powers).
+const LOG_P: [f64; 7] = [
+    f64::from_bits(0x3FE5_5555_5555_5558), // 0.666666666666667
+    f64::from_bits(0x3FD9_9999_9999_52D7), // 0.39999999999899444
+    f64::from_bits(0x3FD2_4924_92DF_281A), // 0.2857142862600327
+    f64::from_bits(0x3FCC_71C6_2E3F_11E6), // 0.22222211130259878
+    f64::from_bits(0x3FC7_462B_51CB_66B1), // 0.18182889455674947
+    f64::from_bits(0x3FC3_9FE5_1A7C_18F9), // 0.15331710618210773
+    f64::from_bits(0x3FC2_B590_0DE5_3B32), // 0.14616585424888623
 ];
 
 const PIO2_HI: f64 = f64::from_bits(0x3FF9_21FB_5444_2D18); // 1.5707963267948966
 const PIO2_LO: f64 = f64::from_bits(0x3C91_A626_3314_5C07); // 6.123233995736766e-17
 
-/// (−1)ʲ (π/2)^(2j+1)/(2j+1)!, j = 1..8 (rounded to nearest from 50-digit values).
-const SIN_C: [f64; 8] = [
-    f64::from_bits(0xBFE4_ABBC_E625_BE53),
-    f64::from_bits(0x3FB4_66BC_6775_AAE2),
-    f64::from_bits(0xBF73_2D2C_CE62_BD86),
-    f64::from_bits(0x3F25_0783_487E_E782),
-    f64::from_bits(0xBECE_3074_FDE8_871F),
-    f64::from_bits(0x3E6E_8F43_4D01_8D63),
-    f64::from_bits(0xBE06_FADB_9F15_5744),
-    f64::from_bits(0x3D9A_AEC3_2AF9_3359),
+/// P(w) ≈ (sin(π√w/2)/√w − π/2)/w on w = f² ∈ [0, ¼] (6-term Chebyshev fit, max error 7.9e-17
+/// in P, i.e. < 1.3e-17 relative in sin; ascending powers).
+const SIN_P: [f64; 6] = [
+    f64::from_bits(0xBFE4_ABBC_E625_BE52), // -0.6459640975062462
+    f64::from_bits(0x3FB4_66BC_6775_A473), // 0.07969262624614419
+    f64::from_bits(0xBF73_2D2C_CE4F_FBDE), // -0.0046817541342525065
+    f64::from_bits(0x3F25_0783_207C_0263), // 0.00016044116659232323
+    f64::from_bits(0xBECE_3027_CEE7_5368), // -3.598702839039564e-06
+    f64::from_bits(0x3E6E_4A96_917F_6CC2), // 5.6422054750288415e-08
 ];
 
-/// The rounding error of COS_C[0]: −π²/8 − COS_C[0].
+/// −π²/8 (the w coefficient of cos(π√w/2)) as head + tail.
+const COS_C1: f64 = f64::from_bits(0xBFF3_BD3C_C9BE_45DE); // -1.2337005501361697
 const COS_C1_LO: f64 = f64::from_bits(0xBC96_92B7_1366_CC04); // -7.831619385924639e-17
 
-/// (−1)ʲ (π/2)^(2j)/(2j)!, j = 1..8.
-const COS_C: [f64; 8] = [
-    f64::from_bits(0xBFF3_BD3C_C9BE_45DE),
-    f64::from_bits(0x3FD0_3C1F_081B_5AC4),
-    f64::from_bits(0xBF95_5D3C_7E3C_BFFA),
-    f64::from_bits(0x3F4E_1F50_6891_BABB),
-    f64::from_bits(0xBEFA_6D1F_2A20_4A8C),
-    f64::from_bits(0x3E9F_9D38_A376_3CC3),
-    f64::from_bits(0xBE3B_6E24_F44B_128F),
-    f64::from_bits(0x3DD2_0C62_C2F2_D7F5),
+/// P(w) ≈ (cos(π√w/2) − 1 + π²w/8)/w² on [0, ¼] (6-term Chebyshev fit, max error 7.8e-18 in P,
+/// i.e. < 5e-19 in cos; ascending powers).
+const COS_P: [f64; 6] = [
+    f64::from_bits(0x3FD0_3C1F_081B_5AC4), // 0.25366950790104803
+    f64::from_bits(0xBF95_5D3C_7E3C_BD73), // -0.020863480763350716
+    f64::from_bits(0x3F4E_1F50_6882_FCBF), // 0.0009192602747346775
+    f64::from_bits(0xBEFA_6D1F_0AAD_EDDB), // -2.520204058552114e-05
+    f64::from_bits(0x3E9F_9CFB_FB11_241E), // 4.7107368589656793e-07
+    f64::from_bits(0xBE3B_382E_8EA5_ED1D), // -6.337524486423736e-09
 ];
+
+/// Horner evaluation of Σ c[j]·x^j with fused multiply-adds.
+#[inline(always)]
+fn horner<const N: usize>(c: &[f64; N], x: f64) -> f64 {
+    let mut p = c[N - 1];
+    let mut j = N - 1;
+    while j > 0 {
+        j -= 1;
+        p = p.mul_add(x, c[j]);
+    }
+    p
+}
 
 /// Natural logarithm of a positive, normal, finite `x` (the Box–Muller kernel; ≤ 1 ulp).
 ///
@@ -119,13 +131,7 @@ pub fn ln_kernel(x: f64) -> f64 {
     let g = m - 1.0; // exact (Sterbenz)
     let s = g / (2.0 + g);
     let z = s * s;
-    let mut p = LOG_C[9];
-    let mut j = 9;
-    while j > 0 {
-        j -= 1;
-        p = p.mul_add(z, LOG_C[j]);
-    }
-    let r = z * p;
+    let r = z * horner(&LOG_P, z);
     let hfsq = 0.5 * g * g;
     let t = s.mul_add(hfsq + r, k * LN2_LO);
     k.mul_add(LN2_HI, g - (hfsq - t))
@@ -135,29 +141,18 @@ pub fn ln_kernel(x: f64) -> f64 {
 #[inline(always)]
 pub fn sincos_quarter(f: f64) -> (f64, f64) {
     let w = f * f;
-    let mut ps = SIN_C[7];
-    let mut j = 7;
-    while j > 0 {
-        j -= 1;
-        ps = ps.mul_add(w, SIN_C[j]);
-    }
-    // P(w) = C2 + C3 w + … + C8 w⁶ (the C1 term is handled apart below).
-    let mut pc = COS_C[7];
-    let mut j = 7;
-    while j > 1 {
-        j -= 1;
-        pc = pc.mul_add(w, COS_C[j]);
-    }
+    let ps = horner(&SIN_P, w);
+    let pc = horner(&COS_P, w);
     let sin = f.mul_add(PIO2_HI, f * w.mul_add(ps, PIO2_LO));
     // cos = 1 + C1·w + w²·P(w): the leading product and the sum with 1 are carried with their
     // exact rounding errors (FMA and Fast2Sum), so only the final addition rounds at the
     // result's scale (≈ 0.5 ulp instead of ≈ 1.05 ulp near |θ| = π/4).
     let w_lo = f.mul_add(f, -w);
-    let t = w * COS_C[0];
-    let t_err = w.mul_add(COS_C[0], -t);
+    let t = w * COS_C1;
+    let t_err = w.mul_add(COS_C1, -t);
     let head = 1.0 + t;
     let head_err = (1.0 - head) + t;
-    let tail = head_err + (t_err + w_lo.mul_add(COS_C[0], w.mul_add(COS_C1_LO, w * w * pc)));
+    let tail = head_err + (t_err + w_lo.mul_add(COS_C1, w.mul_add(COS_C1_LO, w * w * pc)));
     let cos = head + tail;
     (sin, cos)
 }
