@@ -807,3 +807,53 @@ fn ensemble_moments_test_has_power() {
     let r = check_against_analytic(&run(&bad, &model, &cfg), &p, 1e-3);
     assert!(r.is_err(), "a too large Qd must be rejected");
 }
+
+#[test]
+fn ensemble_on_exact_discretization_matches_closed_form() {
+    // The engine on DiscreteModel::new (not a hand-built Φ/Qd): the non-stationary
+    // Gauss–Markov closed form P(t) = Q/2β + (P0 − Q/2β) e^{−2βt} and the time-varying
+    // Example 4.18 against the discrete recursion of the same Φ_k, Qd_k.
+    use truthsim::model::{Evaluate, Profile, TimeGrid, VaryingEntry};
+    let (beta, q, p0) = (0.5, 0.3, 2.0);
+    let model = LinearModel::new(parts(
+        1,
+        mat(&[&[-beta]]),
+        mat(&[&[1.0]]),
+        mat(&[&[q]]),
+        mat(&[&[p0]]),
+    ))
+    .unwrap();
+    let grid = TimeGrid::new(0.1, 10.0, Evaluate::Left, 1).unwrap();
+    let dm = DiscreteModel::new(&model, &grid, QdMethod::Exact).unwrap();
+    let mut cfg = EnsembleConfig::new(5000, 31);
+    cfg.record_every = 25;
+    let res = run(&dm, &model, &cfg);
+    let pinf = q / (2.0 * beta);
+    let p: Vec<Mat<f64>> = (0..=grid.steps())
+        .map(|k| mat(&[&[pinf + (p0 - pinf) * (-2.0 * beta * grid.time(k)).exp()]]))
+        .collect();
+    check_against_analytic(&res, &p, 1e-3).unwrap();
+
+    let (closed_model, _) = example_4_18(0.1, 1, |_| 0.0);
+    let model = closed_model
+        .with_parts(|p| {
+            p.f_varying = vec![VaryingEntry {
+                row: 1,
+                col: 2,
+                scale: 1.0,
+                profile: Profile::Sinusoid {
+                    amplitude: 1.0,
+                    frequency_hz: 0.5 / std::f64::consts::TAU,
+                    phase_rad: 0.0,
+                    offset: 0.0,
+                },
+            }];
+        })
+        .unwrap();
+    let grid = TimeGrid::new(0.1, 20.0, Evaluate::Left, 1).unwrap();
+    let dm = DiscreteModel::new(&model, &grid, QdMethod::Exact).unwrap();
+    let mut cfg = EnsembleConfig::new(4096, 32);
+    cfg.record_every = 40;
+    let res = run(&dm, &model, &cfg);
+    check_against_analytic(&res, &analytic_p(&dm, model.p0()), 1e-3).unwrap();
+}
