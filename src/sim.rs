@@ -101,6 +101,9 @@ pub(crate) struct SparseRows {
     off: Vec<usize>,
     col: Vec<usize>,
     val: Vec<f64>,
+    /// The same matrix dense, row-major over the (renamed) columns.
+    dense: Vec<f64>,
+    ncols: usize,
 }
 
 impl SparseRows {
@@ -117,6 +120,10 @@ impl SparseRows {
         self.col.clear();
         self.val.clear();
         self.off.push(0);
+        let ncols = col_map.map_or(cols, |map| map.iter().flatten().count());
+        self.ncols = ncols;
+        self.dense.clear();
+        self.dense.resize(rows * ncols, 0.0);
 
         for i in 0..rows {
             for j in 0..cols {
@@ -128,6 +135,7 @@ impl SparseRows {
                     };
                     self.col.push(c);
                     self.val.push(v);
+                    self.dense[i * ncols + c] = v;
                 }
             }
             self.off.push(self.col.len());
@@ -139,6 +147,8 @@ impl SparseRows {
             off: vec![0; rows + 1],
             col: Vec::new(),
             val: Vec::new(),
+            dense: Vec::new(),
+            ncols: 0,
         }
     }
 }
@@ -337,6 +347,12 @@ fn affine(
     xb: &[f64],
     offset: Option<&[f64]>,
 ) {
+    // Mostly dense matrices go through the register-blocked kernel (same values, see there).
+    let terms = a.val.len() + b.val.len();
+    if rows >= DENSE_ROWS && 2 * terms >= rows * (a.ncols + b.ncols) {
+        affine_dense(out, rows, stride, a, xa, b, xb, offset);
+        return;
+    }
     // Tiles outermost: the working set of one tile (all source rows × W lanes) stays in L1
     // even for n = 30, and a row's W-lane accumulator stays in registers (W = 64: eight
     // independent FMA chains on AVX-512). Tiling never changes a lane's operation order.
@@ -381,6 +397,80 @@ fn affine_tile<const W: usize>(
             }
         }
         out[i * stride + t..][..W].copy_from_slice(&acc);
+    }
+}
+
+/// Output rows the dense kernel computes together.
+const DENSE_ROWS: usize = 4;
+/// Lanes per dense tile: 4 rows × 16 lanes = 8 vector accumulators on AVX-512.
+const DENSE_LANES: usize = 16;
+
+/// One source matrix of the dense kernel: rows `i..i+4`, all columns, into `acc`.
+#[inline(always)]
+fn dense_terms(
+    acc: &mut [[f64; DENSE_LANES]; DENSE_ROWS],
+    m: &SparseRows,
+    x: &[f64],
+    i: usize,
+    stride: usize,
+    t: usize,
+) {
+    let nc = m.ncols;
+    for j in 0..nc {
+        let src: &[f64; DENSE_LANES] = x[j * stride + t..][..DENSE_LANES].try_into().unwrap();
+        for r in 0..DENSE_ROWS {
+            let c = m.dense[(i + r) * nc + j];
+            for l in 0..DENSE_LANES {
+                acc[r][l] = c.mul_add(src[l], acc[r][l]);
+            }
+        }
+    }
+}
+
+/// The register-blocked form of [`affine`] for mostly dense matrices: 4 output rows × 16 lanes
+/// at a time, every term including exact zeros, in the sparse kernel's order (c_i, then a_ij
+/// for j ascending, then b_ij). It gives the sparse kernel's values — fma(0, x, acc) = acc for
+/// finite x, only the sign of a zero can differ — and which kernel runs depends on the model
+/// alone, so every path and thread count still gives the same bits.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn affine_dense(
+    out: &mut [f64],
+    rows: usize,
+    stride: usize,
+    a: &SparseRows,
+    xa: &[f64],
+    b: &SparseRows,
+    xb: &[f64],
+    offset: Option<&[f64]>,
+) {
+    for t in (0..stride).step_by(DENSE_LANES) {
+        let mut i = 0;
+        while i + DENSE_ROWS <= rows {
+            let mut acc = [[0.0; DENSE_LANES]; DENSE_ROWS];
+            for (r, row) in acc.iter_mut().enumerate() {
+                *row = [offset.map_or(0.0, |v| v[i + r]); DENSE_LANES];
+            }
+            dense_terms(&mut acc, a, xa, i, stride, t);
+            dense_terms(&mut acc, b, xb, i, stride, t);
+            for (r, row) in acc.iter().enumerate() {
+                out[(i + r) * stride + t..][..DENSE_LANES].copy_from_slice(row);
+            }
+            i += DENSE_ROWS;
+        }
+        for i in i..rows {
+            let mut acc = [offset.map_or(0.0, |v| v[i]); DENSE_LANES];
+            for (m, x) in [(a, xa), (b, xb)] {
+                for j in 0..m.ncols {
+                    let c = m.dense[i * m.ncols + j];
+                    let src = &x[j * stride + t..][..DENSE_LANES];
+                    for l in 0..DENSE_LANES {
+                        acc[l] = c.mul_add(src[l], acc[l]);
+                    }
+                }
+            }
+            out[i * stride + t..][..DENSE_LANES].copy_from_slice(&acc);
+        }
     }
 }
 

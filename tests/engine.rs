@@ -857,3 +857,49 @@ fn ensemble_on_exact_discretization_matches_closed_form() {
     let res = run(&dm, &model, &cfg);
     check_against_analytic(&res, &analytic_p(&dm, model.p0()), 1e-3).unwrap();
 }
+
+#[test]
+fn dense_models_use_the_blocked_kernel_consistently() {
+    // A dense 6-state model (every Φ and L entry nonzero) goes through the register-blocked
+    // kernel: serial == parallel == every SIMD path, replay == ensemble, and the moments match
+    // the recursion.
+    let n = 6;
+    let u = |s: u64, i: usize| {
+        let mut g = Xoshiro256pp::for_stream(s, i as u64, StreamId::of(Purpose::InitialState));
+        (g.next_u64() >> 11) as f64 * 2f64.powi(-53) * 2.0 - 1.0
+    };
+    let phi = Mat::from_fn(
+        n,
+        n,
+        |i, j| if i == j { 0.9 } else { 0.0 } + 0.05 * u(1, i * n + j),
+    );
+    let a = Mat::from_fn(n, n, |i, j| u(2, i * n + j));
+    let qd = Mat::from_fn(n, n, |i, j| {
+        0.01 * (0..n).map(|k| a[(i, k)] * a[(j, k)]).sum::<f64>() + if i == j { 1e-3 } else { 0.0 }
+    });
+    let model = LinearModel::new(parts(
+        n,
+        Mat::zeros(n, n),
+        Mat::identity(n, n),
+        Mat::identity(n, n),
+        Mat::from_fn(n, n, |i, j| if i == j { 1.0 } else { 0.3 }),
+    ))
+    .unwrap();
+    let dm = DiscreteModel::from_parts(40, vec![step(phi, qd)], None, report());
+    let mut cfg = EnsembleConfig::new(3000, 4);
+    cfg.record_every = 8;
+    cfg.checkpoints = vec![1, 3];
+    cfg.keep_runs = 2;
+    cfg.execution = Execution::Serial;
+    let base = run(&dm, &model, &cfg);
+    check_against_analytic(&base, &analytic_p(&dm, model.p0()), 1e-3).unwrap();
+    cfg.execution = Execution::Parallel { threads: 2 };
+    assert_eq!(run(&dm, &model, &cfg), base);
+    for path in SimdPath::all_available() {
+        cfg.simd = Some(path);
+        let mut r = run(&dm, &model, &cfg);
+        r.simd = base.simd;
+        assert_eq!(r, base, "path {path:?}");
+        assert_eq!(replay_run(&dm, &model, &cfg, 1).unwrap(), base.kept[1]);
+    }
+}
