@@ -20,9 +20,11 @@
 //! A stream yields one normal per *nonzero column* of the factor it drives (the factor's zero
 //! columns, where Qd, P0 or R is rank deficient, draw nothing), in column order, step after
 //! step; the measurement stream advances at every measurement epoch whether or not y is needed
-//! there. Matrices are used as sparse rows (exact zeros skipped — a property of the model, so
-//! every lane and path skips the same terms) and each output row is a fused multiply-add chain
-//! over lane tiles in registers: `out_i = c_i; out_i = fma(a_ij, x_j, out_i)` for j ascending.
+//! there. Each output row is a fused multiply-add chain over lane tiles held in registers,
+//! `out_i = c_i; out_i = fma(a_ij, x_j, out_i)` for j ascending (Φ, then the factor); mostly
+//! sparse matrices skip their exact zeros, mostly dense ones go through a register-blocked
+//! kernel that includes them (fma(0, x, a) = a) — a choice made from the model alone, so every
+//! lane, path and thread count performs the same operations.
 //! Statistics of a block use [`crate::stats::block_moments`].
 //!
 //! # Correctness
