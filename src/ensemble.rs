@@ -9,11 +9,13 @@
 //!
 //! # Algorithm
 //!
-//! Block b holds runs 256·b … min(256·b + 255, N − 1). A wave of consecutive blocks is
-//! simulated in parallel (results collected by block index), then merged sequentially in block
-//! order, then the next wave starts. The wave size only trades memory for idle time: every
+//! Block b holds runs 256·b … min(256·b + 255, N − 1). Blocks are spawned in order on a local
+//! rayon pool, at most a *window* of them simulated but not yet merged; the calling thread
+//! receives finished blocks in whatever order they finish, holds them in a reorder buffer and
+//! merges strictly in block order, spawning the next block each time one is merged (no wave
+//! barrier; memory bounded by the window). The window only trades memory for idle time: every
 //! statistic is the same left fold of block moments in block order whatever the thread count
-//! or wave size, hence bit-identical. On a raised stop flag, unfinished blocks are dropped and
+//! or window, hence bit-identical. On a raised stop flag, unfinished blocks are dropped and
 //! only the longest finished prefix of blocks is merged, so an interrupted result is exactly
 //! the result of a smaller ensemble of whole blocks.
 //!
@@ -22,9 +24,8 @@
 //! `tests/engine.rs`: identical bits at 1, 2 and 4 threads and two wave sizes, serial ==
 //! parallel, replay == ensemble run, interrupted results are whole-block prefixes.
 
+use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
-
-use rayon::prelude::*;
 
 use crate::discrete::DiscreteModel;
 use crate::error::{Error, InputError};
@@ -39,7 +40,7 @@ pub use crate::stats::{
 /// Default bound on the checkpoint sample (SPEC §2.2: the first min(N, 10 000) runs).
 pub const DEFAULT_SAMPLE_CAP: usize = 10_000;
 
-/// Memory the runner lets one wave of block results take before it shrinks the wave.
+/// Memory the runner lets the unmerged block results take before it shrinks the window.
 const WAVE_MEMORY_BYTES: usize = 256 << 20;
 
 /// How the blocks are scheduled. Never changes a result.
@@ -89,7 +90,8 @@ pub struct EnsembleConfig {
     /// Bound on the checkpoint sample (runs 0 … min(N, cap) − 1).
     pub sample_cap: usize,
     pub execution: Execution,
-    /// Blocks per wave (0 = automatic: 4 per thread, shrunk to bound memory). Scheduling only.
+    /// Most blocks simulated but not yet merged (0 = automatic: 4 per thread, shrunk to bound
+    /// memory). Scheduling only: never changes a result.
     pub blocks_per_wave: usize,
     /// Instruction-set copy of the kernel (None = the fastest this CPU has). Results are the
     /// same for every path; this exists for equivalence tests and benches.
@@ -368,7 +370,7 @@ pub fn run_ensemble(
                 .thread_name(|i| format!("truthsim-{i}"))
                 .build()
                 .map_err(|e| Error::io("building the thread pool", std::io::Error::other(e)))?;
-            let wave = if cfg.blocks_per_wave > 0 {
+            let window = if cfg.blocks_per_wave > 0 {
                 cfg.blocks_per_wave
             } else {
                 let per_block = BlockOut::stats_bytes(&plan).max(1);
@@ -376,33 +378,52 @@ pub fn run_ensemble(
                     .min(WAVE_MEMORY_BYTES / per_block)
                     .max(threads)
             };
-            let mut b0 = 0;
-            while b0 < n_blocks && !interrupted {
-                let b1 = (b0 + wave).min(n_blocks);
-                let outs: Vec<Option<BlockOut>> = pool.install(|| {
-                    (b0..b1)
-                        .into_par_iter()
-                        .map(|b| {
-                            if stop.load(Ordering::Relaxed) {
-                                None
-                            } else {
-                                simulate_block(path, &plan, block_request(b, cfg), Some(stop))
+            let plan = &plan;
+            let (tx, rx) = std::sync::mpsc::channel::<(usize, Option<BlockOut>)>();
+            pool.in_place_scope_fifo(|scope| {
+                let spawn = |b: usize| {
+                    let tx = tx.clone();
+                    scope.spawn_fifo(move |_| {
+                        let out = if stop.load(Ordering::Relaxed) {
+                            None
+                        } else {
+                            simulate_block(path, plan, block_request(b, cfg), Some(stop))
+                        };
+                        // The receiver is gone only after an interruption: nothing to do.
+                        let _ = tx.send((b, out));
+                    });
+                };
+                let mut next_spawn = 0;
+                while next_spawn < n_blocks.min(window) {
+                    spawn(next_spawn);
+                    next_spawn += 1;
+                }
+                // Merge strictly in block order, whatever order the blocks finish in; keep at
+                // most `window` blocks simulated-but-unmerged (bounded memory).
+                let mut pending: BTreeMap<usize, Option<BlockOut>> = BTreeMap::new();
+                let mut next_merge = 0;
+                while next_merge < n_blocks && !interrupted {
+                    let (b, out) = rx.recv().expect("a spawned block always reports");
+                    pending.insert(b, out);
+                    while let Some(out) = pending.remove(&next_merge) {
+                        match out {
+                            Some(out) => {
+                                merger.merge(out, block_request(next_merge, cfg).sample);
+                                next_merge += 1;
+                                observer.on_progress(merger.runs, cfg.runs);
+                                if next_spawn < n_blocks {
+                                    spawn(next_spawn);
+                                    next_spawn += 1;
+                                }
                             }
-                        })
-                        .collect()
-                });
-                for (b, out) in (b0..b1).zip(outs) {
-                    match out {
-                        Some(out) => merger.merge(out, block_request(b, cfg).sample),
-                        None => {
-                            interrupted = true;
-                            break;
+                            None => {
+                                interrupted = true;
+                                break;
+                            }
                         }
                     }
                 }
-                observer.on_progress(merger.runs, cfg.runs);
-                b0 = b1;
-            }
+            });
         }
     }
 

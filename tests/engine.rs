@@ -662,6 +662,21 @@ fn interruption_returns_whole_block_prefix() {
     small.runs = 512;
     let full = run(&dm, &model, &small);
     assert_eq!(r.epochs, full.epochs);
+    // In parallel, too: whatever finished after the stop is dropped, the result is the
+    // whole-block prefix, bit-identical to the smaller ensemble.
+    let stop = AtomicBool::new(false);
+    let mut pcfg = cfg.clone();
+    pcfg.execution = Execution::Parallel { threads: 2 };
+    pcfg.blocks_per_wave = 3;
+    let mut obs = StopAfter(&stop, 1024);
+    let r = run_ensemble(&dm, &model, &pcfg, &mut obs, &stop).unwrap();
+    assert!(r.interrupted);
+    assert!(
+        r.runs_completed >= 1024 && r.runs_completed.is_multiple_of(256) && r.runs_completed < 5000
+    );
+    let mut small = cfg.clone();
+    small.runs = r.runs_completed;
+    assert_eq!(r.epochs, run(&dm, &model, &small).epochs);
     // A pre-raised flag gives an empty, interrupted result.
     let stop = AtomicBool::new(true);
     let r = run_ensemble(&dm, &model, &cfg, &mut (), &stop).unwrap();
