@@ -662,6 +662,21 @@ fn interruption_returns_whole_block_prefix() {
     small.runs = 512;
     let full = run(&dm, &model, &small);
     assert_eq!(r.epochs, full.epochs);
+    // In parallel, too: whatever finished after the stop is dropped, the result is the
+    // whole-block prefix, bit-identical to the smaller ensemble.
+    let stop = AtomicBool::new(false);
+    let mut pcfg = cfg.clone();
+    pcfg.execution = Execution::Parallel { threads: 2 };
+    pcfg.blocks_per_wave = 3;
+    let mut obs = StopAfter(&stop, 1024);
+    let r = run_ensemble(&dm, &model, &pcfg, &mut obs, &stop).unwrap();
+    assert!(r.interrupted);
+    assert!(
+        r.runs_completed >= 1024 && r.runs_completed.is_multiple_of(256) && r.runs_completed < 5000
+    );
+    let mut small = cfg.clone();
+    small.runs = r.runs_completed;
+    assert_eq!(r.epochs, run(&dm, &model, &small).epochs);
     // A pre-raised flag gives an empty, interrupted result.
     let stop = AtomicBool::new(true);
     let r = run_ensemble(&dm, &model, &cfg, &mut (), &stop).unwrap();
@@ -806,4 +821,100 @@ fn ensemble_moments_test_has_power() {
     check_against_analytic(&run(&good, &model, &cfg), &p, 1e-3).unwrap();
     let r = check_against_analytic(&run(&bad, &model, &cfg), &p, 1e-3);
     assert!(r.is_err(), "a too large Qd must be rejected");
+}
+
+#[test]
+fn ensemble_on_exact_discretization_matches_closed_form() {
+    // The engine on DiscreteModel::new (not a hand-built Φ/Qd): the non-stationary
+    // Gauss–Markov closed form P(t) = Q/2β + (P0 − Q/2β) e^{−2βt} and the time-varying
+    // Example 4.18 against the discrete recursion of the same Φ_k, Qd_k.
+    use truthsim::model::{Evaluate, Profile, TimeGrid, VaryingEntry};
+    let (beta, q, p0) = (0.5, 0.3, 2.0);
+    let model = LinearModel::new(parts(
+        1,
+        mat(&[&[-beta]]),
+        mat(&[&[1.0]]),
+        mat(&[&[q]]),
+        mat(&[&[p0]]),
+    ))
+    .unwrap();
+    let grid = TimeGrid::new(0.1, 10.0, Evaluate::Left, 1).unwrap();
+    let dm = DiscreteModel::new(&model, &grid, QdMethod::Exact).unwrap();
+    let mut cfg = EnsembleConfig::new(5000, 31);
+    cfg.record_every = 25;
+    let res = run(&dm, &model, &cfg);
+    let pinf = q / (2.0 * beta);
+    let p: Vec<Mat<f64>> = (0..=grid.steps())
+        .map(|k| mat(&[&[pinf + (p0 - pinf) * (-2.0 * beta * grid.time(k)).exp()]]))
+        .collect();
+    check_against_analytic(&res, &p, 1e-3).unwrap();
+
+    let (closed_model, _) = example_4_18(0.1, 1, |_| 0.0);
+    let model = closed_model
+        .with_parts(|p| {
+            p.f_varying = vec![VaryingEntry {
+                row: 1,
+                col: 2,
+                scale: 1.0,
+                profile: Profile::Sinusoid {
+                    amplitude: 1.0,
+                    frequency_hz: 0.5 / std::f64::consts::TAU,
+                    phase_rad: 0.0,
+                    offset: 0.0,
+                },
+            }];
+        })
+        .unwrap();
+    let grid = TimeGrid::new(0.1, 20.0, Evaluate::Left, 1).unwrap();
+    let dm = DiscreteModel::new(&model, &grid, QdMethod::Exact).unwrap();
+    let mut cfg = EnsembleConfig::new(4096, 32);
+    cfg.record_every = 40;
+    let res = run(&dm, &model, &cfg);
+    check_against_analytic(&res, &analytic_p(&dm, model.p0()), 1e-3).unwrap();
+}
+
+#[test]
+fn dense_models_use_the_blocked_kernel_consistently() {
+    // A dense 6-state model (every Φ and L entry nonzero) goes through the register-blocked
+    // kernel: serial == parallel == every SIMD path, replay == ensemble, and the moments match
+    // the recursion.
+    let n = 6;
+    let u = |s: u64, i: usize| {
+        let mut g = Xoshiro256pp::for_stream(s, i as u64, StreamId::of(Purpose::InitialState));
+        (g.next_u64() >> 11) as f64 * 2f64.powi(-53) * 2.0 - 1.0
+    };
+    let phi = Mat::from_fn(
+        n,
+        n,
+        |i, j| if i == j { 0.9 } else { 0.0 } + 0.05 * u(1, i * n + j),
+    );
+    let a = Mat::from_fn(n, n, |i, j| u(2, i * n + j));
+    let qd = Mat::from_fn(n, n, |i, j| {
+        0.01 * (0..n).map(|k| a[(i, k)] * a[(j, k)]).sum::<f64>() + if i == j { 1e-3 } else { 0.0 }
+    });
+    let model = LinearModel::new(parts(
+        n,
+        Mat::zeros(n, n),
+        Mat::identity(n, n),
+        Mat::identity(n, n),
+        Mat::from_fn(n, n, |i, j| if i == j { 1.0 } else { 0.3 }),
+    ))
+    .unwrap();
+    let dm = DiscreteModel::from_parts(40, vec![step(phi, qd)], None, report());
+    let mut cfg = EnsembleConfig::new(3000, 4);
+    cfg.record_every = 8;
+    cfg.checkpoints = vec![1, 3];
+    cfg.keep_runs = 2;
+    cfg.execution = Execution::Serial;
+    let base = run(&dm, &model, &cfg);
+    check_against_analytic(&base, &analytic_p(&dm, model.p0()), 1e-3).unwrap();
+    cfg.execution = Execution::Parallel { threads: 2 };
+    assert_eq!(run(&dm, &model, &cfg), base);
+    for path in SimdPath::all_available() {
+        cfg.simd = Some(path);
+        let mut r = run(&dm, &model, &cfg);
+        r.simd = base.simd;
+        assert_eq!(r, base, "path {path:?}");
+        assert_eq!(replay_run(&dm, &model, &cfg, 1).unwrap(), base.kept[1]);
+    }
 }
