@@ -228,6 +228,10 @@ fn default_out(s: &Scenario) -> PathBuf {
 
 /// `truthsim run`.
 pub fn run(args: RunArgs) -> Outcome {
+    // First of all: a Ctrl-C from here on sets STOP (the engine then returns at once with no
+    // runs, and the partial log is still written), instead of killing the process with its
+    // temporary log half-written.
+    install_ctrlc();
     let base = load(args.scenario.as_deref())?;
     let overrides = Overrides {
         runs: args.runs,
@@ -263,7 +267,6 @@ pub fn run(args: RunArgs) -> Outcome {
         )?;
     }
 
-    install_ctrlc();
     let progress = Progress::new(s.ensemble.runs, args.quiet);
     let mut bar = Bar(progress);
     let result = prepared.simulate(&checkpoints, execution, &mut bar, &STOP);
