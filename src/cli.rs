@@ -8,7 +8,7 @@ use std::io::IsTerminal;
 use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand};
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressState, ProgressStyle};
 
 /// Monte Carlo engine for linear stochastic (Gauss–Markov) truth models.
 #[derive(Debug, Parser)]
@@ -39,31 +39,31 @@ pub struct RunArgs {
     /// A scenario TOML file or the name of a built-in scenario (default: Example 4.18).
     pub scenario: Option<String>,
     /// Number of Monte Carlo runs (overrides `[ensemble] runs`; at least 2).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub runs: Option<u64>,
     /// Master seed (overrides `[ensemble] seed`).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub seed: Option<u64>,
     /// Worker threads (default: all cores).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub threads: Option<usize>,
     /// Simulated duration in seconds (overrides `[time] duration_s`; a whole number of steps).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub duration: Option<f64>,
     /// Output MCAP log (default: `<scenario>.mcap` in the current folder).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Keep the trajectories of runs 0 … M−1 in the log.
-    #[arg(long = "keep-runs")]
+    #[arg(long = "keep-runs", allow_negative_numbers = true)]
     pub keep_runs: Option<usize>,
     /// Family-wise significance level of the acceptance tests.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub alpha: Option<f64>,
     /// No progress bar and no summary table (errors still go to stderr).
     #[arg(long)]
     pub quiet: bool,
     /// Replay run I alone and print its trajectory as CSV (no ensemble, no log).
-    #[arg(long = "replay-run")]
+    #[arg(long = "replay-run", allow_negative_numbers = true)]
     pub replay_run: Option<u64>,
 }
 
@@ -78,7 +78,7 @@ pub struct CheckArgs {
     #[arg(long)]
     pub samples: Option<PathBuf>,
     /// Family-wise significance level.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub alpha: Option<f64>,
     /// Print the report as one JSON object.
     #[arg(long)]
@@ -123,10 +123,15 @@ impl Progress {
         } else {
             ProgressBar::hidden()
         };
+        // `wide_bar` takes what the line leaves, so the bar never wraps on a narrow terminal
+        // (a wrapped bar redraws as a stack of lines); the rate is whole runs per second.
         if let Ok(style) = ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} runs ({per_sec}, ETA {eta})",
+            "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} runs ({rate}, ETA {eta})",
         ) {
-            bar.set_style(style);
+            let rate = |state: &ProgressState, w: &mut dyn std::fmt::Write| {
+                let _ = write!(w, "{:.0} runs/s", state.per_sec());
+            };
+            bar.set_style(style.with_key("rate", rate));
         }
         Progress { bar }
     }

@@ -28,10 +28,14 @@ fn main() {
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         Err(e) => {
-            // clap prints help/version to stdout (exit 0) and usage errors to stderr (exit 2).
-            let code = if e.use_stderr() { 2 } else { 0 };
-            let _ = e.print();
-            std::process::exit(code);
+            // Help and version go to stdout as clap renders them (exit 0); a usage error is bad
+            // input: one paragraph on stderr (exit 2), like every other input error.
+            if !e.use_stderr() {
+                let _ = e.print();
+                std::process::exit(0);
+            }
+            eprintln!("{}", one_paragraph(&e.render().to_string()));
+            std::process::exit(2);
         }
     };
     let outcome = match cli.command {
@@ -49,4 +53,20 @@ fn main() {
             std::process::exit(e.exit_code());
         }
     }
+}
+
+/// clap's multi-paragraph usage error (message, tip, usage, pointer to --help) as one paragraph:
+/// the lines of each paragraph joined by spaces, the paragraphs by "; ".
+fn one_paragraph(text: &str) -> String {
+    text.split("\n\n")
+        .map(|para| {
+            para.lines()
+                .map(str::trim)
+                .filter(|l| !l.is_empty())
+                .collect::<Vec<_>>()
+                .join(" ")
+        })
+        .filter(|p| !p.is_empty())
+        .collect::<Vec<_>>()
+        .join("; ")
 }
