@@ -192,14 +192,15 @@ fn analytic_table(s: &Scenario, dm: &DiscreteModel, an: &truthsim::propagate::An
         }
         out.push('\n');
     }
-    if !m.is_time_varying() && m.input().is_none() {
-        if let Ok(p) = truthsim::propagate::steady_state(m) {
-            out.push_str("\nsteady state (continuous Lyapunov F P + P Fᵀ + G Q Gᵀ = 0), σ:");
-            for i in 0..m.n() {
-                out.push_str(&format!(" {:.6e}", p[(i, i)].max(0.0).sqrt()));
-            }
-            out.push('\n');
+    if !m.is_time_varying()
+        && m.input().is_none()
+        && let Ok(p) = truthsim::propagate::steady_state(m)
+    {
+        out.push_str("\nsteady state (continuous Lyapunov F P + P Fᵀ + G Q Gᵀ = 0), σ:");
+        for i in 0..m.n() {
+            out.push_str(&format!(" {:.6e}", p[(i, i)].max(0.0).sqrt()));
         }
+        out.push('\n');
     }
     out
 }
