@@ -22,14 +22,22 @@ static STOP: AtomicBool = AtomicBool::new(false);
 
 type Outcome = Result<i32, Error>;
 
-/// Writes to stdout; a closed pipe (`truthsim … | head`) ends the process quietly, as Unix
-/// tools do, instead of panicking.
+/// Set once stdout turned out to be a closed pipe.
+static STDOUT_CLOSED: AtomicBool = AtomicBool::new(false);
+
+/// Writes to stdout. A closed pipe (`truthsim … | head`) is not an error and does not panic:
+/// the rest of the output is dropped quietly, as Unix tools do, and the command still finishes
+/// and returns its own exit code (a rejected run stays exit 1 under `set -o pipefail`).
 fn emit(text: &str) {
     use std::io::Write;
+    if STDOUT_CLOSED.load(Ordering::Relaxed) {
+        return;
+    }
     let mut out = std::io::stdout().lock();
     if let Err(e) = out.write_all(text.as_bytes()).and_then(|_| out.flush()) {
         if e.kind() == std::io::ErrorKind::BrokenPipe {
-            std::process::exit(0);
+            STDOUT_CLOSED.store(true, Ordering::Relaxed);
+            return;
         }
         eprintln!("error: writing to stdout: {e}");
         std::process::exit(3);
