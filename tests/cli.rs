@@ -1292,3 +1292,58 @@ fn check_samples_from_csv_and_mcap() {
     );
     assert_eq!(o.code, Some(1), "{o:?}");
 }
+
+/// Exit 1 = the acceptance tests rejected a run that completed: a must-fail variant (the
+/// double integrator simulated with the book's first-order Qd) writes a complete log with the
+/// verdict `rejected`, `check` of that log rejects it too, and the code stays 1 when stdout is a
+/// closed pipe (`truthsim run … | head` under pipefail).
+#[test]
+fn a_rejected_run_is_exit_1_with_a_complete_log() {
+    let dir = TempDir::new("rejected");
+    let text = truthsim::scenario::builtin_text("double_integrator").expect("built-in");
+    let mutated = dir.join("first_order.toml");
+    std::fs::write(
+        &mutated,
+        format!(
+            "{text}\n[mutation]\ndescription = \"first-order Qd\"\nqd_method = \"first-order\"\n"
+        ),
+    )
+    .expect("write");
+    let m = mutated.display().to_string();
+    let out = dir.s("mutated.mcap");
+    let o = truthsim(
+        &dir.0,
+        &[
+            "run", &m, "--runs", "300", "--alpha", "0.001", "--out", &out,
+        ],
+    );
+    assert_eq!(o.code, Some(1), "{o:?}");
+    assert!(
+        o.stdout.contains("REJECTED") && o.stderr.is_empty(),
+        "{o:?}"
+    );
+    let log = RunLog::open(&out).expect("read");
+    assert_eq!(log.status, Status::Complete);
+    assert_eq!(
+        log.acceptance_summary.as_ref().expect("acceptance").verdict,
+        "rejected"
+    );
+    let o = truthsim(&dir.0, &["check", &out, "--alpha", "0.001"]);
+    assert_eq!(o.code, Some(1), "{o:?}");
+
+    // stdout closed before the summary is printed: still exit 1, no complaint.
+    let mut child = command(
+        &dir.0,
+        &[
+            "run", &m, "--runs", "300", "--alpha", "0.001", "--out", &out,
+        ],
+    )
+    .stdout(Stdio::piped())
+    .stderr(Stdio::piped())
+    .spawn()
+    .expect("spawn");
+    drop(child.stdout.take());
+    let o = wait_timeout(child, Duration::from_secs(60));
+    assert_eq!(o.code, Some(1), "{o:?}");
+    assert_eq!(o.stderr, "", "a closed stdout is not an error");
+}
