@@ -22,14 +22,22 @@ static STOP: AtomicBool = AtomicBool::new(false);
 
 type Outcome = Result<i32, Error>;
 
-/// Writes to stdout; a closed pipe (`truthsim … | head`) ends the process quietly, as Unix
-/// tools do, instead of panicking.
+/// Set once stdout turned out to be a closed pipe.
+static STDOUT_CLOSED: AtomicBool = AtomicBool::new(false);
+
+/// Writes to stdout. A closed pipe (`truthsim … | head`) is not an error and does not panic:
+/// the rest of the output is dropped quietly, as Unix tools do, and the command still finishes
+/// and returns its own exit code (a rejected run stays exit 1 under `set -o pipefail`).
 fn emit(text: &str) {
     use std::io::Write;
+    if STDOUT_CLOSED.load(Ordering::Relaxed) {
+        return;
+    }
     let mut out = std::io::stdout().lock();
     if let Err(e) = out.write_all(text.as_bytes()).and_then(|_| out.flush()) {
         if e.kind() == std::io::ErrorKind::BrokenPipe {
-            std::process::exit(0);
+            STDOUT_CLOSED.store(true, Ordering::Relaxed);
+            return;
         }
         eprintln!("error: writing to stdout: {e}");
         std::process::exit(3);
@@ -196,13 +204,11 @@ fn analytic_table(s: &Scenario, dm: &DiscreteModel, an: &truthsim::propagate::An
         && m.input().is_none()
         && let Ok(p) = truthsim::propagate::steady_state(m)
     {
-        {
-            out.push_str("\nsteady state (continuous Lyapunov F P + P Fᵀ + G Q Gᵀ = 0), σ:");
-            for i in 0..m.n() {
-                out.push_str(&format!(" {:.6e}", p[(i, i)].max(0.0).sqrt()));
-            }
-            out.push('\n');
+        out.push_str("\nsteady state (continuous Lyapunov F P + P Fᵀ + G Q Gᵀ = 0), σ:");
+        for i in 0..m.n() {
+            out.push_str(&format!(" {:.6e}", p[(i, i)].max(0.0).sqrt()));
         }
+        out.push('\n');
     }
     out
 }
@@ -231,6 +237,10 @@ fn default_out(s: &Scenario) -> PathBuf {
 
 /// `truthsim run`.
 pub fn run(args: RunArgs) -> Outcome {
+    // First of all: a Ctrl-C from here on sets STOP (the engine then returns at once with no
+    // runs, and the partial log is still written), instead of killing the process with its
+    // temporary log half-written.
+    install_ctrlc();
     let base = load(args.scenario.as_deref())?;
     let overrides = Overrides {
         runs: args.runs,
@@ -266,7 +276,6 @@ pub fn run(args: RunArgs) -> Outcome {
         )?;
     }
 
-    install_ctrlc();
     let progress = Progress::new(s.ensemble.runs, args.quiet);
     let mut bar = Bar(progress);
     let result = prepared.simulate(&checkpoints, execution, &mut bar, &STOP);
