@@ -150,6 +150,10 @@ const BUILTINS: &[(&str, &str)] = &[
         include_str!("../../scenarios/gauss_markov.toml"),
     ),
     (
+        "gauss_markov_stationary",
+        include_str!("../../scenarios/gauss_markov_stationary.toml"),
+    ),
+    (
         "gauss_markov2",
         include_str!("../../scenarios/gauss_markov2.toml"),
     ),
