@@ -1,7 +1,9 @@
 //! The one integration-test binary; each module holds one area and says so in its charter.
 mod acceptance;
+mod acceptance_scenarios;
 mod discretization;
 mod engine;
 mod log;
+mod must_fail;
 mod propagation;
 mod scenarios;

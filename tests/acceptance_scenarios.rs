@@ -1,0 +1,155 @@
+//! Every shipped scenario passes its own acceptance test at family-wise α = 1e-3 with its fixed seed and its own N, run in-process through the library (`Prepared`, `acceptance_design`, `Evidence`).
+//!
+//! A failure here is a 0.1 % event for a correct engine (SPEC §2.3): investigate it (the
+//! discretization, the engine, the analytic side or a test's null law), never re-pick the seed.
+//! No scenario is shortened: every one runs at the N, seed and duration of its file (the
+//! whole module takes a few seconds in release).
+
+use std::sync::atomic::AtomicBool;
+
+use truthsim::acceptance::{self, AcceptanceReport};
+use truthsim::ensemble::{EnsembleResult, Execution, run_ensemble};
+use truthsim::pipeline::{self, Evidence, Overrides, Prepared};
+use truthsim::scenario::{Scenario, builtin_names};
+
+/// The fixed-seed family-wise level of the project's own tests (SPEC §2.3).
+pub const ALPHA_FIXED_SEED: f64 = 1e-3;
+
+/// Runs the ensemble of `prepared` (its simulated side, so a `[mutation]` applies) on the
+/// scenario's acceptance design and evaluates the default suite at `alpha` against the exact
+/// analytic side — the same steps as `truthsim run`, without the log. Moments are recorded only
+/// at the checkpoints (and steps 0 and K): what the acceptance tests read is unchanged.
+pub fn run_acceptance(prepared: &Prepared, alpha: f64) -> (EnsembleResult, AcceptanceReport) {
+    let s = &prepared.scenario;
+    let (checkpoints, joint_steps, normality_steps) = pipeline::acceptance_design(s);
+    let mut cfg = prepared.ensemble_config(&checkpoints, Execution::default());
+    cfg.record_every = s.grid.steps().max(1);
+    cfg.keep_runs = 0;
+    let stop = AtomicBool::new(false);
+    let result = run_ensemble(prepared.simulated(), &s.model, &cfg, &mut (), &stop)
+        .unwrap_or_else(|e| panic!("{}: {e}", s.name));
+    let ev = Evidence::from_result(&result, prepared.dm.n());
+    let input = prepared.acceptance_input(&ev, &joint_steps, &normality_steps);
+    let report = acceptance::evaluate(&input, alpha);
+    (result, report)
+}
+
+/// A scenario by built-in name or path, with overrides applied, prepared.
+pub fn prepare(name: &str, overrides: &Overrides) -> Prepared {
+    let base = Scenario::load(name).unwrap_or_else(|e| panic!("{e}"));
+    let s = overrides.apply(&base).unwrap_or_else(|e| panic!("{e}"));
+    Prepared::new(s).unwrap_or_else(|e| panic!("{name}: {e}"))
+}
+
+/// One line per rejected test / failed structural check, for failure messages.
+pub fn rejections(report: &AcceptanceReport) -> String {
+    let mut out = String::new();
+    for f in report.structural_failures() {
+        out.push_str(&format!(
+            "  structural {} step {} state {}: {}\n",
+            f.check, f.step, f.state, f.detail
+        ));
+    }
+    for t in report.rejected_tests() {
+        out.push_str(&format!(
+            "  {} step {} state {} component {}: p = {:.3e}, adjusted {:.3e}\n",
+            t.test, t.step, t.state, t.component, t.p_value, t.p_adjusted
+        ));
+    }
+    out
+}
+
+fn passes(name: &str) {
+    let prepared = prepare(
+        name,
+        &Overrides {
+            alpha: Some(ALPHA_FIXED_SEED),
+            ..Overrides::default()
+        },
+    );
+    let s = &prepared.scenario;
+    assert!(
+        s.mutation.is_none(),
+        "{name}: a correct scenario has no [mutation]"
+    );
+    let (result, report) = run_acceptance(&prepared, s.acceptance.alpha);
+    assert_eq!(result.runs_completed, s.ensemble.runs);
+    assert!(
+        report.accepted(),
+        "{name} (seed {}, N = {}) is rejected at α = {}: investigate, do not re-pick the seed\n{}\n{}",
+        s.ensemble.seed,
+        s.ensemble.runs,
+        report.alpha,
+        rejections(&report),
+        report.table()
+    );
+    // The design the scenario promises is really in the family: a test per checkpoint, the
+    // joint-in-time LRT, Anderson–Darling at the first step.
+    let (checkpoints, joint, _) = pipeline::acceptance_design(s);
+    assert_eq!(report.checkpoints.len(), checkpoints.len(), "{name}");
+    assert!(
+        report.tests.iter().any(|t| t.test == "joint_lrt"),
+        "{name}: no joint-in-time test over {joint:?}; skipped: {:?}",
+        report.skipped
+    );
+    assert!(
+        report
+            .tests
+            .iter()
+            .any(|t| t.test == "normality_ad" && t.step == 1),
+        "{name}: no normality test at k = 1"
+    );
+    let min_adj = report
+        .tests
+        .iter()
+        .map(|t| t.p_adjusted)
+        .fold(1.0, f64::min);
+    println!(
+        "{name}: N = {}, seed {}, {} tests, {} structural checks, smallest Holm-adjusted p = {min_adj:.3}",
+        s.ensemble.runs,
+        s.ensemble.seed,
+        report.tests.len(),
+        report.structural.len()
+    );
+}
+
+macro_rules! scenario_tests {
+    ($($test:ident => $name:literal,)*) => {
+        $(
+            #[test]
+            fn $test() {
+                passes($name);
+            }
+        )*
+        /// The scenarios with a test above.
+        const TESTED: &[&str] = &[$($name),*];
+    };
+}
+
+scenario_tests! {
+    random_constant_passes => "random_constant",
+    random_walk_passes => "random_walk",
+    gauss_markov_passes => "gauss_markov",
+    gauss_markov_stationary_passes => "gauss_markov_stationary",
+    gauss_markov2_passes => "gauss_markov2",
+    double_integrator_passes => "double_integrator",
+    schuler_passes => "schuler",
+    ex4_16_accel_bias_passes => "ex4_16_accel_bias",
+    ex4_17_rw_bias_passes => "ex4_17_rw_bias",
+    ex4_18_ins_1d_passes => "ex4_18_ins_1d",
+    ex4_18_raw_passes => "ex4_18_raw",
+    known_input_passes => "known_input",
+    ex4_20_block_triangular_passes => "ex4_20_block_triangular",
+}
+
+#[test]
+fn every_builtin_scenario_has_an_acceptance_test() {
+    let mut builtins: Vec<String> = builtin_names().into_iter().map(|(n, _)| n).collect();
+    builtins.sort();
+    let mut tested: Vec<String> = TESTED.iter().map(|s| s.to_string()).collect();
+    tested.sort();
+    assert_eq!(
+        tested, builtins,
+        "add a test for every scenario in scenarios/"
+    );
+}
