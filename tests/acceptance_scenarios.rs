@@ -17,19 +17,37 @@ pub const ALPHA_FIXED_SEED: f64 = 1e-3;
 
 /// Runs the ensemble of `prepared` (its simulated side, so a `[mutation]` applies) on the
 /// scenario's acceptance design and evaluates the default suite at `alpha` against the exact
-/// analytic side — the same steps as `truthsim run`, without the log. Moments are recorded only
-/// at the checkpoints (and steps 0 and K): what the acceptance tests read is unchanged.
+/// analytic side — the same steps as `truthsim run`, without the log.
 pub fn run_acceptance(prepared: &Prepared, alpha: f64) -> (EnsembleResult, AcceptanceReport) {
-    let s = &prepared.scenario;
-    let (checkpoints, joint_steps, normality_steps) = pipeline::acceptance_design(s);
-    let mut cfg = prepared.ensemble_config(&checkpoints, Execution::default());
+    evaluate_against(prepared, prepared, prepared.scenario.ensemble.seed, alpha)
+}
+
+/// Simulates `sim` (its simulated side) under `seed` and tests the ensemble against the
+/// analytic side and acceptance design of `reference` at `alpha` — what
+/// `truthsim check LOG --against REFERENCE` decides for a log of `sim`. Both must have the same
+/// states, grid and N. Moments are recorded only at the checkpoints (and steps 0 and K): what
+/// the acceptance tests read is unchanged.
+pub fn evaluate_against(
+    sim: &Prepared,
+    reference: &Prepared,
+    seed: u64,
+    alpha: f64,
+) -> (EnsembleResult, AcceptanceReport) {
+    let (s, r) = (&sim.scenario, &reference.scenario);
+    assert_eq!(s.model.state_names(), r.model.state_names(), "{}", s.name);
+    assert_eq!(s.grid.dt_ns(), r.grid.dt_ns(), "{}", s.name);
+    assert_eq!(s.grid.steps(), r.grid.steps(), "{}", s.name);
+    assert_eq!(s.ensemble.runs, r.ensemble.runs, "{}", s.name);
+    let (checkpoints, joint_steps, normality_steps) = pipeline::acceptance_design(r);
+    let mut cfg = sim.ensemble_config(&checkpoints, Execution::default());
+    cfg.seed = seed;
     cfg.record_every = s.grid.steps().max(1);
     cfg.keep_runs = 0;
     let stop = AtomicBool::new(false);
-    let result = run_ensemble(prepared.simulated(), &s.model, &cfg, &mut (), &stop)
+    let result = run_ensemble(sim.simulated(), &s.model, &cfg, &mut (), &stop)
         .unwrap_or_else(|e| panic!("{}: {e}", s.name));
-    let ev = Evidence::from_result(&result, prepared.dm.n());
-    let input = prepared.acceptance_input(&ev, &joint_steps, &normality_steps);
+    let ev = Evidence::from_result(&result, reference.dm.n());
+    let input = reference.acceptance_input(&ev, &joint_steps, &normality_steps);
     let report = acceptance::evaluate(&input, alpha);
     (result, report)
 }

@@ -1,6 +1,7 @@
 //! The one integration-test binary; each module holds one area and says so in its charter.
 mod acceptance;
 mod acceptance_scenarios;
+mod calibration;
 mod discretization;
 mod engine;
 mod log;
