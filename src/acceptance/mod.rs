@@ -139,8 +139,15 @@ pub struct AcceptanceConfig {
     /// Bartlett-corrected covariance LRT about the analytic mean (n = N). Off by default: it
     /// mixes the mean into the covariance test, and the mean is tested on its own.
     pub cov_lrt_known_mean: bool,
+    /// Scale (trace) test (N − 1) tr S_z ~ χ²_{(N−1)r} about the sample mean at each
+    /// checkpoint: pools a common variance error over the r whitened directions.
+    pub cov_trace: bool,
     /// Joint-in-time LRT on each [`JointMoments`].
     pub joint_lrt: bool,
+    /// Scale (trace) test on each [`JointMoments`] stack: pools a common variance error over
+    /// every whitened direction of the stack, i.e. over the increments between its steps
+    /// (needs `joint_lrt`, which builds the stack's whitening).
+    pub joint_trace: bool,
     /// Anderson–Darling on each whitened component of each [`NormalitySample`] whose step is
     /// ≤ `normality_max_step`.
     pub normality_ad: bool,
@@ -167,7 +174,9 @@ impl Default for AcceptanceConfig {
             mean_chi2: true,
             cov_lrt: true,
             cov_lrt_known_mean: false,
+            cov_trace: true,
             joint_lrt: true,
+            joint_trace: true,
             normality_ad: true,
             normality_max_step: 2,
             zero_rel_tol: 1e-9,
@@ -218,14 +227,15 @@ pub struct StructuralFinding {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TestResult {
     /// `"mean_z"`, `"var_chi2_known_mean"`, `"var_chi2_sample_mean"`, `"mean_chi2"`,
-    /// `"cov_lrt_bartlett"`, `"cov_lrt_bartlett_known_mean"`, `"joint_lrt"`, `"normality_ad"`,
+    /// `"cov_lrt_bartlett"`, `"cov_lrt_bartlett_known_mean"`, `"cov_trace"`, `"joint_lrt"`,
+    /// `"joint_trace"`, `"normality_ad"`,
     /// or an external test's name.
     pub test: String,
     /// State index, or −1 for a joint test.
     pub state: i64,
     /// Whitened-direction index for `normality_ad` (eigenvalue order, descending), else −1.
     pub component: i64,
-    /// Checkpoint step (the last step of the stack for `joint_lrt`).
+    /// Checkpoint step (the last step of the stack for `joint_lrt` and `joint_trace`).
     pub step: usize,
     /// Always finite: a statistic that is +∞ (e.g. the LRT of a sample with no variance in a
     /// range direction) is reported as `f64::MAX`, with p = 0.
@@ -805,6 +815,11 @@ pub fn try_evaluate_with(
                     &format!("needs N − 1 > rank = {} runs", w.rank),
                 ),
             }
+            if config.joint_trace
+                && let Some(stat) = statistics::cov_trace(&s, w.rank, jm.runs as f64 - 1.0)
+            {
+                fam.push("joint_trace", -1, -1, last, stat);
+            }
         }
     }
 
@@ -934,6 +949,11 @@ fn checkpoint_tests(
                 &format!("needs N − 1 > rank = {r} runs"),
             ),
         }
+    }
+    if config.cov_trace
+        && let Some(s) = statistics::cov_trace(&sz, r, nf - 1.0)
+    {
+        fam.push("cov_trace", -1, -1, step, s);
     }
     if config.cov_lrt_known_mean {
         let s0: Vec<f64> = (0..r * r)

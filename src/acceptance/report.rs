@@ -118,7 +118,7 @@ pub fn format_table(r: &AcceptanceReport) -> String {
         let joint: Vec<&TestResult> = r
             .tests
             .iter()
-            .filter(|t| t.state == -1 && t.step == cp.step && t.test != "joint_lrt")
+            .filter(|t| t.state == -1 && t.step == cp.step && !t.test.starts_with("joint_"))
             .collect();
         if !joint.is_empty() {
             let mut line = String::from("  joint:");
@@ -172,10 +172,24 @@ pub fn format_table(r: &AcceptanceReport) -> String {
             if t.passed { "ok" } else { "REJECT" }
         );
     }
+    for t in r.tests.iter().filter(|t| t.test == "joint_trace") {
+        let _ = writeln!(
+            out,
+            "joint-in-time scale (trace) test of the stack ending at step {}: statistic {:.3} (dof {}), p = {:.3} (adj {:.3}) {}",
+            t.step,
+            t.statistic,
+            t.dof,
+            t.p_value,
+            t.p_adjusted,
+            if t.passed { "ok" } else { "REJECT" }
+        );
+    }
     let other: Vec<&TestResult> = r
         .tests
         .iter()
-        .filter(|t| !r.checkpoints.iter().any(|c| c.step == t.step) && t.test != "joint_lrt")
+        .filter(|t| {
+            !r.checkpoints.iter().any(|c| c.step == t.step) && !t.test.starts_with("joint_")
+        })
         .collect();
     if !other.is_empty() {
         let _ = writeln!(out, "\nother tests:");

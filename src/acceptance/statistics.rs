@@ -118,6 +118,30 @@ pub fn cov_lrt(s: &[f64], p: usize, n: f64, bartlett: bool) -> Option<Statistic>
     })
 }
 
+/// Scale (trace) test of Σ = I for a whitened p × p second-moment matrix `s` (row-major) with
+/// `n` degrees of freedom: T = n tr S ~ χ²_{n p} exactly under H0 (n S ~ W_p(n, I), whose
+/// trace is a sum of n p squared standard normals), two-sided.
+///
+/// It answers one question — is the covariance too large or too small overall? — with one
+/// degree of freedom of signal, so it pools a common variance error over every whitened
+/// direction: against Σ = ρ I its z-score grows like (ρ − 1)√(n p/2), while the LRT spends
+/// p(p + 1)/2 degrees of freedom and its power against a pure scale error does not grow with
+/// p. Returns `None` for p = 0 or n ≤ 0.
+pub fn cov_trace(s: &[f64], p: usize, n: f64) -> Option<Statistic> {
+    assert_eq!(s.len(), p * p);
+    if p == 0 || n <= 0.0 {
+        return None;
+    }
+    let tr: f64 = (0..p).map(|i| s[i * p + i]).sum();
+    let stat = n * tr.max(0.0);
+    let dof = n * p as f64;
+    Some(Statistic {
+        statistic: stat,
+        dof,
+        p_value: chi2_two_sided_p(dof, stat),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -151,5 +175,25 @@ mod tests {
         let s = cov_lrt(&[2.0], 1, 10.0, true).unwrap();
         let want = (1.0 - 4.0 / 120.0) * 10.0 * (1.0 - 2f64.ln());
         assert!((s.statistic - want).abs() < 1e-13);
+    }
+
+    #[test]
+    fn trace_test_law_and_tails() {
+        // n tr S for S = I is exactly the χ² mean: p = 1 is the centre, two-sided.
+        let s = cov_trace(&[1.0, 0.3, 0.3, 1.0], 2, 999.0).unwrap();
+        assert_eq!((s.statistic, s.dof), (1998.0, 1998.0));
+        assert!(s.p_value > 0.98);
+        // Large dof (10⁴ runs × 50 directions): a 4σ excess, σ = √(2ν), has p ≈ 6.3e-5.
+        let nu: f64 = 5.0e5;
+        let sd = (2.0 * nu).sqrt();
+        let p_hi = chi2_two_sided_p(nu, nu + 4.0 * sd);
+        let p_lo = chi2_two_sided_p(nu, nu - 4.0 * sd);
+        assert!((p_hi / 6.33e-5 - 1.0).abs() < 0.1, "{p_hi}");
+        assert!((p_lo / 6.33e-5 - 1.0).abs() < 0.1, "{p_lo}");
+        // Too small and too large are both rejected.
+        let small = cov_trace(&[0.9], 1, 1.0e4).unwrap();
+        let large = cov_trace(&[1.1], 1, 1.0e4).unwrap();
+        assert!(small.p_value < 1e-10 && large.p_value < 1e-10);
+        assert!(cov_trace(&[], 0, 10.0).is_none());
     }
 }
