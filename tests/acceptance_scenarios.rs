@@ -7,7 +7,7 @@
 
 use std::sync::atomic::AtomicBool;
 
-use truthsim::acceptance::{self, AcceptanceReport};
+use truthsim::acceptance::{self, AcceptanceConfig, AcceptanceReport};
 use truthsim::ensemble::{EnsembleResult, Execution, run_ensemble};
 use truthsim::pipeline::{self, Evidence, Overrides, Prepared};
 use truthsim::scenario::{Scenario, builtin_names};
@@ -33,6 +33,17 @@ pub fn evaluate_against(
     seed: u64,
     alpha: f64,
 ) -> (EnsembleResult, AcceptanceReport) {
+    evaluate_against_with(sim, reference, seed, alpha, &AcceptanceConfig::default())
+}
+
+/// [`evaluate_against`] with a chosen test configuration (for studies that compare suites).
+pub fn evaluate_against_with(
+    sim: &Prepared,
+    reference: &Prepared,
+    seed: u64,
+    alpha: f64,
+    config: &AcceptanceConfig,
+) -> (EnsembleResult, AcceptanceReport) {
     let (s, r) = (&sim.scenario, &reference.scenario);
     assert_eq!(s.model.state_names(), r.model.state_names(), "{}", s.name);
     assert_eq!(s.grid.dt_ns(), r.grid.dt_ns(), "{}", s.name);
@@ -48,7 +59,7 @@ pub fn evaluate_against(
         .unwrap_or_else(|e| panic!("{}: {e}", s.name));
     let ev = Evidence::from_result(&result, reference.dm.n());
     let input = reference.acceptance_input(&ev, &joint_steps, &normality_steps);
-    let report = acceptance::evaluate(&input, alpha);
+    let report = acceptance::evaluate_with(&input, alpha, config);
     (result, report)
 }
 

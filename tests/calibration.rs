@@ -13,26 +13,47 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
-use truthsim::acceptance::{AcceptanceReport, clopper_pearson, ks_uniform};
+use truthsim::acceptance::{
+    AcceptanceConfig, AcceptanceReport, clopper_pearson, evaluate, ks_uniform,
+};
 use truthsim::discrete::QdMethod;
-use truthsim::pipeline::{Overrides, Prepared};
+use truthsim::pipeline::{self, Evidence, Overrides, Prepared, row_major};
+use truthsim::propagate::{cross_covariance, propagate};
+use truthsim::scenario::builtin_names;
 use truthsim::scenario::{Mutation, NoiseDistribution, Scenario};
 
-use crate::acceptance_scenarios::{evaluate_against, prepare};
+use crate::acceptance_scenarios::{evaluate_against_with, prepare};
 use crate::must_fail::{VARIANTS, variant_path};
 
 const CAL_SEED_BASE: u64 = 1_000_000;
 const POWER_SEED_BASE: u64 = 2_000_000;
 const BEYOND_SEED_BASE: u64 = 3_000_000;
 
-/// The scenarios whose family-wise false-alarm rate is measured.
-const CALIBRATED: &[&str] = &[
-    "double_integrator",
-    "ex4_16_accel_bias",
-    "ex4_18_ins_1d",
-    "gauss_markov_stationary",
-    "schuler",
-];
+/// The correct models whose family-wise false-alarm rate is measured: shipped scenarios as
+/// they are, plus Example 4.16 with a zero-variance bias (b_a(0) = 0 exactly, so the bias is a
+/// deterministic state at every epoch and the structural check meets exact zeros, STATISTICS §0).
+fn calibrated() -> Vec<(String, Prepared)> {
+    let mut out: Vec<(String, Prepared)> = [
+        "double_integrator",
+        "ex4_16_accel_bias",
+        "ex4_18_ins_1d",
+        "gauss_markov_stationary",
+        "schuler",
+    ]
+    .iter()
+    .map(|&name| (format!("`{name}`"), prepare(name, &Overrides::default())))
+    .collect();
+    let mut s = Scenario::load("ex4_16_accel_bias").expect("built-in");
+    s.model = s
+        .model
+        .with_parts(|p| p.p0[(3, 3)] = 0.0)
+        .expect("P0 with a zero bias variance");
+    out.push((
+        "`ex4_16_accel_bias` with σ_b = 0".into(),
+        Prepared::new(s).expect("prepared"),
+    ));
+    out
+}
 
 fn seeds(var: &str, default: u64) -> u64 {
     std::env::var(var)
@@ -89,11 +110,22 @@ impl Outcome {
 }
 
 /// Simulates `sim` under `seeds` consecutive seeds from `base` and evaluates each against
-/// `reference`.
+/// `reference` with the default suite.
 fn study(sim: &Prepared, reference: &Prepared, base: u64, seeds: u64, alpha: f64) -> Vec<Outcome> {
+    study_with(sim, reference, base, seeds, alpha, &AcceptanceConfig::default())
+}
+
+fn study_with(
+    sim: &Prepared,
+    reference: &Prepared,
+    base: u64,
+    seeds: u64,
+    alpha: f64,
+    config: &AcceptanceConfig,
+) -> Vec<Outcome> {
     (0..seeds)
         .map(|i| {
-            let (_, report) = evaluate_against(sim, reference, base + i, alpha);
+            let (_, report) = evaluate_against_with(sim, reference, base + i, alpha, config);
             Outcome::of(&report, alpha)
         })
         .collect()
@@ -171,6 +203,87 @@ fn binomial_band(n: u64, p: f64) -> (u64, u64) {
     (lo, hi)
 }
 
+/// The ensemble evidence of `sim` as N → its expectation: the simulated side's own analytic
+/// moments at the checkpoints of `reference`'s design (and the stack over all of them), with
+/// N = `reference`'s runs and no normality sample.
+fn expected_evidence(sim: &Prepared, reference: &Prepared) -> Evidence {
+    let an = propagate(&sim.scenario.model, &sim.scenario.grid, sim.simulated());
+    let (checkpoints, _, _) = pipeline::acceptance_design(&reference.scenario);
+    let n = sim.dm.n();
+    let c = checkpoints.len();
+    let d = c * n;
+    let mut mean = vec![0.0; d];
+    let mut cov = vec![0.0; d * d];
+    for (bi, &ki) in checkpoints.iter().enumerate() {
+        mean[bi * n..(bi + 1) * n].copy_from_slice(&an.mean[ki]);
+        for (bj, &kj) in checkpoints.iter().enumerate().take(bi + 1) {
+            // Cov(x_ki, x_kj) = Φ(ki, kj) P_kj for ki ≥ kj.
+            let block = cross_covariance(sim.simulated(), an.cov[kj].as_ref(), kj, ki);
+            for i in 0..n {
+                for j in 0..n {
+                    cov[(bi * n + i) * d + bj * n + j] = block[(i, j)];
+                    cov[(bj * n + j) * d + bi * n + i] = block[(i, j)];
+                }
+            }
+        }
+    }
+    Evidence {
+        runs: reference.scenario.ensemble.runs,
+        checkpoints: checkpoints
+            .iter()
+            .map(|&k| (k, an.mean[k].clone(), row_major(&an.cov[k])))
+            .collect(),
+        joint: (c >= 2).then_some((checkpoints.clone(), mean, cov)),
+        samples: Vec::new(),
+    }
+}
+
+/// The smallest Holm-adjusted p-value of the default suite when every sample moment of an
+/// N-run ensemble of `sim` sits at its expectation (0 when a structural check fails). A
+/// deterministic measure of how visible a defect is at N: the statistics at their expected
+/// values cross the critical value at α when this is ≤ α, which is roughly the 50 %-power
+/// point (a little beyond it for χ² tests, whose mean also carries the null dof).
+fn expected_min_adjusted_p(sim: &Prepared, reference: &Prepared) -> f64 {
+    let ev = expected_evidence(sim, reference);
+    let (_, joint_steps, normality_steps) = pipeline::acceptance_design(&reference.scenario);
+    let input = reference.acceptance_input(&ev, &joint_steps, &normality_steps);
+    let report = evaluate(&input, 0.01);
+    if report.structural_failures().next().is_some() {
+        return 0.0;
+    }
+    report.tests.iter().map(|t| t.p_adjusted).fold(1.0, f64::min)
+}
+
+fn with_mutation(reference: &Prepared, m: Mutation) -> Prepared {
+    let mut s: Scenario = reference.scenario.clone();
+    s.mutation = Some(m);
+    Prepared::new(s).expect("mutated scenario")
+}
+
+/// The smallest relative Qd error ε (simulated Qd × (1 ± ε)) whose expected moments the suite
+/// rejects at α = 0.01 (see [`expected_min_adjusted_p`]), by bisection on ε ∈ (0, 1).
+fn smallest_detectable_qd_error(reference: &Prepared, sign: f64) -> f64 {
+    let visible = |eps: f64| {
+        let sim = with_mutation(
+            reference,
+            Mutation {
+                qd_scale: 1.0 + sign * eps,
+                ..mutation("Qd scaled")
+            },
+        );
+        expected_min_adjusted_p(&sim, reference) <= 0.01
+    };
+    let (mut lo, mut hi) = (0.0, 0.99);
+    if !visible(hi) {
+        return f64::NAN;
+    }
+    for _ in 0..30 {
+        let mid = 0.5 * (lo + hi);
+        if visible(mid) { hi = mid } else { lo = mid }
+    }
+    hi
+}
+
 #[test]
 #[ignore = "calibration study: minutes of CPU; run with --ignored calibration"]
 fn calibration_family_wise_false_alarm_rate() {
@@ -180,8 +293,7 @@ fn calibration_family_wise_false_alarm_rate() {
     );
     let mut details = String::new();
     let mut failures = Vec::new();
-    for &name in CALIBRATED {
-        let p = prepare(name, &Overrides::default());
+    for (name, p) in calibrated() {
         let t0 = Instant::now();
         let outcomes = study(&p, &p, CAL_SEED_BASE, n_seeds, 0.01);
         let secs = t0.elapsed().as_secs_f64();
@@ -189,7 +301,7 @@ fn calibration_family_wise_false_alarm_rate() {
         let k01 = count(&outcomes, 0.01);
         let tests = outcomes[0].tests;
         table.push_str(&format!(
-            "| `{name}` | {} | {} | {tests} | {n_seeds} | {structural} | {} | {} | {} | {secs:.0} s |\n",
+            "| {name} | {} | {} | {tests} | {n_seeds} | {structural} | {} | {} | {} | {secs:.0} s |\n",
             p.scenario.ensemble.runs,
             p.scenario.grid.steps(),
             rate_ci(k01, n_seeds),
@@ -219,7 +331,7 @@ fn calibration_power_of_must_fail_variants() {
     let n_seeds = seeds("TRUTHSIM_POWER_SEEDS", 200);
     let need = (0.99 * n_seeds as f64).ceil() as u64;
     let mut table = String::from(
-        "| variant | against | N | seeds | power at α = 0.01 [95 % CI] | power at α = 1e-3 [95 % CI] | test types rejecting at 1e-3 (share of seeds) | time |\n| --- | --- | --- | --- | --- | --- | --- | --- |\n",
+        "| variant | against | N | seeds | power at α = 0.01 [95 % CI] | power at α = 1e-3 [95 % CI] | Holm p at the expected moments | test types rejecting at 1e-3 (share of seeds) | time |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
     );
     let mut failures = Vec::new();
     for &(stem, twin, n) in VARIANTS {
@@ -248,9 +360,10 @@ fn calibration_power_of_must_fail_variants() {
             .collect::<Vec<_>>()
             .join(", ");
         table.push_str(&format!(
-            "| `{stem}` | `{twin}` | {n} | {n_seeds} | {} | {} | {types} | {secs:.0} s |\n",
+            "| `{stem}` | `{twin}` | {n} | {n_seeds} | {} | {} | {:.1e} | {types} | {secs:.0} s |\n",
             rate_ci(count(&outcomes, 0.01), n_seeds),
             rate_ci(k3, n_seeds),
+            expected_min_adjusted_p(&sim, &reference),
         ));
         if k3 < need {
             failures.push(format!("{stem}: {k3}/{n_seeds} rejected at 1e-3"));
@@ -370,14 +483,24 @@ fn beyond_the_list() -> Vec<Beyond> {
 fn calibration_power_beyond_the_list() {
     let n_seeds = seeds("TRUTHSIM_BEYOND_SEEDS", 100);
     let mut table = String::from(
-        "| scenario | wrong model | N | seeds | power at α = 0.01 [95 % CI] | power at α = 1e-3 | test types rejecting at 0.01 (share of seeds) |\n| --- | --- | --- | --- | --- | --- | --- |\n",
+        "| scenario | wrong model | N | seeds | power at α = 0.01 [95 % CI] | power at α = 1e-3 | without the trace tests, at 0.01 | Holm p at the expected moments | test types rejecting at 0.01 (share of seeds) |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
     );
     for b in beyond_the_list() {
         let reference = prepare(b.scenario, &Overrides::default());
-        let mut s: Scenario = reference.scenario.clone();
-        s.mutation = Some(b.mutation.clone());
-        let sim = Prepared::new(s).expect("mutated scenario");
+        let sim = with_mutation(&reference, b.mutation.clone());
         let outcomes = study(&sim, &reference, BEYOND_SEED_BASE, n_seeds, 0.01);
+        let without = study_with(
+            &sim,
+            &reference,
+            BEYOND_SEED_BASE,
+            n_seeds,
+            0.01,
+            &AcceptanceConfig {
+                cov_trace: false,
+                joint_trace: false,
+                ..AcceptanceConfig::default()
+            },
+        );
         let mut types: BTreeMap<String, usize> = BTreeMap::new();
         for o in &outcomes {
             for t in &o.rejecting_types {
@@ -390,14 +513,52 @@ fn calibration_power_beyond_the_list() {
             .collect::<Vec<_>>()
             .join(", ");
         table.push_str(&format!(
-            "| `{}` | {} | {} | {n_seeds} | {} | {:.2} | {types} |\n",
+            "| `{}` | {} | {} | {n_seeds} | {} | {:.2} | {:.2} | {:.1e} | {types} |\n",
             b.scenario,
             b.label,
             reference.scenario.ensemble.runs,
             rate_ci(count(&outcomes, 0.01), n_seeds),
             count(&outcomes, 1e-3) as f64 / n_seeds as f64,
+            count(&without, 0.01) as f64 / n_seeds as f64,
+            expected_min_adjusted_p(&sim, &reference),
         ));
         println!("{} / {}: done", b.scenario, b.label);
     }
     println!("\nPower against wrong models beyond the must-fail list:\n{table}");
+}
+
+#[test]
+#[ignore = "sensitivity table (no simulation, seconds); run with --ignored calibration"]
+fn calibration_smallest_detectable_noise_error() {
+    let mut table = String::from(
+        "| scenario | N | tests (without AD) | smallest detectable Qd error, too large | too small |\n| --- | --- | --- | --- | --- |\n",
+    );
+    for (name, _) in builtin_names() {
+        let reference = prepare(&name, &Overrides::default());
+        let (_, report) = {
+            let ev = expected_evidence(&reference, &reference);
+            let (_, j, nrm) = pipeline::acceptance_design(&reference.scenario);
+            let input = reference.acceptance_input(&ev, &j, &nrm);
+            ((), evaluate(&input, 0.01))
+        };
+        // The exact model at its expected moments is accepted with every p-value at 1.
+        assert!(report.accepted(), "{name}");
+        let up = smallest_detectable_qd_error(&reference, 1.0);
+        let down = smallest_detectable_qd_error(&reference, -1.0);
+        let pct = |e: f64, sign: f64| {
+            if e.is_nan() {
+                "— (no process noise)".to_string()
+            } else {
+                format!("{:+.1} %", 100.0 * sign * e)
+            }
+        };
+        table.push_str(&format!(
+            "| `{name}` | {} | {} | {} | {} |\n",
+            reference.scenario.ensemble.runs,
+            report.tests.len(),
+            pct(up, 1.0),
+            pct(down, -1.0)
+        ));
+    }
+    println!("\nSmallest Qd scale error visible at α = 0.01 (expected moments):\n{table}");
 }
