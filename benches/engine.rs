@@ -413,25 +413,26 @@ fn main() {
         bench_matmul();
     }
     if want("memory") {
-        // Peak RSS of W1 at 1e4 vs 1e6 runs (run this group alone: VmHWM is per process).
+        // Peak RSS of W1 after 1e4, then 1e5, then 1e6 runs (run this group alone: VmHWM is
+        // per process and only grows).
         let (model, dm) = w1();
-        let mut cfg = EnsembleConfig::new(10_000, 1);
-        cfg.execution = Execution::Parallel { threads: 2 };
         let stop = AtomicBool::new(false);
-        let r = run_ensemble(&dm, &model, &cfg, &mut (), &stop).unwrap();
-        black_box(&r);
-        drop(r);
-        let small = peak_rss_kib();
-        cfg.runs = 1_000_000;
-        let t0 = Instant::now();
-        let r = run_ensemble(&dm, &model, &cfg, &mut (), &stop).unwrap();
-        let t = t0.elapsed().as_secs_f64();
-        black_box(&r);
-        let large = peak_rss_kib();
-        println!(
-            "W1 peak RSS: 1e4 runs {small} KiB, after 1e6 runs {large} KiB (×{:.3}); 1e6 runs at {:.3e} run-steps/s",
-            large as f64 / small as f64,
-            1e10 / t
-        );
+        let mut peaks = Vec::new();
+        for runs in [10_000u64, 100_000, 1_000_000] {
+            let mut cfg = EnsembleConfig::new(runs, 1);
+            cfg.execution = Execution::Parallel { threads: 2 };
+            let t0 = Instant::now();
+            let r = run_ensemble(&dm, &model, &cfg, &mut (), &stop).unwrap();
+            let t = t0.elapsed().as_secs_f64();
+            black_box(&r);
+            drop(r);
+            peaks.push(peak_rss_kib());
+            println!(
+                "W1 {runs:>8} runs: peak RSS so far {} KiB (×{:.3} of the 1e4 peak), {:.3e} run-steps/s",
+                peaks.last().unwrap(),
+                *peaks.last().unwrap() as f64 / peaks[0] as f64,
+                runs as f64 * 1e4 / t
+            );
+        }
     }
 }

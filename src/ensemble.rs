@@ -90,8 +90,9 @@ pub struct EnsembleConfig {
     /// Bound on the checkpoint sample (runs 0 … min(N, cap) − 1).
     pub sample_cap: usize,
     pub execution: Execution,
-    /// Most blocks simulated but not yet merged (0 = automatic: 4 per thread, shrunk to bound
-    /// memory). Scheduling only: never changes a result.
+    /// Most blocks simulated but not yet merged (0 = automatic: 2 per thread, shrunk to bound
+    /// memory; 2 per thread: with no barrier between blocks that keeps every thread busy).
+    /// Scheduling only: never changes a result.
     pub blocks_per_wave: usize,
     /// Instruction-set copy of the kernel (None = the fastest this CPU has). Results are the
     /// same for every path; this exists for equivalence tests and benches.
@@ -272,7 +273,8 @@ impl Merger {
         }
     }
 
-    fn merge(&mut self, b: BlockOut, sample_lanes: usize) {
+    /// Merges block `b` (its kept runs and sample move out; its buffers can be reused).
+    fn merge(&mut self, b: &mut BlockOut, sample_lanes: usize) {
         let c = b.runs as u64;
         let (n, m) = (self.n, self.m);
         let (np, mp) = (n * (n + 1) / 2, m * (m + 1) / 2);
@@ -295,7 +297,7 @@ impl Merger {
         }
         self.sample.extend_from_slice(&b.sample);
         self.sample_runs += sample_lanes;
-        self.kept.extend(b.kept);
+        self.kept.append(&mut b.kept);
         self.runs += c;
     }
 }
@@ -346,6 +348,9 @@ pub fn run_ensemble(
     observer.on_start(cfg.runs);
 
     let threads = cfg.execution.threads();
+    // Block results are recycled (their buffers reused by later blocks), so a long ensemble
+    // does not churn the allocator: memory stays flat in N.
+    let mut recycled: Option<BlockOut> = None;
     match cfg.execution {
         Execution::Serial => {
             for b in 0..n_blocks {
@@ -354,8 +359,11 @@ pub fn run_ensemble(
                     break;
                 }
                 let req = block_request(b, cfg);
-                match simulate_block(path, &plan, req, Some(stop)) {
-                    Some(out) => merger.merge(out, req.sample),
+                match simulate_block(path, &plan, req, Some(stop), recycled.take()) {
+                    Some(mut out) => {
+                        merger.merge(&mut out, req.sample);
+                        recycled = Some(out);
+                    }
                     None => {
                         interrupted = true;
                         break;
@@ -379,6 +387,8 @@ pub fn run_ensemble(
                     .max(threads)
             };
             let plan = &plan;
+            let pool_of_outs: std::sync::Mutex<Vec<BlockOut>> = std::sync::Mutex::new(Vec::new());
+            let pool_of_outs = &pool_of_outs;
             let (tx, rx) = std::sync::mpsc::channel::<(usize, Option<BlockOut>)>();
             pool.in_place_scope_fifo(|scope| {
                 let spawn = |b: usize| {
@@ -387,7 +397,8 @@ pub fn run_ensemble(
                         let out = if stop.load(Ordering::Relaxed) {
                             None
                         } else {
-                            simulate_block(path, plan, block_request(b, cfg), Some(stop))
+                            let reuse = pool_of_outs.lock().ok().and_then(|mut v| v.pop());
+                            simulate_block(path, plan, block_request(b, cfg), Some(stop), reuse)
                         };
                         // The receiver is gone only after an interruption: nothing to do.
                         let _ = tx.send((b, out));
@@ -407,8 +418,11 @@ pub fn run_ensemble(
                     pending.insert(b, out);
                     while let Some(out) = pending.remove(&next_merge) {
                         match out {
-                            Some(out) => {
-                                merger.merge(out, block_request(next_merge, cfg).sample);
+                            Some(mut out) => {
+                                merger.merge(&mut out, block_request(next_merge, cfg).sample);
+                                if let Ok(mut v) = pool_of_outs.lock() {
+                                    v.push(out);
+                                }
                                 next_merge += 1;
                                 observer.on_progress(merger.runs, cfg.runs);
                                 if next_spawn < n_blocks {
@@ -503,7 +517,7 @@ pub fn replay_run(
         sample: 0,
         stats: false,
     };
-    let out = simulate_block(chosen_path(cfg), &plan, req, None)
+    let out = simulate_block(chosen_path(cfg), &plan, req, None, None)
         .expect("a block without a stop flag always finishes");
     Ok(out.kept.into_iter().next().expect("one kept run"))
 }

@@ -324,6 +324,44 @@ pub(crate) struct BlockOut {
 }
 
 impl BlockOut {
+    /// A zeroed result of the given sizes, reusing `reuse`'s buffers when given.
+    fn sized(
+        reuse: Option<BlockOut>,
+        runs: usize,
+        epoch_mean: usize,
+        epoch_m2: usize,
+        meas_mean: usize,
+        meas_m2: usize,
+    ) -> BlockOut {
+        let zeroed = |mut v: Vec<f64>, len: usize| {
+            v.clear();
+            v.resize(len, 0.0);
+            v
+        };
+        let b = reuse.unwrap_or(BlockOut {
+            runs,
+            epoch_mean: Vec::new(),
+            epoch_m2: Vec::new(),
+            meas_mean: Vec::new(),
+            meas_m2: Vec::new(),
+            joint_mean: Vec::new(),
+            joint_m2: Vec::new(),
+            sample: Vec::new(),
+            kept: Vec::new(),
+        });
+        BlockOut {
+            runs,
+            epoch_mean: zeroed(b.epoch_mean, epoch_mean),
+            epoch_m2: zeroed(b.epoch_m2, epoch_m2),
+            meas_mean: zeroed(b.meas_mean, meas_mean),
+            meas_m2: zeroed(b.meas_m2, meas_m2),
+            joint_mean: zeroed(b.joint_mean, 0),
+            joint_m2: zeroed(b.joint_m2, 0),
+            sample: zeroed(b.sample, 0),
+            kept: Vec::new(),
+        }
+    }
+
     /// Bytes a block's statistics take (the runner sizes its waves with it).
     pub(crate) fn stats_bytes(plan: &SimPlan) -> usize {
         let (n, m) = (plan.n, plan.m());
@@ -590,6 +628,7 @@ fn simulate_block_generic(
     plan: &SimPlan,
     req: BlockRequest,
     stop: Option<&AtomicBool>,
+    reuse: Option<BlockOut>,
 ) -> Option<BlockOut> {
     let n = plan.n;
     let np = n * (n + 1) / 2;
@@ -633,24 +672,15 @@ fn simulate_block_generic(
             .meas
             .as_ref()
             .map(|_| streams(Purpose::MeasurementNoise)),
-        out: BlockOut {
-            runs,
-            epoch_mean: vec![0.0; n_ep * n],
-            epoch_m2: vec![0.0; n_ep * np],
-            meas_mean: vec![0.0; n_mep * m],
-            meas_m2: vec![0.0; n_mep * mp],
-            joint_mean: Vec::new(),
-            joint_m2: Vec::new(),
-            sample: Vec::new(),
-            kept: (0..req.keep)
-                .map(|l| KeptRun {
-                    run: req.first_run + l as u64,
-                    x: vec![0.0; (plan.steps + 1) * n],
-                    y: Vec::new(),
-                })
-                .collect(),
-        },
+        out: BlockOut::sized(reuse, runs, n_ep * n, n_ep * np, n_mep * m, n_mep * mp),
     };
+    w.out.kept = (0..req.keep)
+        .map(|l| KeptRun {
+            run: req.first_run + l as u64,
+            x: vec![0.0; (plan.steps + 1) * n],
+            y: Vec::new(),
+        })
+        .collect();
     let mut xn = vec![0.0; n * stride];
     // Steps served per generator request; each step draws at most n normals.
     let batch = (BATCH_NORMALS / n.max(1)).clamp(1, BATCH_STEPS);
@@ -728,8 +758,8 @@ fn simulate_block_generic(
     let mut out = w.out;
     if req.stats && n_ck > 0 {
         let cn = n_ck * n;
-        out.joint_mean = vec![0.0; cn];
-        out.joint_m2 = vec![0.0; cn * (cn + 1) / 2];
+        out.joint_mean.resize(cn, 0.0);
+        out.joint_m2.resize(cn * (cn + 1) / 2, 0.0);
         block_moments(
             &w.ck,
             cn,
@@ -755,18 +785,21 @@ multiversion!(
     /// The multiversioned kernel; the second path argument is threaded to the reductions.
 
 
-    pub(crate) fn simulate_block_on(path_again: SimdPath, plan: &SimPlan, req: BlockRequest, stop: Option<&AtomicBool>) -> Option<BlockOut> => simulate_block_generic
+    pub(crate) fn simulate_block_on(path_again: SimdPath, plan: &SimPlan, req: BlockRequest, stop: Option<&AtomicBool>, reuse: Option<BlockOut>) -> Option<BlockOut> => simulate_block_generic
 );
 
 /// Simulates one block of runs with the kernel compiled for `path`; None when `stop` was
 /// raised before the block finished (its partial results are discarded).
+///
+/// `reuse` is an earlier block's result whose buffers are recycled (its contents are ignored).
 pub(crate) fn simulate_block(
     path: SimdPath,
     plan: &SimPlan,
     req: BlockRequest,
     stop: Option<&AtomicBool>,
+    reuse: Option<BlockOut>,
 ) -> Option<BlockOut> {
-    simulate_block_on(path, path, plan, req, stop)
+    simulate_block_on(path, path, plan, req, stop, reuse)
 }
 
 #[cfg(test)]
