@@ -2,7 +2,7 @@
 //! rayon pool, merged in block order into streaming statistics.
 //!
 //! Owns policy (SPEC §2.2, ARCHITECTURE habits 5–8): validation of the ensemble settings, the
-//! cut into blocks of [`REDUCTION_BLOCK_RUNS`] runs, waves of blocks on threads, the in-order
+//! cut into blocks of [`REDUCTION_BLOCK_RUNS`] runs, a window of blocks on threads, the in-order
 //! merge, progress hooks, the stop flag and the replay of one run. The arithmetic lives in
 //! [`crate::sim`] (one block) and [`crate::stats`] (moments); this module never adds floats
 //! across blocks except through [`Moments::merge_parts`] in block order.
@@ -21,7 +21,7 @@
 //!
 //! # Correctness
 //!
-//! `tests/engine.rs`: identical bits at 1, 2 and 4 threads and two wave sizes, serial ==
+//! `tests/engine.rs`: identical bits at 1, 2 and 4 threads and several windows, serial ==
 //! parallel, replay == ensemble run, interrupted results are whole-block prefixes.
 
 use std::collections::BTreeMap;
@@ -93,7 +93,7 @@ pub struct EnsembleConfig {
     /// Most blocks simulated but not yet merged (0 = automatic: 2 per thread, shrunk to bound
     /// memory; 2 per thread: with no barrier between blocks that keeps every thread busy).
     /// Scheduling only: never changes a result.
-    pub blocks_per_wave: usize,
+    pub window_blocks: usize,
     /// Instruction-set copy of the kernel (None = the fastest this CPU has). Results are the
     /// same for every path; this exists for equivalence tests and benches.
     pub simd: Option<SimdPath>,
@@ -112,7 +112,7 @@ impl EnsembleConfig {
             keep_runs: 0,
             sample_cap: DEFAULT_SAMPLE_CAP,
             execution: Execution::default(),
-            blocks_per_wave: 0,
+            window_blocks: 0,
             simd: None,
         }
     }
@@ -378,8 +378,8 @@ pub fn run_ensemble(
                 .thread_name(|i| format!("truthsim-{i}"))
                 .build()
                 .map_err(|e| Error::io("building the thread pool", std::io::Error::other(e)))?;
-            let window = if cfg.blocks_per_wave > 0 {
-                cfg.blocks_per_wave
+            let window = if cfg.window_blocks > 0 {
+                cfg.window_blocks
             } else {
                 let per_block = BlockOut::stats_bytes(&plan).max(1);
                 (4 * threads)

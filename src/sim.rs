@@ -362,7 +362,7 @@ impl BlockOut {
         }
     }
 
-    /// Bytes a block's statistics take (the runner sizes its waves with it).
+    /// Bytes a block's statistics take (the runner sizes its window with it).
     pub(crate) fn stats_bytes(plan: &SimPlan) -> usize {
         let (n, m) = (plan.n, plan.m());
         let cn = plan.rec.checkpoints.len() * n;

@@ -1,4 +1,4 @@
-//! Engine: seed contract goldens, normal-generator accuracy and distribution, bit-reproducibility across threads/waves/SIMD paths, replay, and ensemble moments vs closed-form P.
+//! Engine: seed contract goldens, normal-generator accuracy and distribution, bit-reproducibility across threads/scheduling windows/SIMD paths, replay, and ensemble moments vs closed-form P.
 
 use std::sync::atomic::AtomicBool;
 
@@ -535,7 +535,7 @@ fn small_cfg(runs: u64) -> EnsembleConfig {
 }
 
 #[test]
-fn bit_identical_across_threads_waves_and_simd_paths() {
+fn bit_identical_across_threads_windows_and_simd_paths() {
     let (model, dm) = example_4_18(0.05, 60, |t| (0.3 * t).sin());
     let base = {
         let mut c = small_cfg(1100);
@@ -545,12 +545,12 @@ fn bit_identical_across_threads_waves_and_simd_paths() {
     assert_eq!(base.runs_completed, 1100);
     assert_eq!(base.sample.runs, 600);
     for threads in [1, 2, 4] {
-        for wave in [1, 3, 0] {
+        for window in [1, 3, 0] {
             let mut c = small_cfg(1100);
             c.execution = Execution::Parallel { threads };
-            c.blocks_per_wave = wave;
+            c.window_blocks = window;
             let r = run(&dm, &model, &c);
-            assert_eq!(r, base, "threads {threads}, wave {wave}");
+            assert_eq!(r, base, "threads {threads}, window {window}");
         }
     }
     for path in SimdPath::all_available() {
@@ -667,7 +667,7 @@ fn interruption_returns_whole_block_prefix() {
     let stop = AtomicBool::new(false);
     let mut pcfg = cfg.clone();
     pcfg.execution = Execution::Parallel { threads: 2 };
-    pcfg.blocks_per_wave = 3;
+    pcfg.window_blocks = 3;
     let mut obs = StopAfter(&stop, 1024);
     let r = run_ensemble(&dm, &model, &pcfg, &mut obs, &stop).unwrap();
     assert!(r.interrupted);
