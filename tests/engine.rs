@@ -918,3 +918,45 @@ fn dense_models_use_the_blocked_kernel_consistently() {
         assert_eq!(replay_run(&dm, &model, &cfg, 1).unwrap(), base.kept[1]);
     }
 }
+
+#[test]
+fn known_input_moves_the_mean_only() {
+    // Random walk with Γ_k u_k = 0.1·sin(k/5) and μ0 = 1: mean μ_k = 1 + Σ_{i<k} Γu_i,
+    // variance unchanged (same streams as without the input, bit for bit in the deviations).
+    let (sigma2, dt, k) = (0.04, 0.1, 60);
+    let mut p = parts(
+        1,
+        mat(&[&[0.0]]),
+        mat(&[&[1.0]]),
+        mat(&[&[sigma2]]),
+        mat(&[&[0.5]]),
+    );
+    p.x0_mean = vec![1.0];
+    let model = LinearModel::new(p).unwrap();
+    let u: Vec<Vec<f64>> = (0..k).map(|i| vec![0.1 * (i as f64 / 5.0).sin()]).collect();
+    let st = || vec![step(mat(&[&[1.0]]), mat(&[&[sigma2 * dt]]))];
+    let with = DiscreteModel::from_parts(k, st(), Some(u.clone()), report());
+    let without = DiscreteModel::from_parts(k, st(), None, report());
+    let mut cfg = EnsembleConfig::new(4000, 12);
+    cfg.record_every = 10;
+    cfg.keep_runs = 5;
+    let a = run(&with, &model, &cfg);
+    let b = run(&without, &model, &cfg);
+    let zc = 3.9; // two-sided α ≈ 1e-4 per epoch, 7 epochs
+    let mut mu = 1.0;
+    let mut means = vec![mu];
+    for ui in &u {
+        mu += ui[0];
+        means.push(mu);
+    }
+    for e in &a.epochs {
+        let var = 0.5 + sigma2 * dt * e.step as f64;
+        let z = (e.mean[0] - means[e.step]) / (var / e.count as f64).sqrt();
+        assert!(z.abs() < zc, "step {}: mean z {z}", e.step);
+    }
+    for (ka, kb) in a.kept.iter().zip(&b.kept) {
+        for ((xa, xb), m) in ka.x.iter().zip(&kb.x).zip(&means) {
+            assert!((xa - xb - (m - 1.0)).abs() < 1e-12);
+        }
+    }
+}
