@@ -25,7 +25,7 @@
 //! sparse matrices skip their exact zeros, mostly dense ones go through a register-blocked
 //! kernel that includes them (fma(0, x, a) = a) — a choice made from the model alone, so every
 //! lane, path and thread count performs the same operations.
-//! Statistics of a block use [`crate::stats::block_moments`].
+//! Statistics of a block use `stats::block_moments` (two-pass, fixed lane order).
 //!
 //! # Correctness
 //!
