@@ -589,6 +589,13 @@ fn replay_equals_the_ensemble_run() {
         assert_eq!(r.y.len(), 11);
         assert_eq!(r.y[1].0, 4);
     }
+    // Without kept runs, unrecorded measurement epochs only advance the measurement stream
+    // (skip instead of fill): the recorded statistics must not move by a bit.
+    let mut none_kept = cfg.clone();
+    none_kept.keep_runs = 0;
+    let r0 = run(&dm, &model, &none_kept);
+    assert_eq!(r0.measurement_epochs, res.measurement_epochs);
+    assert_eq!(r0.epochs, res.epochs);
     // Measurement moments exist at recorded measurement epochs (0, 20, 40).
     let steps: Vec<usize> = res.measurement_epochs.iter().map(|e| e.step).collect();
     assert_eq!(steps, vec![0, 20, 40]);
