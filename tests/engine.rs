@@ -1,4 +1,4 @@
-//! Engine: seed contract goldens, normal-generator accuracy and distribution, bit-reproducibility across threads/waves/SIMD paths, replay, and ensemble moments vs closed-form P.
+//! Engine: seed contract goldens, normal-generator accuracy and distribution, bit-reproducibility across threads/scheduling windows/SIMD paths, replay, and ensemble moments vs closed-form P.
 
 use std::sync::atomic::AtomicBool;
 
@@ -535,7 +535,7 @@ fn small_cfg(runs: u64) -> EnsembleConfig {
 }
 
 #[test]
-fn bit_identical_across_threads_waves_and_simd_paths() {
+fn bit_identical_across_threads_windows_and_simd_paths() {
     let (model, dm) = example_4_18(0.05, 60, |t| (0.3 * t).sin());
     let base = {
         let mut c = small_cfg(1100);
@@ -545,12 +545,12 @@ fn bit_identical_across_threads_waves_and_simd_paths() {
     assert_eq!(base.runs_completed, 1100);
     assert_eq!(base.sample.runs, 600);
     for threads in [1, 2, 4] {
-        for wave in [1, 3, 0] {
+        for window in [1, 3, 0] {
             let mut c = small_cfg(1100);
             c.execution = Execution::Parallel { threads };
-            c.blocks_per_wave = wave;
+            c.window_blocks = window;
             let r = run(&dm, &model, &c);
-            assert_eq!(r, base, "threads {threads}, wave {wave}");
+            assert_eq!(r, base, "threads {threads}, window {window}");
         }
     }
     for path in SimdPath::all_available() {
@@ -589,6 +589,13 @@ fn replay_equals_the_ensemble_run() {
         assert_eq!(r.y.len(), 11);
         assert_eq!(r.y[1].0, 4);
     }
+    // Without kept runs, unrecorded measurement epochs only advance the measurement stream
+    // (skip instead of fill): the recorded statistics must not move by a bit.
+    let mut none_kept = cfg.clone();
+    none_kept.keep_runs = 0;
+    let r0 = run(&dm, &model, &none_kept);
+    assert_eq!(r0.measurement_epochs, res.measurement_epochs);
+    assert_eq!(r0.epochs, res.epochs);
     // Measurement moments exist at recorded measurement epochs (0, 20, 40).
     let steps: Vec<usize> = res.measurement_epochs.iter().map(|e| e.step).collect();
     assert_eq!(steps, vec![0, 20, 40]);
@@ -667,7 +674,7 @@ fn interruption_returns_whole_block_prefix() {
     let stop = AtomicBool::new(false);
     let mut pcfg = cfg.clone();
     pcfg.execution = Execution::Parallel { threads: 2 };
-    pcfg.blocks_per_wave = 3;
+    pcfg.window_blocks = 3;
     let mut obs = StopAfter(&stop, 1024);
     let r = run_ensemble(&dm, &model, &pcfg, &mut obs, &stop).unwrap();
     assert!(r.interrupted);
@@ -916,5 +923,47 @@ fn dense_models_use_the_blocked_kernel_consistently() {
         r.simd = base.simd;
         assert_eq!(r, base, "path {path:?}");
         assert_eq!(replay_run(&dm, &model, &cfg, 1).unwrap(), base.kept[1]);
+    }
+}
+
+#[test]
+fn known_input_moves_the_mean_only() {
+    // Random walk with Γ_k u_k = 0.1·sin(k/5) and μ0 = 1: mean μ_k = 1 + Σ_{i<k} Γu_i,
+    // variance unchanged (same streams as without the input, bit for bit in the deviations).
+    let (sigma2, dt, k) = (0.04, 0.1, 60);
+    let mut p = parts(
+        1,
+        mat(&[&[0.0]]),
+        mat(&[&[1.0]]),
+        mat(&[&[sigma2]]),
+        mat(&[&[0.5]]),
+    );
+    p.x0_mean = vec![1.0];
+    let model = LinearModel::new(p).unwrap();
+    let u: Vec<Vec<f64>> = (0..k).map(|i| vec![0.1 * (i as f64 / 5.0).sin()]).collect();
+    let st = || vec![step(mat(&[&[1.0]]), mat(&[&[sigma2 * dt]]))];
+    let with = DiscreteModel::from_parts(k, st(), Some(u.clone()), report());
+    let without = DiscreteModel::from_parts(k, st(), None, report());
+    let mut cfg = EnsembleConfig::new(4000, 12);
+    cfg.record_every = 10;
+    cfg.keep_runs = 5;
+    let a = run(&with, &model, &cfg);
+    let b = run(&without, &model, &cfg);
+    let zc = 3.9; // two-sided α ≈ 1e-4 per epoch, 7 epochs
+    let mut mu = 1.0;
+    let mut means = vec![mu];
+    for ui in &u {
+        mu += ui[0];
+        means.push(mu);
+    }
+    for e in &a.epochs {
+        let var = 0.5 + sigma2 * dt * e.step as f64;
+        let z = (e.mean[0] - means[e.step]) / (var / e.count as f64).sqrt();
+        assert!(z.abs() < zc, "step {}: mean z {z}", e.step);
+    }
+    for (ka, kb) in a.kept.iter().zip(&b.kept) {
+        for ((xa, xb), m) in ka.x.iter().zip(&kb.x).zip(&means) {
+            assert!((xa - xb - (m - 1.0)).abs() < 1e-12);
+        }
     }
 }
