@@ -526,6 +526,8 @@ pub fn check(args: CheckArgs) -> Outcome {
         }
         a => a,
     };
+    // Set when the log is a partial (interrupted) ensemble, to say so beside the verdict.
+    let mut partial: Option<(u64, u64)> = None;
     let (prepared, ev, joint_steps, normality_steps) = match (&args.log, &args.samples) {
         (Some(_), Some(_)) => {
             return Err(
@@ -541,6 +543,9 @@ pub fn check(args: CheckArgs) -> Outcome {
         }
         (Some(path), None) => {
             let log = RunLog::open(path)?;
+            if log.status == Status::Interrupted {
+                partial = Some((log.runs_completed, log.config.runs));
+            }
             let shown = path.display().to_string();
             let base = match &args.against {
                 Some(a) => Scenario::load(a)?,
@@ -609,6 +614,12 @@ pub fn check(args: CheckArgs) -> Outcome {
             "{} — checked {} runs against {}\n",
             prepared.scenario.name, ev.runs, prepared.scenario.source.origin
         ));
+        if let Some((done, requested)) = partial {
+            emit(&format!(
+                "note: the log is interrupted ({done} of {requested} runs); the verdict is about \
+                 the runs it holds\n"
+            ));
+        }
         emit(&report.table());
     }
     Ok(if report.accepted() { 0 } else { 1 })
