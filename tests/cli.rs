@@ -1015,6 +1015,20 @@ fn sigint_gives_exit_130_and_an_interrupted_log() {
         vec!["long.mcap".to_string()],
         "no temporary file is left"
     );
+    // `check` judges the runs the partial log holds and says that it is partial; a log that
+    // holds no finished run is bad input for it.
+    let o = truthsim(&dir.0, &["check", &out, "--alpha", "0.001"]);
+    let done = RunLog::open(&out).expect("read").runs_completed;
+    if done >= 2 {
+        assert!(matches!(o.code, Some(0 | 1)), "{o:?}");
+        assert!(
+            o.stdout.contains("note: the log is interrupted"),
+            "{}",
+            o.stdout
+        );
+    } else {
+        assert_input_error(&o, &["check", &out], &["long.mcap"]);
+    }
 }
 
 /// SPEC §5: an interrupted run does not clobber an existing log; it writes
