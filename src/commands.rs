@@ -252,9 +252,19 @@ pub fn run(args: RunArgs) -> Outcome {
     let s = overrides.apply(&base)?;
     let execution = match args.threads {
         Some(0) => return Err(InputError::at("--threads", "must be >= 1, got 0").into()),
+        Some(t) if t > MAX_THREADS => {
+            return Err(InputError::at(
+                "--threads",
+                format!("{t} threads is not a sensible thread count (at most {MAX_THREADS})"),
+            )
+            .into());
+        }
         Some(t) => Execution::Parallel { threads: t },
         None => Execution::default(),
     };
+    if args.replay_run.is_none() {
+        check_kept_memory(&s, args.keep_runs.is_some())?;
+    }
     let prepared = Prepared::new(s)?;
     if let Some(run) = args.replay_run {
         return replay(&prepared, run);
@@ -319,6 +329,37 @@ pub fn run(args: RunArgs) -> Outcome {
         emit(&format!("log: {}\n", out.display()));
     }
     Ok(if report.accepted() { 0 } else { 1 })
+}
+
+/// The engine's own bound on `--threads` (it refuses more).
+const MAX_THREADS: usize = 4096;
+
+/// Kept trajectories live in memory until the log is written: refuse, as bad input, a request
+/// that could not fit instead of letting the process be killed for running out of memory.
+const MAX_KEPT_BYTES: u64 = 1 << 30;
+
+fn check_kept_memory(s: &Scenario, from_flag: bool) -> Result<(), Error> {
+    let keep = s.ensemble.keep_runs as u64;
+    let per_epoch = (s.model.n() + s.model.m()) as u64 * 8;
+    let bytes = keep
+        .saturating_mul(s.grid.steps() as u64 + 1)
+        .saturating_mul(per_epoch);
+    if bytes <= MAX_KEPT_BYTES {
+        return Ok(());
+    }
+    let reason = format!(
+        "keeping {keep} runs of {} epochs takes {:.1} GiB of memory (at most {} GiB); keep \
+         fewer runs or shorten the run",
+        s.grid.steps() + 1,
+        bytes as f64 / (1u64 << 30) as f64,
+        MAX_KEPT_BYTES >> 30
+    );
+    Err(if from_flag {
+        InputError::at("--keep-runs", reason)
+    } else {
+        InputError::at("ensemble.keep_runs", reason).in_file(&s.source.origin)
+    }
+    .into())
 }
 
 fn interrupted_path(out: &Path) -> PathBuf {
