@@ -383,6 +383,22 @@ fn bad_flags_and_bad_logs_are_exit_2_with_a_clear_message() {
             vec!["--threads", ">= 1"],
         ),
         (
+            vec!["run", "--threads", "5000", "--out", o],
+            vec!["--threads", "5000"],
+        ),
+        (
+            vec![
+                "run",
+                "--runs",
+                "100000",
+                "--keep-runs",
+                "100000",
+                "--out",
+                o,
+            ],
+            vec!["--keep-runs", "GiB"],
+        ),
+        (
             vec!["run", "--alpha", "0", "--out", o],
             vec!["--alpha", "(0, 1)"],
         ),
