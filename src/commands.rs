@@ -75,8 +75,8 @@ pub fn analytic(args: AnalyticArgs) -> Outcome {
     let an = propagate(&s.model, &s.grid, &dm);
     let steps = pipeline::recorded_steps(s.grid.steps(), s.record_every);
     if args.json {
-        let v = analytic_json(&s, &dm, &an, &steps)?;
-        emit(&format!("{v}\n"));
+        let text = analytic_json(&s, &dm, &an, &steps)?;
+        emit(&format!("{text}\n"));
         return Ok(0);
     }
     emit(&analytic_table(&s, &dm, &an));
@@ -102,46 +102,79 @@ fn all_finite(v: &Value) -> bool {
     }
 }
 
-/// The SPEC §3.2 object.
+/// The SPEC §3.2 object, its keys in the order the SPEC lists them (`format` first).
+#[derive(serde::Serialize)]
+struct AnalyticJson<'a> {
+    format: &'static str,
+    scenario: &'a str,
+    states: Vec<String>,
+    dt: f64,
+    time_varying: bool,
+    model: ModelJson<'a>,
+    phi: Value,
+    qd: Value,
+    times: Vec<f64>,
+    mean: Vec<&'a [f64]>,
+    covariance: Vec<Value>,
+}
+
+/// F, G at t = 0 when time-varying; H, R are `[]` without a measurement.
+#[derive(serde::Serialize)]
+#[allow(non_snake_case)]
+struct ModelJson<'a> {
+    F: Value,
+    G: Value,
+    Q: Value,
+    H: Value,
+    R: Value,
+    P0: Value,
+    x0_mean: &'a [f64],
+}
+
+/// The SPEC §3.2 object as one line of JSON text.
 fn analytic_json(
     s: &Scenario,
     dm: &DiscreteModel,
     an: &truthsim::propagate::Analytic,
     steps: &[usize],
-) -> Result<Value, Error> {
+) -> Result<String, Error> {
     let m = &s.model;
     let empty = Value::Array(Vec::new());
-    let f0 = m.f_at(0.0);
     let step0 = dm.step(0);
-    let v = json!({
-        "format": "truthsim.analytic/1",
-        "scenario": s.name,
-        "states": m.state_names(),
-        "dt": s.grid.dt_s(),
-        "time_varying": m.is_time_varying(),
-        "model": {
-            "F": mat_json(&f0),
-            "G": mat_json(m.g()),
-            "Q": mat_json(m.q()),
-            "H": m.h().map_or(empty.clone(), mat_json),
-            "R": m.r().map_or(empty.clone(), mat_json),
-            "P0": mat_json(m.p0()),
-            "x0_mean": m.x0_mean(),
+    let doc = AnalyticJson {
+        format: "truthsim.analytic/1",
+        scenario: &s.name,
+        states: m.state_names(),
+        dt: s.grid.dt_s(),
+        time_varying: m.is_time_varying(),
+        model: ModelJson {
+            F: mat_json(&m.f_at(0.0)),
+            G: mat_json(m.g()),
+            Q: mat_json(m.q()),
+            H: m.h().map_or(empty.clone(), mat_json),
+            R: m.r().map_or(empty.clone(), mat_json),
+            P0: mat_json(m.p0()),
+            x0_mean: m.x0_mean(),
         },
-        "phi": mat_json(&step0.phi),
-        "qd": mat_json(&step0.qd),
-        "times": steps.iter().map(|&k| s.grid.time(k)).collect::<Vec<_>>(),
-        "mean": steps.iter().map(|&k| an.mean[k].clone()).collect::<Vec<_>>(),
-        "covariance": steps.iter().map(|&k| mat_json(&an.cov[k])).collect::<Vec<_>>(),
-    });
-    if !all_finite(&v) {
-        return Err(NumericalError::new(
+        phi: mat_json(&step0.phi),
+        qd: mat_json(&step0.qd),
+        times: steps.iter().map(|&k| s.grid.time(k)).collect(),
+        mean: steps.iter().map(|&k| an.mean[k].as_slice()).collect(),
+        covariance: steps.iter().map(|&k| mat_json(&an.cov[k])).collect(),
+    };
+    let diverged = || -> Error {
+        NumericalError::new(
             format!("analytic output of {}", s.name),
             "a value is NaN or infinite (the model diverges in double precision)",
         )
-        .into());
+        .into()
+    };
+    // serde_json writes NaN and ±∞ as `null`: look for them before printing anything.
+    let finite = serde_json::to_value(&doc).map_err(|_| diverged())?;
+    if !all_finite(&finite) {
+        return Err(diverged());
     }
-    Ok(v)
+    serde_json::to_string(&doc).map_err(|_| diverged())
 }
 
 fn fmt_mat(a: &faer::Mat<f64>, indent: &str) -> String {
