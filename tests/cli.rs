@@ -551,7 +551,12 @@ fn analytic_json_matches_the_spec_and_the_library_bit_for_bit() {
     assert_eq!(listed, lib, "`truthsim scenarios` lists the built-ins");
     let (mut with_h, mut without_h, mut varying) = (0, 0, 0);
     for name in &listed {
-        let v = one_json(&ok(&dir.0, &["analytic", name, "--json"]), name);
+        let text = ok(&dir.0, &["analytic", name, "--json"]);
+        assert!(
+            text.starts_with("{\"format\":\"truthsim.analytic/1\","),
+            "{name}: the keys come in the SPEC's order, `format` first"
+        );
+        let v = one_json(&text, name);
         let s = Scenario::load(name).expect("built-in loads");
         let p = Prepared::new(s.clone()).expect("built-in prepares");
         let m = &s.model;
@@ -1157,6 +1162,13 @@ fn a_failing_run_never_clobbers_an_existing_log() {
             "{args:?} changed the log"
         );
     }
+    // The analytic side alone diverges too: a runtime failure, and no `null` in the JSON.
+    let o = truthsim(&dir.0, &["analytic", &d, "--json"]);
+    assert_eq!(o.code, Some(3), "{o:?}");
+    assert!(
+        o.stdout.is_empty() && o.stderr.contains("NaN or infinite"),
+        "{o:?}"
+    );
     let mut names = dir.entries();
     names.retain(|n| n != "diverges.toml");
     assert_eq!(names, vec!["good.mcap".to_string()]);
