@@ -75,8 +75,8 @@ pub fn analytic(args: AnalyticArgs) -> Outcome {
     let an = propagate(&s.model, &s.grid, &dm);
     let steps = pipeline::recorded_steps(s.grid.steps(), s.record_every);
     if args.json {
-        let v = analytic_json(&s, &dm, &an, &steps)?;
-        emit(&format!("{v}\n"));
+        let text = analytic_json(&s, &dm, &an, &steps)?;
+        emit(&format!("{text}\n"));
         return Ok(0);
     }
     emit(&analytic_table(&s, &dm, &an));
@@ -102,46 +102,79 @@ fn all_finite(v: &Value) -> bool {
     }
 }
 
-/// The SPEC §3.2 object.
+/// The SPEC §3.2 object, its keys in the order the SPEC lists them (`format` first).
+#[derive(serde::Serialize)]
+struct AnalyticJson<'a> {
+    format: &'static str,
+    scenario: &'a str,
+    states: Vec<String>,
+    dt: f64,
+    time_varying: bool,
+    model: ModelJson<'a>,
+    phi: Value,
+    qd: Value,
+    times: Vec<f64>,
+    mean: Vec<&'a [f64]>,
+    covariance: Vec<Value>,
+}
+
+/// F, G at t = 0 when time-varying; H, R are `[]` without a measurement.
+#[derive(serde::Serialize)]
+#[allow(non_snake_case)]
+struct ModelJson<'a> {
+    F: Value,
+    G: Value,
+    Q: Value,
+    H: Value,
+    R: Value,
+    P0: Value,
+    x0_mean: &'a [f64],
+}
+
+/// The SPEC §3.2 object as one line of JSON text.
 fn analytic_json(
     s: &Scenario,
     dm: &DiscreteModel,
     an: &truthsim::propagate::Analytic,
     steps: &[usize],
-) -> Result<Value, Error> {
+) -> Result<String, Error> {
     let m = &s.model;
     let empty = Value::Array(Vec::new());
-    let f0 = m.f_at(0.0);
     let step0 = dm.step(0);
-    let v = json!({
-        "format": "truthsim.analytic/1",
-        "scenario": s.name,
-        "states": m.state_names(),
-        "dt": s.grid.dt_s(),
-        "time_varying": m.is_time_varying(),
-        "model": {
-            "F": mat_json(&f0),
-            "G": mat_json(m.g()),
-            "Q": mat_json(m.q()),
-            "H": m.h().map_or(empty.clone(), mat_json),
-            "R": m.r().map_or(empty.clone(), mat_json),
-            "P0": mat_json(m.p0()),
-            "x0_mean": m.x0_mean(),
+    let doc = AnalyticJson {
+        format: "truthsim.analytic/1",
+        scenario: &s.name,
+        states: m.state_names(),
+        dt: s.grid.dt_s(),
+        time_varying: m.is_time_varying(),
+        model: ModelJson {
+            F: mat_json(&m.f_at(0.0)),
+            G: mat_json(m.g()),
+            Q: mat_json(m.q()),
+            H: m.h().map_or(empty.clone(), mat_json),
+            R: m.r().map_or(empty.clone(), mat_json),
+            P0: mat_json(m.p0()),
+            x0_mean: m.x0_mean(),
         },
-        "phi": mat_json(&step0.phi),
-        "qd": mat_json(&step0.qd),
-        "times": steps.iter().map(|&k| s.grid.time(k)).collect::<Vec<_>>(),
-        "mean": steps.iter().map(|&k| an.mean[k].clone()).collect::<Vec<_>>(),
-        "covariance": steps.iter().map(|&k| mat_json(&an.cov[k])).collect::<Vec<_>>(),
-    });
-    if !all_finite(&v) {
-        return Err(NumericalError::new(
+        phi: mat_json(&step0.phi),
+        qd: mat_json(&step0.qd),
+        times: steps.iter().map(|&k| s.grid.time(k)).collect(),
+        mean: steps.iter().map(|&k| an.mean[k].as_slice()).collect(),
+        covariance: steps.iter().map(|&k| mat_json(&an.cov[k])).collect(),
+    };
+    let diverged = || -> Error {
+        NumericalError::new(
             format!("analytic output of {}", s.name),
             "a value is NaN or infinite (the model diverges in double precision)",
         )
-        .into());
+        .into()
+    };
+    // serde_json writes NaN and ±∞ as `null`: look for them before printing anything.
+    let finite = serde_json::to_value(&doc).map_err(|_| diverged())?;
+    if !all_finite(&finite) {
+        return Err(diverged());
     }
-    Ok(v)
+    serde_json::to_string(&doc).map_err(|_| diverged())
 }
 
 fn fmt_mat(a: &faer::Mat<f64>, indent: &str) -> String {
@@ -252,9 +285,19 @@ pub fn run(args: RunArgs) -> Outcome {
     let s = overrides.apply(&base)?;
     let execution = match args.threads {
         Some(0) => return Err(InputError::at("--threads", "must be >= 1, got 0").into()),
+        Some(t) if t > MAX_THREADS => {
+            return Err(InputError::at(
+                "--threads",
+                format!("{t} threads is not a sensible thread count (at most {MAX_THREADS})"),
+            )
+            .into());
+        }
         Some(t) => Execution::Parallel { threads: t },
         None => Execution::default(),
     };
+    if args.replay_run.is_none() {
+        check_kept_memory(&s, args.keep_runs.is_some())?;
+    }
     let prepared = Prepared::new(s)?;
     if let Some(run) = args.replay_run {
         return replay(&prepared, run);
@@ -319,6 +362,37 @@ pub fn run(args: RunArgs) -> Outcome {
         emit(&format!("log: {}\n", out.display()));
     }
     Ok(if report.accepted() { 0 } else { 1 })
+}
+
+/// The engine's own bound on `--threads` (it refuses more).
+const MAX_THREADS: usize = 4096;
+
+/// Kept trajectories live in memory until the log is written: refuse, as bad input, a request
+/// that could not fit instead of letting the process be killed for running out of memory.
+const MAX_KEPT_BYTES: u64 = 1 << 30;
+
+fn check_kept_memory(s: &Scenario, from_flag: bool) -> Result<(), Error> {
+    let keep = s.ensemble.keep_runs as u64;
+    let per_epoch = (s.model.n() + s.model.m()) as u64 * 8;
+    let bytes = keep
+        .saturating_mul(s.grid.steps() as u64 + 1)
+        .saturating_mul(per_epoch);
+    if bytes <= MAX_KEPT_BYTES {
+        return Ok(());
+    }
+    let reason = format!(
+        "keeping {keep} runs of {} epochs takes {:.1} GiB of memory (at most {} GiB); keep \
+         fewer runs or shorten the run",
+        s.grid.steps() + 1,
+        bytes as f64 / (1u64 << 30) as f64,
+        MAX_KEPT_BYTES >> 30
+    );
+    Err(if from_flag {
+        InputError::at("--keep-runs", reason)
+    } else {
+        InputError::at("ensemble.keep_runs", reason).in_file(&s.source.origin)
+    }
+    .into())
 }
 
 fn interrupted_path(out: &Path) -> PathBuf {
@@ -526,6 +600,8 @@ pub fn check(args: CheckArgs) -> Outcome {
         }
         a => a,
     };
+    // Set when the log is a partial (interrupted) ensemble, to say so beside the verdict.
+    let mut partial: Option<(u64, u64)> = None;
     let (prepared, ev, joint_steps, normality_steps) = match (&args.log, &args.samples) {
         (Some(_), Some(_)) => {
             return Err(
@@ -541,6 +617,9 @@ pub fn check(args: CheckArgs) -> Outcome {
         }
         (Some(path), None) => {
             let log = RunLog::open(path)?;
+            if log.status == Status::Interrupted {
+                partial = Some((log.runs_completed, log.config.runs));
+            }
             let shown = path.display().to_string();
             let base = match &args.against {
                 Some(a) => Scenario::load(a)?,
@@ -609,6 +688,12 @@ pub fn check(args: CheckArgs) -> Outcome {
             "{} — checked {} runs against {}\n",
             prepared.scenario.name, ev.runs, prepared.scenario.source.origin
         ));
+        if let Some((done, requested)) = partial {
+            emit(&format!(
+                "note: the log is interrupted ({done} of {requested} runs); the verdict is about \
+                 the runs it holds\n"
+            ));
+        }
         emit(&report.table());
     }
     Ok(if report.accepted() { 0 } else { 1 })

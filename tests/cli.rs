@@ -383,6 +383,22 @@ fn bad_flags_and_bad_logs_are_exit_2_with_a_clear_message() {
             vec!["--threads", ">= 1"],
         ),
         (
+            vec!["run", "--threads", "5000", "--out", o],
+            vec!["--threads", "5000"],
+        ),
+        (
+            vec![
+                "run",
+                "--runs",
+                "100000",
+                "--keep-runs",
+                "100000",
+                "--out",
+                o,
+            ],
+            vec!["--keep-runs", "GiB"],
+        ),
+        (
             vec!["run", "--alpha", "0", "--out", o],
             vec!["--alpha", "(0, 1)"],
         ),
@@ -535,7 +551,12 @@ fn analytic_json_matches_the_spec_and_the_library_bit_for_bit() {
     assert_eq!(listed, lib, "`truthsim scenarios` lists the built-ins");
     let (mut with_h, mut without_h, mut varying) = (0, 0, 0);
     for name in &listed {
-        let v = one_json(&ok(&dir.0, &["analytic", name, "--json"]), name);
+        let text = ok(&dir.0, &["analytic", name, "--json"]);
+        assert!(
+            text.starts_with("{\"format\":\"truthsim.analytic/1\","),
+            "{name}: the keys come in the SPEC's order, `format` first"
+        );
+        let v = one_json(&text, name);
         let s = Scenario::load(name).expect("built-in loads");
         let p = Prepared::new(s.clone()).expect("built-in prepares");
         let m = &s.model;
@@ -1015,6 +1036,20 @@ fn sigint_gives_exit_130_and_an_interrupted_log() {
         vec!["long.mcap".to_string()],
         "no temporary file is left"
     );
+    // `check` judges the runs the partial log holds and says that it is partial; a log that
+    // holds no finished run is bad input for it.
+    let o = truthsim(&dir.0, &["check", &out, "--alpha", "0.001"]);
+    let done = RunLog::open(&out).expect("read").runs_completed;
+    if done >= 2 {
+        assert!(matches!(o.code, Some(0 | 1)), "{o:?}");
+        assert!(
+            o.stdout.contains("note: the log is interrupted"),
+            "{}",
+            o.stdout
+        );
+    } else {
+        assert_input_error(&o, &["check", &out], &["long.mcap"]);
+    }
 }
 
 /// SPEC §5: an interrupted run does not clobber an existing log; it writes
@@ -1127,6 +1162,13 @@ fn a_failing_run_never_clobbers_an_existing_log() {
             "{args:?} changed the log"
         );
     }
+    // The analytic side alone diverges too: a runtime failure, and no `null` in the JSON.
+    let o = truthsim(&dir.0, &["analytic", &d, "--json"]);
+    assert_eq!(o.code, Some(3), "{o:?}");
+    assert!(
+        o.stdout.is_empty() && o.stderr.contains("NaN or infinite"),
+        "{o:?}"
+    );
     let mut names = dir.entries();
     names.retain(|n| n != "diverges.toml");
     assert_eq!(names, vec!["good.mcap".to_string()]);
