@@ -324,7 +324,7 @@ pub fn run(args: RunArgs) -> Outcome {
     let result = prepared.simulate(&checkpoints, execution, &mut bar, &STOP);
     bar.0.finish();
     let result = result?;
-    write_ensemble(&mut log, &result)?;
+    write_ensemble(&mut log, &result, s.record_every)?;
 
     if result.interrupted {
         // Never clobber an existing log with a partial one: write beside it.
@@ -448,7 +448,13 @@ fn run_config(p: &Prepared, checkpoints: &[usize], joint: &[usize]) -> RunConfig
     }
 }
 
-fn write_ensemble(log: &mut LogWriter, r: &EnsembleResult) -> Result<(), Error> {
+fn write_ensemble(
+    log: &mut LogWriter,
+    r: &EnsembleResult,
+    record_every: usize,
+) -> Result<(), Error> {
+    let record_every = record_every.max(1);
+    let last = r.epochs.last().map_or(0, |e| e.step);
     for e in &r.epochs {
         log.write_ensemble(e.step as u64, e.count, &e.mean, &e.cov)?;
     }
@@ -485,7 +491,10 @@ fn write_ensemble(log: &mut LogWriter, r: &EnsembleResult) -> Result<(), Error> 
                 }
                 _ => None,
             };
-            log.write_run_state(kept.run, k as u64, x, y)?;
+            // Kept runs follow the moment topics' cadence, plus every measurement epoch.
+            if k % record_every == 0 || k == last || y.is_some() {
+                log.write_run_state(kept.run, k as u64, x, y)?;
+            }
         }
     }
     Ok(())
@@ -674,6 +683,13 @@ pub fn check(args: CheckArgs) -> Outcome {
                 format!("cannot be written as JSON: {e}"),
             )
         })?;
+        if !all_finite(&v) {
+            return Err(NumericalError::new(
+                "the acceptance report",
+                "holds a NaN or infinite number, which JSON cannot carry",
+            )
+            .into());
+        }
         let v = json!({
             "format": "truthsim.check/1",
             "scenario": prepared.scenario.name,

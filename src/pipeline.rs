@@ -31,10 +31,8 @@ impl Overrides {
     /// The scenario with these overrides applied and re-validated; errors name the flag.
     pub fn apply(&self, scenario: &Scenario) -> Result<Scenario, InputError> {
         let mut s = match self.duration_s {
-            Some(d) => scenario.with_duration(d).map_err(|e| InputError {
-                key: "--duration".into(),
-                ..e
-            })?,
+            // `with_duration` already names the flag and its value in the reason.
+            Some(d) => scenario.with_duration(d)?,
             None => scenario.clone(),
         };
         if let Some(runs) = self.runs {

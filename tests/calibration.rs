@@ -88,7 +88,11 @@ impl Outcome {
         rejecting_types.sort();
         rejecting_types.dedup();
         Outcome {
-            min_adjusted: report.tests.iter().map(|t| t.p_adjusted).fold(1.0, f64::min),
+            min_adjusted: report
+                .tests
+                .iter()
+                .map(|t| t.p_adjusted)
+                .fold(1.0, f64::min),
             structural_failed: report.structural_failures().next().is_some(),
             tests: report.tests.len(),
             p_values: report
@@ -112,7 +116,14 @@ impl Outcome {
 /// Simulates `sim` under `seeds` consecutive seeds from `base` and evaluates each against
 /// `reference` with the default suite.
 fn study(sim: &Prepared, reference: &Prepared, base: u64, seeds: u64, alpha: f64) -> Vec<Outcome> {
-    study_with(sim, reference, base, seeds, alpha, &AcceptanceConfig::default())
+    study_with(
+        sim,
+        reference,
+        base,
+        seeds,
+        alpha,
+        &AcceptanceConfig::default(),
+    )
 }
 
 fn study_with(
@@ -179,10 +190,7 @@ fn per_test_table(outcomes: &[Outcome]) -> String {
                 k < lo05 || k > hi05
             })
             .count();
-        let min_ks = keys
-            .iter()
-            .map(|v| ks_uniform(v).1)
-            .fold(1.0, f64::min);
+        let min_ks = keys.iter().map(|v| ks_uniform(v).1).fold(1.0, f64::min);
         out.push_str(&format!(
             "| `{ty}` | {} | {:.4} | {:.4} | {outside} | {:.3} |\n",
             keys.len(),
@@ -251,7 +259,11 @@ fn expected_min_adjusted_p(sim: &Prepared, reference: &Prepared) -> f64 {
     if report.structural_failures().next().is_some() {
         return 0.0;
     }
-    report.tests.iter().map(|t| t.p_adjusted).fold(1.0, f64::min)
+    report
+        .tests
+        .iter()
+        .map(|t| t.p_adjusted)
+        .fold(1.0, f64::min)
 }
 
 fn with_mutation(reference: &Prepared, m: Mutation) -> Prepared {

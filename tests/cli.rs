@@ -747,7 +747,10 @@ fn status_line(inspect: &str) -> &str {
 
 /// Parses a `--replay-run` CSV: (run, step, t, x, y) per row, with y empty off the measurement
 /// epochs.
-fn parse_replay(csv: &str, n: usize, m: usize) -> Vec<(u64, u64, f64, Vec<f64>, Vec<f64>)> {
+/// One CSV row of `--replay-run`: (run, step, t, x, y).
+type ReplayRow = (u64, u64, f64, Vec<f64>, Vec<f64>);
+
+fn parse_replay(csv: &str, n: usize, m: usize) -> Vec<ReplayRow> {
     let mut lines = csv.lines();
     let header = lines.next().expect("a header");
     assert_eq!(header.split(',').count(), 3 + n + m, "header {header}");
@@ -789,8 +792,18 @@ fn assert_replay_matches_log(dir: &TempDir, log: &RunLog, flags: &[&str], runs: 
             .iter()
             .find(|r| r.run == i)
             .unwrap_or_else(|| panic!("run {i} is kept in the log"));
-        assert_eq!(rows.len(), kept.states.len(), "run {i}: epochs");
-        for ((run, step, t, x, y), st) in rows.iter().zip(&kept.states) {
+        // The log keeps the recorded epochs and the measurement epochs; replay prints all.
+        assert_eq!(
+            rows.len() as u64,
+            log.config.steps + 1,
+            "run {i}: replay epochs"
+        );
+        let logged: Vec<&ReplayRow> = kept
+            .states
+            .iter()
+            .map(|st| &rows[st.step as usize])
+            .collect();
+        for ((run, step, t, x, y), st) in logged.into_iter().zip(&kept.states) {
             assert_eq!((*run, *step), (i, st.step));
             same_bits(&[*t], &[st.t], &format!("run {i} t at step {step}"));
             same_bits(x, &st.x, &format!("run {i} x at step {step}"));

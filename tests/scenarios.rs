@@ -184,7 +184,8 @@ fn example_4_18_assembles_to_the_spec_matrices() {
     assert_eq!(s.grid.steps(), 10_000);
     assert_eq!(s.grid.dt_ns(), 10_000_000);
     assert_eq!(s.measurement_every, 100);
-    assert_eq!(s.record_every, 1);
+    // 10 000 steps are decimated to about 1 000 records by default.
+    assert_eq!(s.record_every, 10);
     // Conversions are recorded for the CLI.
     assert!(
         s.notes
@@ -455,10 +456,10 @@ fn optional_sections_parse() {
     assert!(m.qd_diagonal && m.noise_per_sample);
     assert_eq!(m.distribution, NoiseDistribution::Uniform);
     assert!(builtin("double_integrator").mutation.is_none());
-    // Defaults: record every step up to 20 000 steps, then ≈ 10 000 records.
+    // Defaults: record every step up to 2 000 steps, then ≈ 1 000 records.
     let long = base.replace("duration_s = 100.0", "duration_s = 50000.0");
     let s = parse(&long).unwrap();
-    assert_eq!(s.record_every, 5);
+    assert_eq!(s.record_every, 50);
     assert!(!s.record_every_is_explicit());
     let s = parse(&long.replace("dt_s = 1.0", "dt_s = 1.0\nrecord_every = 7")).unwrap();
     assert_eq!(s.record_every, 7);

@@ -31,8 +31,8 @@ use crate::units::{
 pub type Resolver<'a> = dyn Fn(&str) -> Result<Vec<u8>, String> + 'a;
 
 /// Above this many steps the default `record_every` decimates to about this many records.
-const RECORD_ALL_UP_TO: usize = 20_000;
-const TARGET_RECORDS: usize = 10_000;
+const RECORD_ALL_UP_TO: usize = 2_000;
+const TARGET_RECORDS: usize = 1_000;
 
 pub(super) struct Built {
     pub name: String,
@@ -1582,8 +1582,9 @@ mod tests {
 
     #[test]
     fn record_every_default() {
-        assert_eq!(default_record_every(20_000), 1);
-        assert_eq!(default_record_every(20_001), 3);
-        assert_eq!(default_record_every(1_000_000), 100);
+        assert_eq!(default_record_every(2_000), 1);
+        assert_eq!(default_record_every(2_001), 3);
+        assert_eq!(default_record_every(10_000), 10);
+        assert_eq!(default_record_every(1_000_000), 1_000);
     }
 }
