@@ -8,7 +8,11 @@
 //! beyond-the-list 3 000 000 + i (disjoint from every fixed seed in `scenarios/`).
 //!
 //! Knobs (environment): `TRUTHSIM_CAL_SEEDS` (default 500), `TRUTHSIM_POWER_SEEDS` (default 200),
-//! `TRUTHSIM_BEYOND_SEEDS` (default 100).
+//! `TRUTHSIM_BEYOND_SEEDS` (default 100), `TRUTHSIM_CAL_ONLY` (calibrate only the models whose
+//! label contains this text).
+//!
+//! One quick test is not ignored: the two scale (trace) tests are uniform under the null on the
+//! engine's own ensembles (a small double integrator, 400 seeds, about a second).
 
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -17,6 +21,7 @@ use truthsim::acceptance::{
     AcceptanceConfig, AcceptanceReport, clopper_pearson, evaluate, ks_uniform,
 };
 use truthsim::discrete::QdMethod;
+use truthsim::model::ModelParts;
 use truthsim::pipeline::{self, Evidence, Overrides, Prepared, row_major};
 use truthsim::propagate::{cross_covariance, propagate};
 use truthsim::scenario::builtin_names;
@@ -88,7 +93,11 @@ impl Outcome {
         rejecting_types.sort();
         rejecting_types.dedup();
         Outcome {
-            min_adjusted: report.tests.iter().map(|t| t.p_adjusted).fold(1.0, f64::min),
+            min_adjusted: report
+                .tests
+                .iter()
+                .map(|t| t.p_adjusted)
+                .fold(1.0, f64::min),
             structural_failed: report.structural_failures().next().is_some(),
             tests: report.tests.len(),
             p_values: report
@@ -112,7 +121,14 @@ impl Outcome {
 /// Simulates `sim` under `seeds` consecutive seeds from `base` and evaluates each against
 /// `reference` with the default suite.
 fn study(sim: &Prepared, reference: &Prepared, base: u64, seeds: u64, alpha: f64) -> Vec<Outcome> {
-    study_with(sim, reference, base, seeds, alpha, &AcceptanceConfig::default())
+    study_with(
+        sim,
+        reference,
+        base,
+        seeds,
+        alpha,
+        &AcceptanceConfig::default(),
+    )
 }
 
 fn study_with(
@@ -179,10 +195,7 @@ fn per_test_table(outcomes: &[Outcome]) -> String {
                 k < lo05 || k > hi05
             })
             .count();
-        let min_ks = keys
-            .iter()
-            .map(|v| ks_uniform(v).1)
-            .fold(1.0, f64::min);
+        let min_ks = keys.iter().map(|v| ks_uniform(v).1).fold(1.0, f64::min);
         out.push_str(&format!(
             "| `{ty}` | {} | {:.4} | {:.4} | {outside} | {:.3} |\n",
             keys.len(),
@@ -251,7 +264,11 @@ fn expected_min_adjusted_p(sim: &Prepared, reference: &Prepared) -> f64 {
     if report.structural_failures().next().is_some() {
         return 0.0;
     }
-    report.tests.iter().map(|t| t.p_adjusted).fold(1.0, f64::min)
+    report
+        .tests
+        .iter()
+        .map(|t| t.p_adjusted)
+        .fold(1.0, f64::min)
 }
 
 fn with_mutation(reference: &Prepared, m: Mutation) -> Prepared {
@@ -293,7 +310,8 @@ fn calibration_family_wise_false_alarm_rate() {
     );
     let mut details = String::new();
     let mut failures = Vec::new();
-    for (name, p) in calibrated() {
+    let only = std::env::var("TRUTHSIM_CAL_ONLY").unwrap_or_default();
+    for (name, p) in calibrated().into_iter().filter(|(n, _)| n.contains(&only)) {
         let t0 = Instant::now();
         let outcomes = study(&p, &p, CAL_SEED_BASE, n_seeds, 0.01);
         let secs = t0.elapsed().as_secs_f64();
@@ -378,11 +396,13 @@ fn calibration_power_of_must_fail_variants() {
 }
 
 /// A wrong model that is not in `scenarios/must-fail/`: (label, scenario, how the simulated
-/// side is broken).
+/// side is broken: a `[mutation]`, or an edit of the simulated model as a variant file would
+/// make it).
 struct Beyond {
     label: &'static str,
     scenario: &'static str,
     mutation: Mutation,
+    edit: Option<fn(&mut ModelParts)>,
 }
 
 fn mutation(description: &str) -> Mutation {
@@ -409,71 +429,104 @@ fn beyond_the_list() -> Vec<Beyond> {
         qd_diagonal: true,
         ..mutation("diagonal Qd")
     };
+    let none = mutation("none");
     vec![
+        Beyond {
+            label: "β × 1.1 with σ∞ kept (only the correlation time is wrong)",
+            scenario: "gauss_markov_stationary",
+            mutation: none.clone(),
+            edit: Some(|p| {
+                p.f[(0, 0)] = -0.011;
+                p.q[(0, 0)] = 0.022;
+            }),
+        },
+        Beyond {
+            label: "input matrix B × 1.01 (1 % gain error on the known input)",
+            scenario: "known_input",
+            mutation: none,
+            edit: Some(|p| {
+                if let Some(input) = p.input.as_mut() {
+                    input.b[(1, 0)] *= 1.01;
+                }
+            }),
+        },
         Beyond {
             label: "Qd × 1.1",
             scenario: "random_walk",
             mutation: scale(1.1),
+            edit: None,
         },
         Beyond {
             label: "Qd × 1.1",
             scenario: "double_integrator",
             mutation: scale(1.1),
+            edit: None,
         },
         Beyond {
             label: "Qd × 1.1",
             scenario: "gauss_markov",
             mutation: scale(1.1),
+            edit: None,
         },
         Beyond {
             label: "Qd × 1.1",
             scenario: "ex4_18_ins_1d",
             mutation: scale(1.1),
+            edit: None,
         },
         Beyond {
             label: "Qd × 1.25",
             scenario: "ex4_18_ins_1d",
             mutation: scale(1.25),
+            edit: None,
         },
         Beyond {
             label: "Qd × 1.1",
             scenario: "schuler",
             mutation: scale(1.1),
+            edit: None,
         },
         Beyond {
             label: "Qd × 0.9",
             scenario: "gauss_markov2",
             mutation: scale(0.9),
+            edit: None,
         },
         Beyond {
             label: "first-order Qd",
             scenario: "ex4_20_block_triangular",
             mutation: first.clone(),
+            edit: None,
         },
         Beyond {
             label: "first-order Qd",
             scenario: "gauss_markov2",
             mutation: first.clone(),
+            edit: None,
         },
         Beyond {
             label: "first-order Qd",
             scenario: "ex4_18_ins_1d",
             mutation: first,
+            edit: None,
         },
         Beyond {
             label: "diagonal Qd",
             scenario: "gauss_markov2",
             mutation: diag.clone(),
+            edit: None,
         },
         Beyond {
             label: "diagonal Qd",
             scenario: "ex4_20_block_triangular",
             mutation: diag.clone(),
+            edit: None,
         },
         Beyond {
             label: "diagonal Qd",
             scenario: "ex4_17_rw_bias",
             mutation: diag,
+            edit: None,
         },
     ]
 }
@@ -487,7 +540,14 @@ fn calibration_power_beyond_the_list() {
     );
     for b in beyond_the_list() {
         let reference = prepare(b.scenario, &Overrides::default());
-        let sim = with_mutation(&reference, b.mutation.clone());
+        let sim = match b.edit {
+            Some(edit) => {
+                let mut s = reference.scenario.clone();
+                s.model = s.model.with_parts(edit).expect("edited model");
+                Prepared::new(s).expect("edited scenario")
+            }
+            None => with_mutation(&reference, b.mutation.clone()),
+        };
         let outcomes = study(&sim, &reference, BEYOND_SEED_BASE, n_seeds, 0.01);
         let without = study_with(
             &sim,
@@ -561,4 +621,46 @@ fn calibration_smallest_detectable_noise_error() {
         ));
     }
     println!("\nSmallest Qd scale error visible at α = 0.01 (expected moments):\n{table}");
+}
+
+/// The scale tests' null law on the engine's ensembles: `cov_trace` at k = 1 (the 2-state
+/// whitened range) and `joint_trace` over steps {1, 10, 100} have uniform p-values over 400
+/// seeds of the double integrator at N = 200 (KS at level 1e-3 per test; the run-to-run
+/// dependence of the checkpoints does not enter, one p-value per seed and test).
+#[test]
+fn trace_tests_are_uniform_on_engine_ensembles() {
+    let p = prepare(
+        "double_integrator",
+        &Overrides {
+            runs: Some(200),
+            ..Overrides::default()
+        },
+    );
+    let mut by_test: BTreeMap<&str, Vec<f64>> = BTreeMap::new();
+    for i in 0..400 {
+        let (_, report) = evaluate_against_with(
+            &p,
+            &p,
+            CAL_SEED_BASE + 500_000 + i,
+            0.01,
+            &AcceptanceConfig::default(),
+        );
+        for t in &report.tests {
+            match (t.test.as_str(), t.step) {
+                ("cov_trace", 1) => by_test.entry("cov_trace@1").or_default().push(t.p_value),
+                ("joint_trace", _) => by_test.entry("joint_trace").or_default().push(t.p_value),
+                _ => {}
+            }
+        }
+    }
+    assert_eq!(by_test.len(), 2, "both trace tests are in the family");
+    for (name, ps) in by_test {
+        assert_eq!(ps.len(), 400);
+        let (d, ks_p) = ks_uniform(&ps);
+        println!("{name}: KS D = {d:.4}, p = {ks_p:.3}");
+        assert!(
+            ks_p > 1e-3,
+            "{name}: p-values are not uniform (KS p = {ks_p})"
+        );
+    }
 }

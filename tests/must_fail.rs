@@ -50,10 +50,8 @@ struct Scratch(PathBuf);
 
 impl Scratch {
     fn new(tag: &str) -> Scratch {
-        let dir = std::env::temp_dir().join(format!(
-            "truthsim-must-fail-{}-{tag}",
-            std::process::id()
-        ));
+        let dir =
+            std::env::temp_dir().join(format!("truthsim-must-fail-{}-{tag}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).expect("temp dir");
         Scratch(dir)
@@ -116,7 +114,15 @@ fn must_fail(stem: &str, twin: &str, n: u64) {
 
     // 1. The variant's own run: a [mutation] breaks only the simulated side, so the run's own
     //    acceptance rejects it; a model edit is a correct simulation of another model and passes.
-    let (code, out, err) = truthsim(&["run", s(&path), "--out", s(&log), "--quiet", "--alpha", &alpha]);
+    let (code, out, err) = truthsim(&[
+        "run",
+        s(&path),
+        "--out",
+        s(&log),
+        "--quiet",
+        "--alpha",
+        &alpha,
+    ]);
     let expected = if is_mutation { 1 } else { 0 };
     assert_eq!(
         code, expected,
@@ -244,7 +250,10 @@ fn every_must_fail_file_is_tested() {
     files.sort();
     let mut listed: Vec<String> = VARIANTS.iter().map(|v| v.0.to_string()).collect();
     listed.sort();
-    assert_eq!(files, listed, "every variant file needs an entry in VARIANTS");
+    assert_eq!(
+        files, listed,
+        "every variant file needs an entry in VARIANTS"
+    );
     for (stem, twin, _) in VARIANTS {
         let text = std::fs::read_to_string(variant_path(stem)).expect("read");
         assert!(

@@ -27,8 +27,8 @@
 //!    must carry a sample second moment (about μ) ≤ `null_moment_factor` · `null_rel` · λ_max.
 //! 2. **Tests**: per-state mean z and variance χ² (known and sample mean) on the marginals; on
 //!    the r whitened range coordinates the joint mean χ², the Bartlett-corrected covariance LRT
-//!    (sample mean, n = N − 1), the joint-in-time LRT on the stack, and Anderson–Darling on each
-//!    whitened component at early steps.
+//!    (sample mean, n = N − 1) and the scale test n tr S_z ~ χ²_{nr}; the joint-in-time LRT and
+//!    scale test on the stack; and Anderson–Darling on each whitened component at early steps.
 //! 3. **Holm** over every p-value of the run (all tests, states, checkpoints, external tests).
 //!
 //! The verdict is *rejected* iff a structural check fails or Holm rejects any test.
