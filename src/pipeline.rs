@@ -82,6 +82,18 @@ pub struct Prepared {
 impl Prepared {
     /// Discretizes (exactly), propagates, and builds the mutated simulated side if any.
     pub fn new(scenario: Scenario) -> Result<Prepared, Error> {
+        if let Some(m) = &scenario.mutation
+            && m.distribution != crate::scenario::NoiseDistribution::Normal
+        {
+            // Parsed so files can name it, but the engine draws normals only: refusing is
+            // better than silently simulating the correct model.
+            return Err(InputError::at(
+                "mutation.distribution",
+                "only \"normal\" is implemented by the engine (a non-Gaussian noise mutation is not available yet)",
+            )
+            .in_file(&scenario.source.origin)
+            .into());
+        }
         let dm = DiscreteModel::new(&scenario.model, &scenario.grid, QdMethod::Exact)?;
         let analytic = propagate(&scenario.model, &scenario.grid, &dm);
         let dm_sim = match &scenario.mutation {
