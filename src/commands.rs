@@ -6,12 +6,12 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use serde_json::{Value, json};
 
-use truthsim::acceptance::{self, AcceptanceReport};
+use truthsim::acceptance;
 use truthsim::discrete::{DiscreteModel, QdMethod};
-use truthsim::ensemble::{EnsembleResult, Execution, Observer, replay_run};
+use truthsim::ensemble::{Execution, Observer, replay_run};
 use truthsim::error::{Error, InputError, NumericalError};
-use truthsim::log::{AcceptanceRecord, AcceptanceSummary, LogWriter, RunConfig, RunLog, Status};
-use truthsim::pipeline::{self, Evidence, Overrides, Prepared, row_major};
+use truthsim::log::{LogWriter, RunLog, Status};
+use truthsim::pipeline::{self, Evidence, Overrides, Prepared};
 use truthsim::propagate::propagate;
 use truthsim::scenario::{self, Scenario};
 
@@ -305,26 +305,20 @@ pub fn run(args: RunArgs) -> Outcome {
     let s = &prepared.scenario;
     let (checkpoints, joint_steps, normality_steps) = pipeline::acceptance_design(s);
     let out = args.out.clone().unwrap_or_else(|| default_out(s));
-    let config = run_config(&prepared, &checkpoints, &joint_steps);
+    let config = prepared.run_config(&checkpoints, &joint_steps);
     let mut log = LogWriter::create(&out, &config)?;
     log.attach("scenario.toml", s.source.text.as_bytes())?;
     for (name, bytes) in &s.source.attachments {
         log.attach(name, bytes)?;
     }
-    for k in prepared.recorded_steps() {
-        log.write_analytic(
-            k as u64,
-            &prepared.analytic.mean[k],
-            &row_major(&prepared.analytic.cov[k]),
-        )?;
-    }
+    prepared.write_analytic(&mut log)?;
 
     let progress = Progress::new(s.ensemble.runs, args.quiet);
     let mut bar = Bar(progress);
     let result = prepared.simulate(&checkpoints, execution, &mut bar, &STOP);
     bar.0.finish();
     let result = result?;
-    write_ensemble(&mut log, &result, s.record_every)?;
+    pipeline::write_ensemble(&mut log, &result, s.record_every)?;
 
     if result.interrupted {
         // Never clobber an existing log with a partial one: write beside it.
@@ -347,7 +341,7 @@ pub fn run(args: RunArgs) -> Outcome {
     let ev = Evidence::from_result(&result, prepared.dm.n());
     let input = prepared.acceptance_input(&ev, &joint_steps, &normality_steps);
     let report = acceptance::evaluate(&input, s.acceptance.alpha);
-    write_acceptance(&mut log, &report)?;
+    pipeline::write_acceptance(&mut log, &report)?;
     log.finish(Status::Complete, result.runs_completed)?;
     if !args.quiet {
         emit(&format!(
@@ -401,139 +395,6 @@ fn interrupted_path(out: &Path) -> PathBuf {
         .and_then(|s| s.to_str())
         .unwrap_or("truthsim");
     out.with_file_name(format!("{stem}.interrupted.mcap"))
-}
-
-fn run_config(p: &Prepared, checkpoints: &[usize], joint: &[usize]) -> RunConfig {
-    let s = &p.scenario;
-    let m = &s.model;
-    let mut extra = std::collections::BTreeMap::new();
-    extra.insert("scenario_origin".to_string(), s.source.origin.clone());
-    if let Some(mu) = &s.mutation {
-        extra.insert("mutation".to_string(), mu.description.clone());
-    }
-    extra.insert(
-        "joint_test_steps".to_string(),
-        serde_json::to_string(joint).unwrap_or_default(),
-    );
-    extra.insert(
-        "alpha".to_string(),
-        serde_json::to_string(&s.acceptance.alpha).unwrap_or_default(),
-    );
-    RunConfig {
-        scenario: s.name.clone(),
-        seed: s.ensemble.seed,
-        runs: s.ensemble.runs,
-        dt_s: s.grid.dt_s(),
-        dt_ns: s.grid.dt_ns(),
-        steps: s.grid.steps() as u64,
-        states: m.state_names(),
-        units: m.states().iter().map(|st| st.unit.clone()).collect(),
-        measurements: m.measurement_names().to_vec(),
-        measurement_every: if m.h().is_some() {
-            s.measurement_every as u64
-        } else {
-            0
-        },
-        qd_method: p.simulated().report().description.clone(),
-        rng: truthsim::seed::RNG_DESCRIPTION.to_string(),
-        record_every: s.record_every as u64,
-        checkpoints: checkpoints.iter().map(|&k| k as u64).collect(),
-        // The log carries the moments stacked over every checkpoint; the joint-in-time test
-        // uses the subset `joint_test_steps` of them.
-        joint_checkpoints: vec![checkpoints.iter().map(|&k| k as u64).collect()],
-        keep_runs: s.ensemble.keep_runs as u64,
-        sample_runs: (s.ensemble.runs as usize).min(truthsim::ensemble::DEFAULT_SAMPLE_CAP) as u64,
-        extra,
-        ..RunConfig::default()
-    }
-}
-
-fn write_ensemble(
-    log: &mut LogWriter,
-    r: &EnsembleResult,
-    record_every: usize,
-) -> Result<(), Error> {
-    let record_every = record_every.max(1);
-    let last = r.epochs.last().map_or(0, |e| e.step);
-    for e in &r.epochs {
-        log.write_ensemble(e.step as u64, e.count, &e.mean, &e.cov)?;
-    }
-    for e in &r.measurement_epochs {
-        log.write_measurement_moments(e.step as u64, e.count, &e.mean, &e.cov)?;
-    }
-    let ev_n = r.epochs.first().map_or(0, |e| e.mean.len());
-    for &k in &r.checkpoint_steps {
-        if let Some(e) = r.epochs.iter().find(|e| e.step == k) {
-            log.write_checkpoint(k as u64, e.count, &e.mean, &e.cov)?;
-        }
-    }
-    if r.joint.count >= 2 {
-        let steps: Vec<u64> = r.joint.steps.iter().map(|&k| k as u64).collect();
-        log.write_joint(&steps, r.joint.count, &r.joint.mean, &r.joint.cov)?;
-    }
-    if ev_n > 0 {
-        let ev = Evidence::from_result(r, ev_n);
-        for (k, x) in &ev.samples {
-            if !x.is_empty() {
-                log.write_samples(*k as u64, 0, x)?;
-            }
-        }
-    }
-    for kept in &r.kept {
-        let n = ev_n.max(1);
-        let mut y_iter = kept.y.iter().peekable();
-        for (k, x) in kept.x.chunks(n).enumerate() {
-            let y = match y_iter.peek() {
-                Some((ks, y)) if *ks == k => {
-                    let y = y.as_slice();
-                    y_iter.next();
-                    Some(y)
-                }
-                _ => None,
-            };
-            // Kept runs follow the moment topics' cadence, plus every measurement epoch.
-            if k % record_every == 0 || k == last || y.is_some() {
-                log.write_run_state(kept.run, k as u64, x, y)?;
-            }
-        }
-    }
-    Ok(())
-}
-
-fn records(report: &AcceptanceReport) -> Vec<AcceptanceRecord> {
-    report
-        .tests
-        .iter()
-        .map(|t| AcceptanceRecord {
-            test: t.test.clone(),
-            state: t.state,
-            step: t.step as u64,
-            statistic: t.statistic,
-            dof: t.dof,
-            p_value: t.p_value,
-            p_adjusted: t.p_adjusted,
-            passed: t.passed,
-        })
-        .collect()
-}
-
-fn write_acceptance(log: &mut LogWriter, report: &AcceptanceReport) -> Result<(), Error> {
-    let recs = records(report);
-    let mut extra = std::collections::BTreeMap::new();
-    extra.insert("multiple_testing".to_string(), "holm".to_string());
-    extra.insert(
-        "structural_failures".to_string(),
-        report.structural_failures().count().to_string(),
-    );
-    let summary = AcceptanceSummary {
-        verdict: report.verdict.as_str().to_string(),
-        alpha: report.alpha,
-        tests: recs.len() as u64,
-        rejected: recs.iter().filter(|r| !r.passed).count() as u64,
-        extra,
-    };
-    log.write_acceptance(&recs, &summary)?;
-    Ok(())
 }
 
 /// `--replay-run I`: run I alone, printed as CSV `run,step,t,<states>[,<measurements>]`.

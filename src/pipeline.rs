@@ -10,10 +10,12 @@ use std::sync::atomic::AtomicBool;
 
 use faer::Mat;
 
+use crate::acceptance::AcceptanceReport;
 use crate::discrete::{DiscreteModel, QdMethod, Step};
 use crate::ensemble::{EnsembleConfig, EnsembleResult, Execution, Observer, run_ensemble};
 use crate::error::{Error, InputError, NumericalError};
 use crate::linalg::psd_factor;
+use crate::log::{AcceptanceRecord, AcceptanceSummary, LogWriter, RunConfig};
 use crate::propagate::{Analytic, propagate};
 use crate::scenario::{Mutation, Scenario};
 
@@ -540,4 +542,160 @@ pub fn scenario_for_log(
     s.ensemble.runs = cfg.runs;
     s.ensemble.seed = cfg.seed;
     Ok(s)
+}
+
+impl Prepared {
+    /// Writes the analytic moments at the recorded epochs (`/analytic/moments`).
+    pub fn write_analytic(&self, log: &mut LogWriter) -> Result<(), Error> {
+        for k in self.recorded_steps() {
+            log.write_analytic(
+                k as u64,
+                &self.analytic.mean[k],
+                &row_major(&self.analytic.cov[k]),
+            )?;
+        }
+        Ok(())
+    }
+}
+
+impl Prepared {
+    /// The effective run configuration recorded in the log (`truthsim.run_config`).
+    pub fn run_config(&self, checkpoints: &[usize], joint: &[usize]) -> RunConfig {
+        let p = self;
+        let s = &p.scenario;
+        let m = &s.model;
+        let mut extra = std::collections::BTreeMap::new();
+        extra.insert("scenario_origin".to_string(), s.source.origin.clone());
+        if let Some(mu) = &s.mutation {
+            extra.insert("mutation".to_string(), mu.description.clone());
+        }
+        extra.insert(
+            "joint_test_steps".to_string(),
+            serde_json::to_string(joint).unwrap_or_default(),
+        );
+        extra.insert(
+            "alpha".to_string(),
+            serde_json::to_string(&s.acceptance.alpha).unwrap_or_default(),
+        );
+        RunConfig {
+            scenario: s.name.clone(),
+            seed: s.ensemble.seed,
+            runs: s.ensemble.runs,
+            dt_s: s.grid.dt_s(),
+            dt_ns: s.grid.dt_ns(),
+            steps: s.grid.steps() as u64,
+            states: m.state_names(),
+            units: m.states().iter().map(|st| st.unit.clone()).collect(),
+            measurements: m.measurement_names().to_vec(),
+            measurement_every: if m.h().is_some() {
+                s.measurement_every as u64
+            } else {
+                0
+            },
+            qd_method: p.simulated().report().description.clone(),
+            rng: crate::seed::RNG_DESCRIPTION.to_string(),
+            record_every: s.record_every as u64,
+            checkpoints: checkpoints.iter().map(|&k| k as u64).collect(),
+            // The log carries the moments stacked over every checkpoint; the joint-in-time test
+            // uses the subset `joint_test_steps` of them.
+            joint_checkpoints: vec![checkpoints.iter().map(|&k| k as u64).collect()],
+            keep_runs: s.ensemble.keep_runs as u64,
+            sample_runs: (s.ensemble.runs as usize).min(crate::ensemble::DEFAULT_SAMPLE_CAP) as u64,
+            extra,
+            ..RunConfig::default()
+        }
+    }
+}
+
+/// Writes the engine's output to the log: ensemble and measurement moments, checkpoints, the
+/// joint stack, the bounded sample, and the kept runs at the record cadence (plus every
+/// measurement epoch).
+pub fn write_ensemble(
+    log: &mut LogWriter,
+    r: &EnsembleResult,
+    record_every: usize,
+) -> Result<(), Error> {
+    let record_every = record_every.max(1);
+    let last = r.epochs.last().map_or(0, |e| e.step);
+    for e in &r.epochs {
+        log.write_ensemble(e.step as u64, e.count, &e.mean, &e.cov)?;
+    }
+    for e in &r.measurement_epochs {
+        log.write_measurement_moments(e.step as u64, e.count, &e.mean, &e.cov)?;
+    }
+    let ev_n = r.epochs.first().map_or(0, |e| e.mean.len());
+    for &k in &r.checkpoint_steps {
+        if let Some(e) = r.epochs.iter().find(|e| e.step == k) {
+            log.write_checkpoint(k as u64, e.count, &e.mean, &e.cov)?;
+        }
+    }
+    if r.joint.count >= 2 {
+        let steps: Vec<u64> = r.joint.steps.iter().map(|&k| k as u64).collect();
+        log.write_joint(&steps, r.joint.count, &r.joint.mean, &r.joint.cov)?;
+    }
+    if ev_n > 0 {
+        let ev = Evidence::from_result(r, ev_n);
+        for (k, x) in &ev.samples {
+            if !x.is_empty() {
+                log.write_samples(*k as u64, 0, x)?;
+            }
+        }
+    }
+    for kept in &r.kept {
+        let n = ev_n.max(1);
+        let mut y_iter = kept.y.iter().peekable();
+        for (k, x) in kept.x.chunks(n).enumerate() {
+            let y = match y_iter.peek() {
+                Some((ks, y)) if *ks == k => {
+                    let y = y.as_slice();
+                    y_iter.next();
+                    Some(y)
+                }
+                _ => None,
+            };
+            // Kept runs follow the moment topics' cadence, plus every measurement epoch.
+            if k % record_every == 0 || k == last || y.is_some() {
+                log.write_run_state(kept.run, k as u64, x, y)?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The acceptance results as log records.
+pub fn records(report: &AcceptanceReport) -> Vec<AcceptanceRecord> {
+    report
+        .tests
+        .iter()
+        .map(|t| AcceptanceRecord {
+            test: t.test.clone(),
+            state: t.state,
+            step: t.step as u64,
+            statistic: t.statistic,
+            dof: t.dof,
+            p_value: t.p_value,
+            p_adjusted: t.p_adjusted,
+            passed: t.passed,
+        })
+        .collect()
+}
+
+/// Writes `/acceptance/results` and `truthsim.acceptance`.
+pub fn write_acceptance(log: &mut LogWriter, report: &AcceptanceReport) -> Result<(), Error> {
+    let recs = records(report);
+    let mut extra = std::collections::BTreeMap::new();
+    extra.insert("multiple_testing".to_string(), "holm".to_string());
+    extra.insert(
+        "structural_failures".to_string(),
+        report.structural_failures().count().to_string(),
+    );
+    let summary = AcceptanceSummary {
+        verdict: report.verdict.as_str().to_string(),
+        alpha: report.alpha,
+        tests: recs.len() as u64,
+        rejected: recs.iter().filter(|r| !r.passed).count() as u64,
+        extra,
+    };
+    log.write_acceptance(&recs, &summary)?;
+    Ok(())
 }

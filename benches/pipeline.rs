@@ -1,0 +1,153 @@
+//! Whole-process cost against the engine alone (issues #3 and #4).
+//!
+//! For each workload it times, alternating the three in every repetition so machine load hits
+//! them alike, and reports medians and their ratios measured in this one run:
+//!
+//! - **engine**: the exact discretization (`DiscreteModel::new`) plus `run_ensemble` with the
+//!   scenario's statistics, no analytic side, no acceptance, no log;
+//! - **no log**: everything `truthsim run` does except the log (`Prepared::new`, the ensemble,
+//!   the acceptance tests);
+//! - **with log**: the same plus writing the complete MCAP log exactly as `truthsim run` does
+//!   (the same library calls), in this process — "log share" is (with − no log) / with;
+//! - **process**: the real `truthsim run SCENARIO --quiet --out …` binary (a fresh process:
+//!   start-up, first-touch memory and the log included) — "process/engine" is process / engine.
+//!
+//! Run: `cargo bench --bench pipeline` (add `-- --reps 9` for more repetitions).
+
+use std::path::PathBuf;
+use std::process::Command;
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+use truthsim::discrete::{DiscreteModel, QdMethod};
+use truthsim::ensemble::{Execution, run_ensemble};
+use truthsim::log::{LogWriter, Status};
+use truthsim::pipeline::{Evidence, Prepared, acceptance_design, write_acceptance, write_ensemble};
+use truthsim::scenario::Scenario;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn engine(s: &Scenario) -> f64 {
+    let t = Instant::now();
+    let dm = DiscreteModel::new(&s.model, &s.grid, QdMethod::Exact).expect("discretize");
+    let (checkpoints, _, _) = acceptance_design(s);
+    let p_cfg = {
+        let mut c = truthsim::ensemble::EnsembleConfig::new(s.ensemble.runs, s.ensemble.seed);
+        c.record_every = s.record_every;
+        c.checkpoints = checkpoints;
+        c.measurement_every = s.measurement_every;
+        c.keep_runs = s.ensemble.keep_runs;
+        c.execution = Execution::default();
+        c
+    };
+    let r = run_ensemble(&dm, &s.model, &p_cfg, &mut (), &AtomicBool::new(false)).expect("run");
+    std::hint::black_box(r.runs_completed);
+    t.elapsed().as_secs_f64()
+}
+
+fn no_log(s: &Scenario, log_to: Option<&PathBuf>) -> f64 {
+    let t = Instant::now();
+    let p = Prepared::new(s.clone()).expect("prepare");
+    let (checkpoints, joint, normality) = acceptance_design(&p.scenario);
+    let mut log = log_to.map(|path| {
+        let mut log = LogWriter::create(path, &p.run_config(&checkpoints, &joint)).expect("log");
+        log.attach("scenario.toml", p.scenario.source.text.as_bytes())
+            .expect("attach");
+        p.write_analytic(&mut log).expect("analytic");
+        log
+    });
+    let r = p
+        .simulate(
+            &checkpoints,
+            Execution::default(),
+            &mut (),
+            &AtomicBool::new(false),
+        )
+        .expect("run");
+    if let Some(log) = log.as_mut() {
+        write_ensemble(log, &r, p.scenario.record_every).expect("ensemble");
+    }
+    let ev = Evidence::from_result(&r, p.dm.n());
+    let input = p.acceptance_input(&ev, &joint, &normality);
+    let rep = truthsim::acceptance::evaluate(&input, p.scenario.acceptance.alpha);
+    if let Some(mut log) = log {
+        write_acceptance(&mut log, &rep).expect("acceptance");
+        log.finish(Status::Complete, r.runs_completed)
+            .expect("finish");
+    }
+    std::hint::black_box(rep.accepted());
+    t.elapsed().as_secs_f64()
+}
+
+fn process(arg: &str, out: &PathBuf) -> f64 {
+    let t = Instant::now();
+    let st = Command::new(env!("CARGO_BIN_EXE_truthsim"))
+        .args(["run", arg, "--quiet", "--out"])
+        .arg(out)
+        .status()
+        .expect("spawn truthsim");
+    let dt = t.elapsed().as_secs_f64();
+    assert!(
+        st.code().is_some_and(|c| c == 0 || c == 1),
+        "truthsim run {arg}: {st}"
+    );
+    dt
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let reps = args
+        .iter()
+        .position(|a| a == "--reps")
+        .and_then(|i| args.get(i + 1))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(5usize);
+    let root = env!("CARGO_MANIFEST_DIR");
+    let workloads = [
+        ("ex4_18_ins_1d (default)", "ex4_18_ins_1d".to_string()),
+        (
+            "W1",
+            format!("{root}/benches/scenarios/w1_gauss_markov.toml"),
+        ),
+        ("W2", format!("{root}/benches/scenarios/w2_ins_1d.toml")),
+    ];
+    let out = std::env::temp_dir().join(format!("truthsim-bench-{}.mcap", std::process::id()));
+    println!(
+        "{:<26} {:>10} {:>9} {:>9} {:>9} {:>10} {:>15} {:>10}",
+        "workload",
+        "run-steps",
+        "engine s",
+        "no-log s",
+        "log s",
+        "process s",
+        "process/engine",
+        "log share"
+    );
+    for (label, arg) in &workloads {
+        let s = Scenario::load(arg).expect("scenario");
+        let run_steps = s.ensemble.runs as f64 * s.grid.steps() as f64;
+        let (mut e, mut n, mut l, mut p) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..reps {
+            e.push(engine(&s));
+            n.push(no_log(&s, None));
+            l.push(no_log(&s, Some(&out)));
+            p.push(process(arg, &out));
+        }
+        let (e, n, l, p) = (median(e), median(n), median(l), median(p));
+        println!(
+            "{label:<26} {run_steps:>10.2e} {e:>9.3} {n:>9.3} {l:>9.3} {p:>10.3} {:>15.2} {:>9.1}%",
+            p / e,
+            100.0 * (l - n) / l
+        );
+        println!(
+            "{:<26} engine {:.3e} run-steps/s, process {:.3e} run-steps/s",
+            "",
+            run_steps / e,
+            run_steps / p
+        );
+    }
+    let _ = std::fs::remove_file(&out);
+}
