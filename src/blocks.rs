@@ -529,20 +529,7 @@ mod tests {
     }
 
     fn empty_nominal() -> ModelParts {
-        ModelParts {
-            states: vec![],
-            noise_names: vec![],
-            measurement_names: vec![],
-            f: Mat::zeros(0, 0),
-            f_varying: vec![],
-            g: Mat::zeros(0, 0),
-            q: Mat::zeros(0, 0),
-            h: None,
-            r: None,
-            p0: Mat::zeros(0, 0),
-            x0_mean: vec![],
-            input: None,
-        }
+        ModelParts::empty()
     }
 
     #[test]

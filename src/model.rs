@@ -280,6 +280,26 @@ pub struct ModelParts {
     pub input: Option<KnownInput>,
 }
 
+impl ModelParts {
+    /// A model with no states (what blocks are appended to).
+    pub fn empty() -> Self {
+        ModelParts {
+            states: vec![],
+            noise_names: vec![],
+            measurement_names: vec![],
+            f: Mat::zeros(0, 0),
+            f_varying: vec![],
+            g: Mat::zeros(0, 0),
+            q: Mat::zeros(0, 0),
+            h: None,
+            r: None,
+            p0: Mat::zeros(0, 0),
+            x0_mean: vec![],
+            input: None,
+        }
+    }
+}
+
 /// A validated continuous-time linear Gauss–Markov model, ẋ = F(t)x + Gw + Bu, y = Hx + v.
 #[derive(Debug, Clone)]
 pub struct LinearModel {

@@ -606,20 +606,7 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
                 "has no states: give `states` with raw matrices (F, G, Q, P0, …), or [[model.blocks]], or both",
             ));
         }
-        ModelParts {
-            states: vec![],
-            noise_names: vec![],
-            measurement_names: vec![],
-            f: Mat::zeros(0, 0),
-            f_varying: vec![],
-            g: Mat::zeros(0, 0),
-            q: Mat::zeros(0, 0),
-            h: None,
-            r: None,
-            p0: Mat::zeros(0, 0),
-            x0_mean: vec![],
-            input: None,
-        }
+        ModelParts::empty()
     } else {
         let f =
             m.f.as_ref()
