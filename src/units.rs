@@ -88,7 +88,7 @@ impl Dim {
 }
 
 impl fmt::Display for Dim {
-    /// SI spelling of the dimension, e.g. `m·s^-3/2`, `rad/s`, `1`.
+    /// SI spelling of the dimension, e.g. `m·s^(-3/2)`, `rad·s^-1`, `1 (dimensionless)`.
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let mut parts = Vec::new();
         for (sym, e2) in [("m", self.length2), ("rad", self.angle2), ("s", self.time2)] {
@@ -102,7 +102,7 @@ impl fmt::Display for Dim {
                     format!("{sym}^{}", e2 / 2)
                 }
             } else {
-                format!("{sym}^{e2}/2")
+                format!("{sym}^({e2}/2)")
             };
             parts.push(p);
         }

@@ -443,6 +443,21 @@ fn error_messages_say_what_is_wrong() {
 }
 
 #[test]
+fn oversized_models_are_input_errors() {
+    let mut t = String::from(
+        "name = \"big\"\n[time]\ndt_s = 1.0\nduration_s = 1.0\n[model]\n[ensemble]\nruns = 2\nseed = 1\n",
+    );
+    for i in 0..1001 {
+        t.push_str(&format!(
+            "[[model.blocks]]\nkind = \"random_walk\"\nname = \"b{i}\"\npsd = 1.0\n"
+        ));
+    }
+    let e = parse(&t).unwrap_err();
+    assert_eq!(e.key, "model.blocks");
+    assert!(e.reason.contains("1001 states"), "{e}");
+}
+
+#[test]
 fn optional_sections_parse() {
     let base = builtin_text("double_integrator").unwrap();
     let text = format!(

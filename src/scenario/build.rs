@@ -30,6 +30,20 @@ use crate::units::{
 /// Reads a file referenced by the scenario (a CSV profile) by its name as written.
 pub type Resolver<'a> = dyn Fn(&str) -> Result<Vec<u8>, String> + 'a;
 
+/// Largest number of states, noise channels, measurement rows or input columns accepted: truth
+/// models are 1–30 states wide, and a bound keeps a hostile file from allocating gigabytes.
+pub const MAX_DIM: usize = 1000;
+
+fn check_dim(key: &str, what: &str, k: usize) -> Result<(), InputError> {
+    if k > MAX_DIM {
+        return Err(err(
+            key,
+            format!("{k} {what} is more than the supported {MAX_DIM}"),
+        ));
+    }
+    Ok(())
+}
+
 /// Above this many steps the default `record_every` decimates to about this many records.
 const RECORD_ALL_UP_TO: usize = 20_000;
 const TARGET_RECORDS: usize = 10_000;
@@ -569,6 +583,7 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
     let m = &raw.model;
     let state_specs = m.states.clone().unwrap_or_default();
     let n_nom = state_specs.len();
+    check_dim("model.states", "states", n_nom)?;
     let mut all_states: Vec<StateU> = Vec::new();
     let mut nominal_infos = Vec::new();
     for (i, s) in state_specs.iter().enumerate() {
@@ -631,6 +646,7 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
             (None, Some(_)) => return Err(err("model.G", "missing: Q is given, so G is needed")),
             (Some(gr), Some(qr)) => {
                 let p = ncols_of(gr);
+                check_dim("model.G", "noise channels", p)?;
                 let g_mat = matrix("model.G", gr, n_nom, p)?;
                 let q_mat = matrix("model.Q", qr, p, p)?;
                 (g_mat, q_mat)
@@ -748,6 +764,8 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
         block_units.push(unit);
     }
 
+    check_dim("model.blocks", "states in total", all_states.len())?;
+
     // Blocks (second pass).
     let mut blocks = Vec::with_capacity(blocks_raw.len());
     for (i, b) in blocks_raw.iter().enumerate() {
@@ -784,6 +802,7 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
     // Known input.
     if let Some(inp) = &m.input {
         let l = ncols_of(&inp.b);
+        check_dim("model.input.B", "input columns", l)?;
         let rows = if inp.b.len() == n_nom && n_nom != n {
             n_nom
         } else {
@@ -838,6 +857,7 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
         (None, h, r) => {
             if let Some(hr) = h {
                 let mrows = hr.len();
+                check_dim("model.H", "measurement rows", mrows)?;
                 let cols = if ncols_of(hr) == n_nom && n_nom != n {
                     n_nom
                 } else {
@@ -1352,6 +1372,7 @@ fn build_channels(
 ) -> Result<Channels, InputError> {
     let n = states.len();
     let m = chs.len();
+    check_dim("measurement.channels", "channels", m)?;
     if m == 0 {
         return Err(err("measurement.channels", "is empty"));
     }
