@@ -337,6 +337,26 @@ pub fn rate_unit(unit: &str) -> String {
 /// nominal channels in block order. Existing H columns and B rows are padded with zeros for the
 /// new states. Errors carry keys relative to the block list (`blocks[2].drives[0].state`).
 pub fn augment(nominal: ModelParts, blocks: &[Block]) -> Result<ModelParts, InputError> {
+    let n_nom = nominal.states.len();
+    let p_nom = nominal.g.ncols();
+    for (key, (r, c), (er, ec)) in [
+        ("F", (nominal.f.nrows(), nominal.f.ncols()), (n_nom, n_nom)),
+        ("G", (nominal.g.nrows(), p_nom), (n_nom, p_nom)),
+        ("Q", (nominal.q.nrows(), nominal.q.ncols()), (p_nom, p_nom)),
+        (
+            "P0",
+            (nominal.p0.nrows(), nominal.p0.ncols()),
+            (n_nom, n_nom),
+        ),
+        ("x0_mean", (nominal.x0_mean.len(), 1), (n_nom, 1)),
+    ] {
+        if (r, c) != (er, ec) {
+            return Err(InputError::at(
+                key,
+                format!("the nominal model has {n_nom} states: must be {er}×{ec}, got {r}×{c}"),
+            ));
+        }
+    }
     let mut states = nominal.states.clone();
     let mut first_state = Vec::with_capacity(blocks.len());
     for (i, b) in blocks.iter().enumerate() {
@@ -363,8 +383,6 @@ pub fn augment(nominal: ModelParts, blocks: &[Block]) -> Result<ModelParts, Inpu
         states.extend(b.states());
     }
     let n = states.len();
-    let n_nom = nominal.states.len();
-    let p_nom = nominal.g.ncols();
     let p = p_nom + blocks.iter().filter(|b| b.psd().is_some()).count();
 
     let mut f = Mat::<f64>::zeros(n, n);
@@ -372,25 +390,18 @@ pub fn augment(nominal: ModelParts, blocks: &[Block]) -> Result<ModelParts, Inpu
     let mut q = Mat::<f64>::zeros(p, p);
     let mut p0 = Mat::<f64>::zeros(n, n);
     let mut x0 = nominal.x0_mean.clone();
-    x0.resize(n_nom, 0.0);
-    for i in 0..n_nom.min(nominal.f.nrows()) {
-        for j in 0..n_nom.min(nominal.f.ncols()) {
+    for i in 0..n_nom {
+        for j in 0..n_nom {
             f[(i, j)] = nominal.f[(i, j)];
+            p0[(i, j)] = nominal.p0[(i, j)];
         }
-    }
-    for i in 0..n_nom.min(nominal.g.nrows()) {
         for j in 0..p_nom {
             g[(i, j)] = nominal.g[(i, j)];
         }
     }
-    for i in 0..p_nom.min(nominal.q.nrows()) {
-        for j in 0..p_nom.min(nominal.q.ncols()) {
+    for i in 0..p_nom {
+        for j in 0..p_nom {
             q[(i, j)] = nominal.q[(i, j)];
-        }
-    }
-    for i in 0..n_nom.min(nominal.p0.nrows()) {
-        for j in 0..n_nom.min(nominal.p0.ncols()) {
-            p0[(i, j)] = nominal.p0[(i, j)];
         }
     }
     let mut f_varying = nominal.f_varying.clone();
@@ -411,7 +422,7 @@ pub fn augment(nominal: ModelParts, blocks: &[Block]) -> Result<ModelParts, Inpu
         }
         if b.n_states() > 0 {
             x0.push(b.mean0);
-            x0.resize(s0 + b.n_states(), 0.0);
+            x0.resize(s0 + b.n_states(), 0.0); // a rate state starts at mean 0
         }
         let noise_col = b.psd().map(|psd| {
             q[(col, col)] = psd;
@@ -491,13 +502,15 @@ pub fn augment(nominal: ModelParts, blocks: &[Block]) -> Result<ModelParts, Inpu
     })
 }
 
-fn pad_cols(a: &Mat<f64>, n: usize) -> Mat<f64> {
+/// `a` with zero columns appended up to `n` columns.
+pub(crate) fn pad_cols(a: &Mat<f64>, n: usize) -> Mat<f64> {
     Mat::from_fn(a.nrows(), n.max(a.ncols()), |i, j| {
         if j < a.ncols() { a[(i, j)] } else { 0.0 }
     })
 }
 
-fn pad_rows(a: &Mat<f64>, n: usize) -> Mat<f64> {
+/// `a` with zero rows appended up to `n` rows.
+pub(crate) fn pad_rows(a: &Mat<f64>, n: usize) -> Mat<f64> {
     Mat::from_fn(n.max(a.nrows()), a.ncols(), |i, j| {
         if i < a.nrows() { a[(i, j)] } else { 0.0 }
     })

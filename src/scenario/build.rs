@@ -808,7 +808,7 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
         } else {
             n
         };
-        let b = pad_rows(matrix("model.input.B", &inp.b, rows, l)?, n);
+        let b = blocks::pad_rows(&matrix("model.input.B", &inp.b, rows, l)?, n);
         if inp.u.len() != l {
             return Err(err(
                 "model.input.u",
@@ -863,7 +863,7 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
                 } else {
                     n
                 };
-                parts.h = Some(pad_cols(matrix("model.H", hr, mrows, cols)?, n));
+                parts.h = Some(blocks::pad_cols(&matrix("model.H", hr, mrows, cols)?, n));
                 parts.measurement_names = match &m.measurements {
                     Some(names) if names.len() != mrows => {
                         return Err(err(
@@ -935,28 +935,6 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
         notes: cx.notes,
         attachments: cx.attachments,
     })
-}
-
-fn pad_rows(a: Mat<f64>, n: usize) -> Mat<f64> {
-    if a.nrows() >= n {
-        return a;
-    }
-    Mat::from_fn(
-        n,
-        a.ncols(),
-        |i, j| if i < a.nrows() { a[(i, j)] } else { 0.0 },
-    )
-}
-
-fn pad_cols(a: Mat<f64>, n: usize) -> Mat<f64> {
-    if a.ncols() >= n {
-        return a;
-    }
-    Mat::from_fn(
-        a.nrows(),
-        n,
-        |i, j| if j < a.ncols() { a[(i, j)] } else { 0.0 },
-    )
 }
 
 fn state_list(states: &[StateU]) -> String {
