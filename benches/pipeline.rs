@@ -22,7 +22,9 @@ use std::time::Instant;
 use truthsim::discrete::{DiscreteModel, QdMethod};
 use truthsim::ensemble::{Execution, run_ensemble};
 use truthsim::log::{LogWriter, Status};
-use truthsim::pipeline::{Evidence, Prepared, acceptance_design, write_acceptance, write_ensemble};
+use truthsim::pipeline::{
+    Evidence, Prepared, acceptance_design, ensemble_config, write_acceptance, write_ensemble,
+};
 use truthsim::scenario::Scenario;
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -34,15 +36,7 @@ fn engine(s: &Scenario) -> f64 {
     let t = Instant::now();
     let dm = DiscreteModel::new(&s.model, &s.grid, QdMethod::Exact).expect("discretize");
     let (checkpoints, _, _) = acceptance_design(s);
-    let p_cfg = {
-        let mut c = truthsim::ensemble::EnsembleConfig::new(s.ensemble.runs, s.ensemble.seed);
-        c.record_every = s.record_every;
-        c.checkpoints = checkpoints;
-        c.measurement_every = s.measurement_every;
-        c.keep_runs = s.ensemble.keep_runs;
-        c.execution = Execution::default();
-        c
-    };
+    let p_cfg = ensemble_config(s, &checkpoints, Execution::default());
     let r = run_ensemble(&dm, &s.model, &p_cfg, &mut (), &AtomicBool::new(false)).expect("run");
     std::hint::black_box(r.runs_completed);
     t.elapsed().as_secs_f64()

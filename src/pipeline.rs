@@ -117,14 +117,7 @@ impl Prepared {
 
     /// The engine settings for this scenario: checkpoints, cadences, kept runs.
     pub fn ensemble_config(&self, checkpoints: &[usize], execution: Execution) -> EnsembleConfig {
-        let s = &self.scenario;
-        let mut cfg = EnsembleConfig::new(s.ensemble.runs, s.ensemble.seed);
-        cfg.record_every = s.record_every;
-        cfg.checkpoints = checkpoints.to_vec();
-        cfg.measurement_every = s.measurement_every;
-        cfg.keep_runs = s.ensemble.keep_runs;
-        cfg.execution = execution;
-        cfg
+        ensemble_config(&self.scenario, checkpoints, execution)
     }
 
     /// Runs the ensemble of the simulated side.
@@ -143,6 +136,22 @@ impl Prepared {
     pub fn recorded_steps(&self) -> Vec<usize> {
         recorded_steps(self.scenario.grid.steps(), self.scenario.record_every)
     }
+}
+
+/// The engine settings of a scenario: runs, seed, record cadence, checkpoints, measurement
+/// cadence, kept runs.
+pub fn ensemble_config(
+    s: &Scenario,
+    checkpoints: &[usize],
+    execution: Execution,
+) -> EnsembleConfig {
+    let mut cfg = EnsembleConfig::new(s.ensemble.runs, s.ensemble.seed);
+    cfg.record_every = s.record_every;
+    cfg.checkpoints = checkpoints.to_vec();
+    cfg.measurement_every = s.measurement_every;
+    cfg.keep_runs = s.ensemble.keep_runs;
+    cfg.execution = execution;
+    cfg
 }
 
 /// 0, r, 2r, … and K.
