@@ -23,7 +23,7 @@ use truthsim::discrete::{DiscreteModel, QdMethod};
 use truthsim::ensemble::{Execution, run_ensemble};
 use truthsim::log::{LogWriter, Status};
 use truthsim::pipeline::{
-    Evidence, Prepared, acceptance_design, ensemble_config, write_acceptance, write_ensemble,
+    Evidence, Prepared, acceptance_design, ensemble_config, write_acceptance,
 };
 use truthsim::scenario::Scenario;
 
@@ -50,20 +50,14 @@ fn no_log(s: &Scenario, log_to: Option<&PathBuf>) -> f64 {
         let mut log = LogWriter::create(path, &p.run_config(&checkpoints, &joint)).expect("log");
         log.attach("scenario.toml", p.scenario.source.text.as_bytes())
             .expect("attach");
-        p.write_analytic(&mut log).expect("analytic");
         log
     });
-    let r = p
-        .simulate(
-            &checkpoints,
-            Execution::default(),
-            &mut (),
-            &AtomicBool::new(false),
-        )
-        .expect("run");
-    if let Some(log) = log.as_mut() {
-        write_ensemble(log, &r, p.scenario.record_every).expect("ensemble");
+    let stop = AtomicBool::new(false);
+    let r = match log.as_mut() {
+        Some(log) => p.simulate_logged(log, &checkpoints, Execution::default(), &mut (), &stop),
+        None => p.simulate(&checkpoints, Execution::default(), &mut (), &stop),
     }
+    .expect("run");
     let ev = Evidence::from_result(&r, p.dm.n());
     let input = p.acceptance_input(&ev, &joint, &normality);
     let rep = truthsim::acceptance::evaluate(&input, p.scenario.acceptance.alpha);

@@ -311,14 +311,12 @@ pub fn run(args: RunArgs) -> Outcome {
     for (name, bytes) in &s.source.attachments {
         log.attach(name, bytes)?;
     }
-    prepared.write_analytic(&mut log)?;
 
     let progress = Progress::new(s.ensemble.runs, args.quiet);
     let mut bar = Bar(progress);
-    let result = prepared.simulate(&checkpoints, execution, &mut bar, &STOP);
+    let result = prepared.simulate_logged(&mut log, &checkpoints, execution, &mut bar, &STOP);
     bar.0.finish();
     let result = result?;
-    pipeline::write_ensemble(&mut log, &result, s.record_every)?;
 
     if result.interrupted {
         // Never clobber an existing log with a partial one: write beside it.

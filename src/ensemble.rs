@@ -340,14 +340,27 @@ pub fn run_ensemble(
 ) -> Result<EnsembleResult, Error> {
     let checkpoints = cfg.validate(dm.n_steps())?;
     let rec = cfg.recording(dm.n_steps(), checkpoints, model.h().is_some());
-    let plan = SimPlan::new(dm, model, rec, cfg.seed);
+    let threads = cfg.execution.threads();
+    let pool = match cfg.execution {
+        Execution::Serial => None,
+        Execution::Parallel { .. } => Some(
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .thread_name(|i| format!("truthsim-{i}"))
+                .build()
+                .map_err(|e| Error::io("building the thread pool", std::io::Error::other(e)))?,
+        ),
+    };
+    let plan = match &pool {
+        Some(pool) => pool.install(|| SimPlan::new(dm, model, rec, cfg.seed, true)),
+        None => SimPlan::new(dm, model, rec, cfg.seed, false),
+    };
     let path = chosen_path(cfg);
     let n_blocks = (cfg.runs as usize).div_ceil(REDUCTION_BLOCK_RUNS);
     let mut merger = Merger::new(&plan);
     let mut interrupted = false;
     observer.on_start(cfg.runs);
 
-    let threads = cfg.execution.threads();
     // Block results are recycled (their buffers reused by later blocks), so a long ensemble
     // does not churn the allocator: memory stays flat in N.
     let mut recycled: Option<BlockOut> = None;
@@ -373,11 +386,7 @@ pub fn run_ensemble(
             }
         }
         Execution::Parallel { .. } => {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .thread_name(|i| format!("truthsim-{i}"))
-                .build()
-                .map_err(|e| Error::io("building the thread pool", std::io::Error::other(e)))?;
+            let pool = pool.as_ref().expect("a parallel execution has its pool");
             let window = if cfg.window_blocks > 0 {
                 cfg.window_blocks
             } else {
@@ -509,7 +518,7 @@ pub fn replay_run(
         return Err(InputError::at("ensemble.measurement_every", "must be >= 1, got 0").into());
     }
     let rec = cfg.recording(dm.n_steps(), Vec::new(), model.h().is_some());
-    let plan = SimPlan::new(dm, model, rec, cfg.seed);
+    let plan = SimPlan::new(dm, model, rec, cfg.seed, false);
     let req = BlockRequest {
         first_run: run,
         runs: 1,

@@ -15,7 +15,7 @@ use crate::discrete::{DiscreteModel, QdMethod, Step};
 use crate::ensemble::{EnsembleConfig, EnsembleResult, Execution, Observer, run_ensemble};
 use crate::error::{Error, InputError, NumericalError};
 use crate::linalg::psd_factor;
-use crate::log::{AcceptanceRecord, AcceptanceSummary, LogWriter, RunConfig};
+use crate::log::{AcceptanceRecord, AcceptanceSummary, LogWriter, MomentsAt, RunConfig};
 use crate::propagate::{Analytic, propagate};
 use crate::scenario::{Mutation, Scenario};
 
@@ -130,6 +130,49 @@ impl Prepared {
     ) -> Result<EnsembleResult, Error> {
         let cfg = self.ensemble_config(checkpoints, execution);
         run_ensemble(self.simulated(), &self.scenario.model, &cfg, observer, stop)
+    }
+
+    /// What `truthsim run` does between creating the log and the acceptance tests: runs the
+    /// ensemble while a second thread writes the analytic side into `log` (the analytic moments
+    /// are known before the first run starts, so their encoding and compression overlap the
+    /// simulation instead of adding to it), then writes the ensemble's records.
+    ///
+    /// The log's bytes are those of writing the analytic side first and the ensemble after
+    /// (nothing else writes to `log` meanwhile). An error of either half is returned, the
+    /// analytic writer's first; an interrupted ensemble is still written (its `interrupted`
+    /// flag is set) so that the caller can finish the log as partial.
+    pub fn simulate_logged(
+        &self,
+        log: &mut LogWriter,
+        checkpoints: &[usize],
+        execution: Execution,
+        observer: &mut dyn Observer,
+        stop: &AtomicBool,
+    ) -> Result<EnsembleResult, Error> {
+        let (written, result) = std::thread::scope(|scope| {
+            let writer = std::thread::Builder::new()
+                .name("truthsim-log".into())
+                .spawn_scoped(scope, || self.write_analytic(log));
+            let result = self.simulate(checkpoints, execution, observer, stop);
+            let written = writer.ok().map(|handle| {
+                handle
+                    .join()
+                    .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+            });
+            (written, result)
+        });
+        // No thread to be had: the same work, one after the other.
+        let written = written.unwrap_or_else(|| self.write_analytic(log));
+        written?;
+        let result = result?;
+        // The log's JSON is encoded on as many threads as the engine was given.
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(execution.threads())
+            .thread_name(|i| format!("truthsim-log-{i}"))
+            .build()
+            .map_err(|e| Error::io("building the thread pool", std::io::Error::other(e)))?;
+        pool.install(|| write_ensemble(log, &result, self.scenario.record_every))?;
+        Ok(result)
     }
 
     /// The epochs the moment topics carry: 0, r, 2r, … and K.
@@ -626,9 +669,17 @@ pub fn write_ensemble(
 ) -> Result<(), Error> {
     let record_every = record_every.max(1);
     let last = r.epochs.last().map_or(0, |e| e.step);
-    for e in &r.epochs {
-        log.write_ensemble(e.step as u64, e.count, &e.mean, &e.cov)?;
-    }
+    let epochs: Vec<MomentsAt<'_>> = r
+        .epochs
+        .iter()
+        .map(|e| MomentsAt {
+            step: e.step as u64,
+            runs: e.count,
+            mean: &e.mean,
+            cov: &e.cov,
+        })
+        .collect();
+    log.write_ensemble_all(&epochs)?;
     for e in &r.measurement_epochs {
         log.write_measurement_moments(e.step as u64, e.count, &e.mean, &e.cov)?;
     }

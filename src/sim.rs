@@ -237,6 +237,8 @@ pub(crate) struct SimPlan<'a> {
     pub n: usize,
     pub steps: usize,
     lti: Option<PackedStep>,
+    /// Time-varying models: every step packed once, shared by all blocks (empty when LTI).
+    varying: Vec<PackedStep>,
     x0_mean: Vec<f64>,
     p0: Factor,
     pub meas: Option<MeasPlan>,
@@ -245,11 +247,14 @@ pub(crate) struct SimPlan<'a> {
 }
 
 impl<'a> SimPlan<'a> {
+    /// The plan of an ensemble. With `parallel`, a time-varying model's steps are packed with
+    /// rayon on the ambient pool (the packing is per step, so the result does not depend on it).
     pub(crate) fn new(
         dm: &'a DiscreteModel,
         model: &LinearModel,
         rec: Recording,
         seed: u64,
+        parallel: bool,
     ) -> Self {
         let n = dm.n();
         assert_eq!(
@@ -262,6 +267,19 @@ impl<'a> SimPlan<'a> {
             p.fill_from(dm.step(0));
             p
         });
+        let pack = |k: usize| {
+            let mut p = PackedStep::default();
+            p.fill_from(dm.step(k));
+            p
+        };
+        let varying: Vec<PackedStep> = match (lti.is_some(), parallel) {
+            (true, _) => Vec::new(),
+            (false, true) => {
+                use rayon::prelude::*;
+                (0..dm.n_steps()).into_par_iter().map(pack).collect()
+            }
+            (false, false) => (0..dm.n_steps()).map(pack).collect(),
+        };
         let meas = match (model.h(), model.r()) {
             (Some(h), Some(r)) => {
                 assert_eq!(h.ncols(), n);
@@ -280,6 +298,7 @@ impl<'a> SimPlan<'a> {
             n,
             steps: dm.n_steps(),
             lti,
+            varying,
             x0_mean: model.x0_mean().to_vec(),
             p0: Factor::of(&psd_factor(model.p0())),
             meas,
@@ -701,11 +720,6 @@ fn simulate_block_generic(
     );
     w.observe(0);
 
-    let mut packed: Vec<PackedStep> = if plan.lti.is_some() {
-        Vec::new()
-    } else {
-        (0..batch).map(|_| PackedStep::default()).collect()
-    };
     let mut offsets = vec![0usize; batch];
     let k_end = plan.steps;
     let mut k = 0usize;
@@ -724,10 +738,7 @@ fn simulate_block_generic(
         for s in 0..count {
             let dim = match &plan.lti {
                 Some(p) => p.factor.dim,
-                None => {
-                    packed[s].fill_from(plan.dm.step(k + s));
-                    packed[s].factor.dim
-                }
+                None => plan.varying[k + s].factor.dim,
             };
             offsets[s] = total;
             total += dim;
@@ -736,7 +747,7 @@ fn simulate_block_generic(
         for s in 0..count {
             let step = match &plan.lti {
                 Some(p) => p,
-                None => &packed[s],
+                None => &plan.varying[k],
             };
             let zs = &z[offsets[s] * stride..];
             affine(

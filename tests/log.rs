@@ -7,7 +7,8 @@ use serde_json::Value;
 use truthsim::error::Error;
 use truthsim::log::schema;
 use truthsim::log::{
-    AcceptanceRecord, AcceptanceSummary, LogOptions, LogWriter, RunConfig, RunLog, Status,
+    AcceptanceRecord, AcceptanceSummary, LogOptions, LogWriter, MomentsAt, RunConfig, RunLog,
+    Status,
 };
 
 // ---------------------------------------------------------------------------------------------
@@ -1088,4 +1089,105 @@ fn write_cost() {
             log.ensemble.len()
         );
     }
+}
+
+type Epoch = (u64, u64, Vec<f64>, Vec<f64>);
+
+fn view(v: &[Epoch]) -> Vec<MomentsAt<'_>> {
+    v.iter()
+        .map(|(step, runs, mean, cov)| MomentsAt {
+            step: *step,
+            runs: *runs,
+            mean,
+            cov,
+        })
+        .collect()
+}
+
+/// The batch writers encode in parallel but must give the bytes of one-by-one writing, and
+/// report the first bad record in order whatever thread finds one first.
+#[test]
+fn batch_writers_match_one_by_one_writing() {
+    let steps = 5000u64; // ≫ the writers' 256-message pieces and 4096-message windows
+    let cfg = RunConfig {
+        steps,
+        checkpoints: vec![steps],
+        joint_checkpoints: Vec::new(),
+        keep_runs: 0,
+        measurements: Vec::new(),
+        measurement_every: 0,
+        ..config()
+    };
+    let n = 3;
+    let epoch = |k: u64| {
+        let x = k as f64;
+        let mean: Vec<f64> = (0..n).map(|i| (x * 0.37 + i as f64).sin()).collect();
+        let mut cov = vec![0.0; n * n];
+        for i in 0..n {
+            for j in 0..n {
+                cov[i * n + j] = if i == j {
+                    1.0 + x / 7.0
+                } else {
+                    0.1 / (1.0 + x)
+                };
+            }
+        }
+        (mean, cov)
+    };
+    let data: Vec<(Vec<f64>, Vec<f64>)> = (0..=steps).map(epoch).collect();
+    let at = |data: &[(Vec<f64>, Vec<f64>)], runs: u64| -> Vec<(u64, u64, Vec<f64>, Vec<f64>)> {
+        data.iter()
+            .enumerate()
+            .map(|(k, (m, c))| (k as u64, runs, m.clone(), c.clone()))
+            .collect()
+    };
+    let dir = tmp("batch");
+    let one_by_one = dir.join("one.mcap");
+    let mut w = LogWriter::create(&one_by_one, &cfg).unwrap();
+    for (k, (m, c)) in data.iter().enumerate() {
+        w.write_analytic(k as u64, m, c).unwrap();
+    }
+    for (k, (m, c)) in data.iter().enumerate() {
+        w.write_ensemble(k as u64, 1000, m, c).unwrap();
+    }
+    w.finish(Status::Complete, 1000).unwrap();
+
+    let batch = dir.join("batch.mcap");
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(3)
+        .build()
+        .unwrap();
+    let (analytic, ensemble) = (at(&data, 0), at(&data, 1000));
+    pool.install(|| {
+        let mut w = LogWriter::create(&batch, &cfg).unwrap();
+        w.write_analytic_all(&view(&analytic)).unwrap();
+        w.write_ensemble_all(&view(&ensemble)).unwrap();
+        w.finish(Status::Complete, 1000).unwrap();
+    });
+    assert!(
+        std::fs::read(&one_by_one).unwrap() == std::fs::read(&batch).unwrap(),
+        "batch writing changed the log's bytes"
+    );
+
+    // Two bad records far apart: the error names the first one, in any pool.
+    let mut bad = ensemble.clone();
+    bad[3900].2[1] = f64::NAN; // same 4096-message window, a later piece
+    bad[3100].3[4] = -1.0;
+    for threads in [1, 4] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        let msg = pool.install(|| {
+            let mut w = LogWriter::create(dir.join("bad.mcap"), &cfg).unwrap();
+            let e = w.write_ensemble_all(&view(&bad)).unwrap_err();
+            drop(w);
+            e.to_string()
+        });
+        assert!(
+            msg.contains("step 3100") && msg.contains("cov[1][1]"),
+            "{threads} threads: {msg}"
+        );
+    }
+    assert!(!dir.join("bad.mcap").exists(), "a failed writer left a log");
 }

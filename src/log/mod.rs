@@ -24,7 +24,7 @@ pub use metadata::{AcceptanceSummary, FORMAT, RunConfig, Status};
 pub use reader::{
     AttachmentData, CheckpointSample, JointMoments, KeptRun, Moments, RunLog, RunState, TopicInfo,
 };
-pub use writer::{LogOptions, LogWriter};
+pub use writer::{LogOptions, LogWriter, MomentsAt};
 
 /// One acceptance-test result, as logged on `/acceptance/results` (SPEC §3.3).
 ///

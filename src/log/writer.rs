@@ -50,9 +50,9 @@ pub struct LogOptions {
 impl Default for LogOptions {
     fn default() -> Self {
         LogOptions {
-            compression_threads: 1,
+            compression_threads: 2,
             compression_level: 1,
-            chunk_size: 1 << 20,
+            chunk_size: 8 << 20,
         }
     }
 }
@@ -219,6 +219,82 @@ fn media_type(name: &str) -> &'static str {
     }
 }
 
+/// One epoch of a moments topic, for the batch writers
+/// ([`LogWriter::write_ensemble_all`], [`LogWriter::write_analytic_all`]).
+#[derive(Debug, Clone, Copy)]
+pub struct MomentsAt<'a> {
+    pub step: u64,
+    /// 0 for the analytic side.
+    pub runs: u64,
+    /// dim entries.
+    pub mean: &'a [f64],
+    /// dim·dim entries, row-major.
+    pub cov: &'a [f64],
+}
+
+/// Checks one moments record and encodes it as JSON into `json` (`std` is scratch).
+fn encode_moments(
+    config: &RunConfig,
+    which: Fixed,
+    dim: usize,
+    at: &MomentsAt<'_>,
+    std: &mut Vec<f64>,
+    json: &mut Vec<u8>,
+) -> Result<()> {
+    let MomentsAt {
+        step,
+        runs,
+        mean,
+        cov,
+    } = *at;
+    let topic = which.topic();
+    assert_eq!(
+        mean.len(),
+        dim,
+        "{topic}: mean has {} entries, expected {dim}",
+        mean.len()
+    );
+    assert_eq!(
+        cov.len(),
+        dim * dim,
+        "{topic}: cov has {} entries, expected {}",
+        cov.len(),
+        dim * dim
+    );
+    assert!(
+        which == Fixed::Analytic || runs >= 2,
+        "{topic}: a sample covariance needs at least 2 runs, got {runs}"
+    );
+    assert!(
+        step <= config.steps,
+        "step {step} is beyond the last step {} of the run",
+        config.steps
+    );
+    let context = || format!("log {topic} at step {step}");
+    finite(mean, "mean", context)?;
+    finite(cov, "cov", context)?;
+    if let Some(i) = (0..dim).find(|&i| cov[i * dim + i] < 0.0) {
+        let var = f64_text(cov[i * dim + i]);
+        return Err(NumericalError::new(
+            context(),
+            format!("variance cov[{i}][{i}] = {var} is negative"),
+        )
+        .into());
+    }
+    std.clear();
+    std.extend((0..dim).map(|i| cov[i * dim + i].sqrt()));
+    let msg = MomentsMsg {
+        t: config.time(step),
+        step,
+        runs,
+        mean,
+        std,
+        cov,
+    };
+    to_json(json, &msg);
+    Ok(())
+}
+
 impl LogWriter {
     /// Starts a log that [`finish`](Self::finish) will put at `final_path`, with default
     /// [`LogOptions`]. Writes `truthsim.run_config` first.
@@ -367,6 +443,14 @@ impl LogWriter {
 
     /// Writes `self.json` as the next message of `channel` at `step`.
     fn emit(&mut self, channel: &mut Channel, step: u64) -> Result<()> {
+        let json = std::mem::take(&mut self.json);
+        let r = self.emit_bytes(channel, step, &json);
+        self.json = json;
+        r
+    }
+
+    /// Writes `data` as the next message of `channel` at `step`.
+    fn emit_bytes(&mut self, channel: &mut Channel, step: u64, data: &[u8]) -> Result<()> {
         let log_time = self.log_time(step);
         let header = MessageHeader {
             channel_id: channel.id,
@@ -379,7 +463,7 @@ impl LogWriter {
             .mcap
             .as_mut()
             .expect("the mcap writer lives until finish");
-        match mcap.write_to_known_channel(&header, &self.json) {
+        match mcap.write_to_known_channel(&header, data) {
             Ok(()) => Ok(()),
             Err(e) => Err(self.err("writing a message to", e)),
         }
@@ -405,47 +489,66 @@ impl LogWriter {
         mean: &[f64],
         cov: &[f64],
     ) -> Result<()> {
-        let topic = which.topic();
-        assert_eq!(
-            mean.len(),
-            dim,
-            "{topic}: mean has {} entries, expected {dim}",
-            mean.len()
-        );
-        assert_eq!(
-            cov.len(),
-            dim * dim,
-            "{topic}: cov has {} entries, expected {}",
-            cov.len(),
-            dim * dim
-        );
-        assert!(
-            which == Fixed::Analytic || runs >= 2,
-            "{topic}: a sample covariance needs at least 2 runs, got {runs}"
-        );
-        let context = || format!("log {topic} at step {step}");
-        finite(mean, "mean", context)?;
-        finite(cov, "cov", context)?;
-        if let Some(i) = (0..dim).find(|&i| cov[i * dim + i] < 0.0) {
-            let var = f64_text(cov[i * dim + i]);
-            return Err(NumericalError::new(
-                context(),
-                format!("variance cov[{i}][{i}] = {var} is negative"),
-            )
-            .into());
-        }
-        self.std.clear();
-        self.std.extend((0..dim).map(|i| cov[i * dim + i].sqrt()));
-        let msg = MomentsMsg {
-            t: self.config.time(step),
+        let at = MomentsAt {
             step,
             runs,
             mean,
-            std: &self.std,
             cov,
         };
-        to_json(&mut self.json, &msg);
+        encode_moments(&self.config, which, dim, &at, &mut self.std, &mut self.json)?;
         self.emit_fixed(which, step)
+    }
+
+    /// Many moments messages on one fixed topic, in order: the same bytes as writing them one
+    /// by one, but the JSON is encoded on the ambient rayon pool (a window of messages at a
+    /// time, so memory stays bounded), and the first invalid record in order is the error.
+    fn moments_all(&mut self, which: Fixed, dim: usize, epochs: &[MomentsAt<'_>]) -> Result<()> {
+        use rayon::prelude::*;
+        /// Messages per parallel piece, and pieces per window.
+        const PIECE: usize = 256;
+        const WINDOW: usize = 16 * PIECE;
+        for window in epochs.chunks(WINDOW) {
+            let config = &self.config;
+            let pieces: Vec<Result<(Vec<u8>, Vec<usize>)>> = window
+                .par_chunks(PIECE)
+                .map(|piece| {
+                    let (mut json, mut std) = (Vec::new(), Vec::new());
+                    let mut bytes = Vec::new();
+                    let mut ends = Vec::with_capacity(piece.len());
+                    for at in piece {
+                        encode_moments(config, which, dim, at, &mut std, &mut json)?;
+                        bytes.extend_from_slice(&json);
+                        ends.push(bytes.len());
+                    }
+                    Ok((bytes, ends))
+                })
+                .collect();
+            let mut channel = match self.fixed[which as usize] {
+                Some(c) => c,
+                None => self.add_channel(which.topic())?,
+            };
+            let mut r = Ok(());
+            'pieces: for (piece, ats) in pieces.into_iter().zip(window.chunks(PIECE)) {
+                let (bytes, ends) = match piece {
+                    Ok(p) => p,
+                    Err(e) => {
+                        r = Err(e);
+                        break;
+                    }
+                };
+                let mut start = 0;
+                for (&end, at) in ends.iter().zip(ats) {
+                    r = self.emit_bytes(&mut channel, at.step, &bytes[start..end]);
+                    if r.is_err() {
+                        break 'pieces;
+                    }
+                    start = end;
+                }
+            }
+            self.fixed[which as usize] = Some(channel);
+            r?;
+        }
+        Ok(())
     }
 
     /// `/analytic/moments` at `step`: the propagated mean μ_k (n) and covariance P_k (n·n,
@@ -465,6 +568,20 @@ impl LogWriter {
     ) -> Result<()> {
         let n = self.config.n();
         self.moments(Fixed::Ensemble, n, step, runs, mean, cov)
+    }
+
+    /// [`write_analytic`](Self::write_analytic) for many epochs in order (the same bytes),
+    /// encoded in parallel.
+    pub fn write_analytic_all(&mut self, epochs: &[MomentsAt<'_>]) -> Result<()> {
+        let n = self.config.n();
+        self.moments_all(Fixed::Analytic, n, epochs)
+    }
+
+    /// [`write_ensemble`](Self::write_ensemble) for many epochs in order (the same bytes),
+    /// encoded in parallel.
+    pub fn write_ensemble_all(&mut self, epochs: &[MomentsAt<'_>]) -> Result<()> {
+        let n = self.config.n();
+        self.moments_all(Fixed::Ensemble, n, epochs)
     }
 
     /// `/measurements/moments` at `step`: sample mean (m) and covariance (m·m) of y over `runs`.
