@@ -37,13 +37,15 @@ use crate::error::{Error, InputError, NumericalError, Result};
 /// Tuning of the writer; none of it changes what a reader gets back.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LogOptions {
-    /// zstd worker threads. The mcap crate defaults to one per physical core, which competes with
-    /// the engine's rayon pool; 1 (the default) compresses on one worker thread beside the caller.
-    /// 0 compresses on the calling thread.
+    /// zstd worker threads. The mcap crate defaults to one per physical core; the default here is
+    /// 2: with 8 MiB chunks zstd splits a chunk into a few jobs, so two workers compress while
+    /// the caller keeps encoding (with 1 MiB chunks and one worker, measured, compression did
+    /// not overlap encoding at all). 0 compresses on the calling thread.
     pub compression_threads: u32,
     /// zstd level (0 = zstd's default, 3). Level 1 is about as small for these logs and faster.
     pub compression_level: u32,
-    /// Target uncompressed chunk size in bytes: what the writer buffers before compressing.
+    /// Target uncompressed chunk size in bytes: what the writer buffers before compressing
+    /// (default 8 MiB; readers such as Foxglove load a chunk at a time).
     pub chunk_size: u64,
 }
 
