@@ -97,6 +97,21 @@ pub struct EnsembleConfig {
     /// Instruction-set copy of the kernel (None = the fastest this CPU has). Results are the
     /// same for every path; this exists for equivalence tests and benches.
     pub simd: Option<SimdPath>,
+    /// Shape of the process-noise draws (the initial state and the measurement noise are
+    /// always Gaussian). Anything but the default simulates a deliberately wrong model.
+    pub process_noise: ProcessNoise,
+}
+
+/// Shape of the unit process-noise draws u in w_k = L_k u.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ProcessNoise {
+    /// u ~ N(0, I): the model.
+    #[default]
+    Gaussian,
+    /// u_i = √3 erf(z_i/√2) with z the run's normals: uniform on [−√3, √3], unit variance, the
+    /// same streams and the same number of draws as [`Gaussian`](Self::Gaussian). A must-fail
+    /// mutant for the normality test (its covariance is exactly right).
+    Uniform,
 }
 
 impl EnsembleConfig {
@@ -114,6 +129,7 @@ impl EnsembleConfig {
             execution: Execution::default(),
             window_blocks: 0,
             simd: None,
+            process_noise: ProcessNoise::Gaussian,
         }
     }
 
@@ -352,8 +368,10 @@ pub fn run_ensemble(
         ),
     };
     let plan = match &pool {
-        Some(pool) => pool.install(|| SimPlan::new(dm, model, rec, cfg.seed, true)),
-        None => SimPlan::new(dm, model, rec, cfg.seed, false),
+        Some(pool) => {
+            pool.install(|| SimPlan::new(dm, model, rec, cfg.seed, cfg.process_noise, true))
+        }
+        None => SimPlan::new(dm, model, rec, cfg.seed, cfg.process_noise, false),
     };
     let path = chosen_path(cfg);
     let n_blocks = (cfg.runs as usize).div_ceil(REDUCTION_BLOCK_RUNS);
@@ -518,7 +536,7 @@ pub fn replay_run(
         return Err(InputError::at("ensemble.measurement_every", "must be >= 1, got 0").into());
     }
     let rec = cfg.recording(dm.n_steps(), Vec::new(), model.h().is_some());
-    let plan = SimPlan::new(dm, model, rec, cfg.seed, false);
+    let plan = SimPlan::new(dm, model, rec, cfg.seed, cfg.process_noise, false);
     let req = BlockRequest {
         first_run: run,
         runs: 1,

@@ -12,12 +12,14 @@ use faer::Mat;
 
 use crate::acceptance::AcceptanceReport;
 use crate::discrete::{DiscreteModel, QdMethod, Step};
-use crate::ensemble::{EnsembleConfig, EnsembleResult, Execution, Observer, run_ensemble};
+use crate::ensemble::{
+    EnsembleConfig, EnsembleResult, Execution, Observer, ProcessNoise, run_ensemble,
+};
 use crate::error::{Error, InputError, NumericalError};
 use crate::linalg::psd_factor;
 use crate::log::{AcceptanceRecord, AcceptanceSummary, LogWriter, MomentsAt, RunConfig};
 use crate::propagate::{Analytic, propagate};
-use crate::scenario::{Mutation, Scenario};
+use crate::scenario::{Mutation, NoiseDistribution, Scenario};
 
 /// Command-line values that override the scenario file (`None` keeps the file's value).
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -84,22 +86,10 @@ pub struct Prepared {
 impl Prepared {
     /// Discretizes (exactly), propagates, and builds the mutated simulated side if any.
     pub fn new(scenario: Scenario) -> Result<Prepared, Error> {
-        if let Some(m) = &scenario.mutation
-            && m.distribution != crate::scenario::NoiseDistribution::Normal
-        {
-            // Parsed so files can name it, but the engine draws normals only: refusing is
-            // better than silently simulating the correct model.
-            return Err(InputError::at(
-                "mutation.distribution",
-                "only \"normal\" is implemented by the engine (a non-Gaussian noise mutation is not available yet)",
-            )
-            .in_file(&scenario.source.origin)
-            .into());
-        }
         let dm = DiscreteModel::new(&scenario.model, &scenario.grid, QdMethod::Exact)?;
         let analytic = propagate(&scenario.model, &scenario.grid, &dm);
         let dm_sim = match &scenario.mutation {
-            Some(m) if !m.is_identity() => Some(mutated(&scenario, &dm, m)?),
+            Some(m) if m.changes_discretization() => Some(mutated(&scenario, &dm, m)?),
             _ => None,
         };
         Ok(Prepared {
@@ -194,6 +184,10 @@ pub fn ensemble_config(
     cfg.measurement_every = s.measurement_every;
     cfg.keep_runs = s.ensemble.keep_runs;
     cfg.execution = execution;
+    cfg.process_noise = match s.mutation.as_ref().map(|m| m.distribution) {
+        Some(NoiseDistribution::Uniform) => ProcessNoise::Uniform,
+        Some(NoiseDistribution::Normal) | None => ProcessNoise::Gaussian,
+    };
     cfg
 }
 

@@ -40,10 +40,15 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use faer::Mat;
+use statrs::function::erf::erf;
 
 use crate::discrete::{DiscreteModel, Step};
+use crate::ensemble::ProcessNoise;
 use crate::model::LinearModel;
 use crate::normal::{LANES, LaneNormals, SimdPath, multiversion};
+
+/// √3: the half-width of the unit-variance uniform distribution.
+const SQRT_3: f64 = 1.732_050_807_568_877_2;
 use crate::seed::{Purpose, StreamId};
 use crate::stats::{SUM_LANES, block_moments};
 
@@ -244,6 +249,8 @@ pub(crate) struct SimPlan<'a> {
     pub meas: Option<MeasPlan>,
     pub rec: Recording,
     pub seed: u64,
+    /// Process-noise draws turned uniform (a must-fail mutant), see [`ProcessNoise`].
+    uniform_process: bool,
 }
 
 impl<'a> SimPlan<'a> {
@@ -254,6 +261,7 @@ impl<'a> SimPlan<'a> {
         model: &LinearModel,
         rec: Recording,
         seed: u64,
+        process_noise: ProcessNoise,
         parallel: bool,
     ) -> Self {
         let n = dm.n();
@@ -304,6 +312,7 @@ impl<'a> SimPlan<'a> {
             meas,
             rec,
             seed,
+            uniform_process: process_noise == ProcessNoise::Uniform,
         }
     }
 
@@ -744,6 +753,12 @@ fn simulate_block_generic(
             total += dim;
         }
         proc.fill_inline(path, total, &mut z);
+        if plan.uniform_process {
+            // Probability integral transform of each normal: exactly uniform, unit variance.
+            for v in &mut z[..total * stride] {
+                *v = SQRT_3 * erf(*v * std::f64::consts::FRAC_1_SQRT_2);
+            }
+        }
         for s in 0..count {
             let step = match &plan.lti {
                 Some(p) => p,

@@ -8,7 +8,7 @@ use statrs::distribution::{ChiSquared, ContinuousCDF, Normal};
 
 use truthsim::discrete::{DiscreteModel, DiscretizationReport, QdMethod, Step};
 use truthsim::ensemble::{
-    EnsembleConfig, EnsembleResult, Execution, Observer, replay_run, run_ensemble,
+    EnsembleConfig, EnsembleResult, Execution, Observer, ProcessNoise, replay_run, run_ensemble,
 };
 use truthsim::model::{LinearModel, ModelParts, StateInfo};
 use truthsim::normal::{
@@ -966,4 +966,76 @@ fn known_input_moves_the_mean_only() {
             assert!((xa - xb - (m - 1.0)).abs() < 1e-12);
         }
     }
+}
+
+/// The uniform process-noise mutant (M5): the increments of a random walk from x(0) = 0 are
+/// √Qd·u with u uniform on [−√3, √3] — inside the bound, variance Qd, uniform by KS at
+/// α = 1e-3 and not normal by KS — the Gaussian draws' streams are the ones transformed
+/// (one uniform per normal, so x_k's Gaussian twin is the same quantile), and replay and the
+/// thread count give the same bits.
+#[test]
+fn uniform_process_noise_mutant_is_uniform_with_the_right_variance() {
+    let (model, dm) = gauss_markov(1e-12, 1.0, 0.0, 0.01, 3);
+    let qd = dm.step(0).qd[(0, 0)];
+    let runs = 4000u64;
+    let mut cfg = EnsembleConfig::new(runs, 77);
+    cfg.keep_runs = runs as usize;
+    cfg.process_noise = ProcessNoise::Uniform;
+    let res = run(&dm, &model, &cfg);
+    let mut gauss = cfg.clone();
+    gauss.process_noise = ProcessNoise::Gaussian;
+    let g = run(&dm, &model, &gauss);
+    let bound = 3f64.sqrt() * qd.sqrt();
+    let mut u: Vec<f64> = Vec::new();
+    for (kept, twin) in res.kept.iter().zip(&g.kept) {
+        let (x1, z1) = (kept.x[1], twin.x[1]);
+        assert!(x1.abs() <= bound, "x1 = {x1} beyond ±√(3 Qd)");
+        // Same quantile of the same normal draw: the transform is monotone.
+        let want = 3f64.sqrt() * statrs::function::erf::erf(z1 / qd.sqrt() / 2f64.sqrt());
+        assert!((x1 / qd.sqrt() - want).abs() <= 1e-12, "{x1} vs {want}");
+        u.push(x1 / bound);
+    }
+    // Variance: N s0²/Qd ~ χ²_N under H0 for a unit-variance noise (not only for Gaussian noise
+    // at this N: the uniform's kurtosis widens the band by a factor ≈ 0.63, so the test is
+    // conservative). Two-sided at α = 1e-3.
+    let s0: f64 = res.kept.iter().map(|k| k.x[1] * k.x[1]).sum::<f64>();
+    let chi = ChiSquared::new(runs as f64).unwrap();
+    let p = chi.cdf(s0 / qd);
+    assert!(p > 5e-4 && p < 1.0 - 5e-4, "variance: p = {p}");
+    // KS against U(−1, 1).
+    u.sort_by(f64::total_cmp);
+    let n = u.len() as f64;
+    let d = u
+        .iter()
+        .enumerate()
+        .map(|(i, &v)| {
+            let f = 0.5 * (v + 1.0);
+            (f - i as f64 / n).abs().max(((i + 1) as f64 / n - f).abs())
+        })
+        .fold(0.0, f64::max);
+    // Kolmogorov's 1e-3 critical value 1.949/√N.
+    assert!(d < 1.949 / n.sqrt(), "KS vs uniform: D = {d}");
+    // And far from Gaussian: KS against N(0, 1/3) (the same variance).
+    let normal = Normal::new(0.0, (1.0f64 / 3.0).sqrt()).unwrap();
+    let dn = u
+        .iter()
+        .enumerate()
+        .map(|(i, &v)| {
+            let f = normal.cdf(v);
+            (f - i as f64 / n).abs().max(((i + 1) as f64 / n - f).abs())
+        })
+        .fold(0.0, f64::max);
+    assert!(
+        dn > 1.949 / n.sqrt(),
+        "uniform draws look Gaussian: D = {dn}"
+    );
+    for i in [0u64, 255, 256, 3999] {
+        assert_eq!(
+            replay_run(&dm, &model, &cfg, i).unwrap(),
+            res.kept[i as usize]
+        );
+    }
+    let mut serial = cfg.clone();
+    serial.execution = Execution::Serial;
+    assert_eq!(run(&dm, &model, &serial).epochs, res.epochs);
 }

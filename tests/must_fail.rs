@@ -24,6 +24,7 @@ pub const VARIANTS: &[(&str, &str, u64)] = &[
     ("ex4_17_qd_x1.1", "ex4_17_rw_bias", 20_000),
     ("gauss_markov_beta_x1.1", "gauss_markov_stationary", 10_000),
     ("random_walk_noise_per_sample", "random_walk", 1000),
+    ("random_walk_uniform_noise", "random_walk", 10_000),
 ];
 
 pub fn variant_path(stem: &str) -> PathBuf {
@@ -234,6 +235,7 @@ variant_tests! {
     ex4_17_qd_x1_1_is_rejected => 2,
     gauss_markov_beta_x1_1_is_rejected => 3,
     random_walk_noise_per_sample_is_rejected => 4,
+    random_walk_uniform_noise_is_rejected => 5,
 }
 
 #[test]

@@ -93,11 +93,15 @@ pub struct Mutation {
 impl Mutation {
     /// True when the mutation would change nothing.
     pub fn is_identity(&self) -> bool {
-        matches!(self.qd_method, None | Some(QdMethod::Exact))
+        !self.changes_discretization() && self.distribution == NoiseDistribution::Normal
+    }
+
+    /// Whether the simulated side needs its own Φ/Qd/L (anything but the noise distribution).
+    pub fn changes_discretization(&self) -> bool {
+        !(matches!(self.qd_method, None | Some(QdMethod::Exact))
             && self.qd_scale == 1.0
             && !self.qd_diagonal
-            && !self.noise_per_sample
-            && self.distribution == NoiseDistribution::Normal
+            && !self.noise_per_sample)
     }
 }
 
