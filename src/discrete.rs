@@ -2,7 +2,10 @@
 //!
 //! Owns Φ_k, Qd_k, the sampling factor L_k (L Lᵀ = Qd_k) and the known-input increment Γ_k u_k
 //! for every step, computed once and shared by the analytic propagator and the simulator, so both
-//! use the *same* matrices. No sampling, no threads, no I/O here.
+//! use the *same* matrices. No sampling and no I/O here. The steps of a time-varying model are
+//! independent and are computed in parallel on the ambient rayon pool (the caller's pool when it
+//! `install`s one); they are merged in step order, so the result is bit for bit that of a serial
+//! loop, whatever the number of threads.
 //!
 //! # Algorithm
 //! Per step of length T (or per sub-step h = T/m of a time-varying model, F held at the left
@@ -21,6 +24,7 @@
 //! - L_k = [`psd_factor`](crate::linalg::psd_factor)(Qd_k).
 
 use faer::{Mat, MatRef};
+use rayon::prelude::*;
 
 use crate::error::NumericalError;
 use crate::linalg::{Dense, balance, expm_dense, psd_factor_dense};
@@ -685,6 +689,13 @@ fn factor_of(
     }
 }
 
+/// One time-varying step: its matrices, the exact paths it used (distinct, in order of use) and
+/// the note its factor produced, if any.
+type StepResult = Result<(Step, Vec<ExactPath>, Option<String>), NumericalError>;
+
+/// Fewest steps a rayon task of the time-varying discretization takes (a step costs a few µs).
+const PAR_MIN_STEPS: usize = 64;
+
 fn discretize(
     model: &LinearModel,
     grid: &TimeGrid,
@@ -724,33 +735,57 @@ fn discretize(
         push_path(&mut paths, p.path);
         vec![finish(p.phi, p.qd, 0, &mut notes)?]
     } else {
-        let mut steps = Vec::with_capacity(n_steps);
-        let mut f = f0.clone();
-        let mut tmp = Dense::zeros(n, n);
-        for k in 0..n_steps {
+        // Every step depends only on k: compute them in parallel on the ambient rayon pool, then
+        // merge in step order, so the paths (in order of first use), the first note and the first
+        // error (smallest k) are those of the serial loop over k.
+        let one_step = |f: &mut Dense, tmp: &mut Dense, k: usize| -> StepResult {
             let tk = grid.time(k);
-            let mut phi = Dense::identity(n);
-            let mut qd = Dense::zeros(n, n);
+            let mut local_paths = Vec::new();
+            let mut local_notes = Vec::new();
+            let mut chain: Option<(Dense, Dense)> = None;
             for i in 0..m {
-                fill_f(model, &f0, tk + (i as f64 + offset) * h, &mut f);
-                let p = piece(&f, &w, h, method);
-                check_finite(k, "Φ", &p.phi, h, &f)?;
-                check_finite(k, "Qd", &p.qd, h, &f)?;
-                push_path(&mut paths, p.path);
-                if i == 0 {
-                    phi = p.phi;
-                    qd = p.qd;
-                } else {
-                    Dense::matmul_into(&mut tmp, &p.phi, &phi);
-                    std::mem::swap(&mut phi, &mut tmp);
-                    let mut next = Dense::sandwich(&p.phi, &qd);
-                    next.axpy(1.0, &p.qd);
-                    qd = next;
-                }
+                fill_f(model, &f0, tk + (i as f64 + offset) * h, f);
+                let p = piece(f, &w, h, method);
+                check_finite(k, "Φ", &p.phi, h, f)?;
+                check_finite(k, "Qd", &p.qd, h, f)?;
+                push_path(&mut local_paths, p.path);
+                chain = Some(match chain {
+                    None => (p.phi, p.qd),
+                    Some((mut phi, qd)) => {
+                        Dense::matmul_into(tmp, &p.phi, &phi);
+                        std::mem::swap(&mut phi, tmp);
+                        let mut next = Dense::sandwich(&p.phi, &qd);
+                        next.axpy(1.0, &p.qd);
+                        (phi, next)
+                    }
+                });
             }
-            check_finite(k, "Φ", &phi, dt, &f)?;
-            check_finite(k, "Qd", &qd, dt, &f)?;
-            steps.push(finish(phi, qd, k, &mut notes)?);
+            let (phi, qd) = chain.unwrap_or_else(|| (Dense::identity(n), Dense::zeros(n, n)));
+            check_finite(k, "Φ", &phi, dt, f)?;
+            check_finite(k, "Qd", &qd, dt, f)?;
+            let step = finish(phi, qd, k, &mut local_notes)?;
+            Ok((step, local_paths, local_notes.pop()))
+        };
+        let results: Vec<StepResult> = (0..n_steps)
+            .into_par_iter()
+            .with_min_len(PAR_MIN_STEPS)
+            .map_init(
+                || (f0.clone(), Dense::zeros(n, n)),
+                |(f, tmp), k| one_step(f, tmp, k),
+            )
+            .collect();
+        let mut steps = Vec::with_capacity(n_steps);
+        for r in results {
+            let (step, local_paths, note) = r?;
+            for p in local_paths {
+                push_path(&mut paths, Some(p));
+            }
+            if notes.is_empty()
+                && let Some(note) = note
+            {
+                notes.push(note);
+            }
+            steps.push(step);
         }
         steps
     };

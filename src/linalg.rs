@@ -82,6 +82,18 @@ impl Dense {
         Dense::from_fn(a.nrows(), a.ncols(), |i, j| a[(i, j)])
     }
 
+    /// self ← a (same shape), entry by entry, without allocating.
+    pub(crate) fn copy_from_mat(&mut self, a: MatRef<'_, f64>) {
+        assert!(a.nrows() == self.rows && a.ncols() == self.cols);
+        let cols = self.cols;
+        for j in 0..cols {
+            let col = a.col(j);
+            for (i, &v) in col.iter().enumerate() {
+                self.data[i * cols + j] = v;
+            }
+        }
+    }
+
     pub(crate) fn to_mat(&self) -> Mat<f64> {
         Mat::from_fn(self.rows, self.cols, |i, j| self.data[i * self.cols + j])
     }
@@ -218,11 +230,18 @@ impl Dense {
 
     /// A X Aᵀ for symmetric X, returned exactly symmetric.
     pub(crate) fn sandwich(a: &Dense, x: &Dense) -> Dense {
-        let ax = Dense::matmul(a, x);
+        let mut ax = Dense::zeros(a.rows, x.cols);
         let mut out = Dense::zeros(a.rows, a.rows);
-        Dense::matmul_bt_into(&mut out, &ax, a);
-        out.symmetrize();
+        Dense::sandwich_into(&mut out, &mut ax, a, x);
         out
+    }
+
+    /// out ← A X Aᵀ (exactly symmetric) with `ax` (rows of A × cols of X) as scratch: the same
+    /// operations as [`Dense::sandwich`], without allocating.
+    pub(crate) fn sandwich_into(out: &mut Dense, ax: &mut Dense, a: &Dense, x: &Dense) {
+        Dense::matmul_into(ax, a, x);
+        Dense::matmul_bt_into(out, ax, a);
+        out.symmetrize();
     }
 
     /// Solves a·x = b in place of b by Gaussian elimination with partial pivoting.

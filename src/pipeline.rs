@@ -352,30 +352,26 @@ impl Prepared {
                 let d = steps.len() * n;
                 let mut a_mean = vec![0.0; d];
                 let mut a_cov = vec![0.0; d * d];
+                // Every block Φ(k_b, k_a) P_{k_a}, a ≤ b, from one walk over the steps.
+                let cross = crate::propagate::joint_cross_covariances(&self.dm, &steps, |k| {
+                    self.analytic.cov[k].as_ref()
+                });
                 for (bi, &ki) in steps.iter().enumerate() {
                     a_mean[bi * n..(bi + 1) * n].copy_from_slice(&self.analytic.mean[ki]);
                     for (bj, &kj) in steps.iter().enumerate() {
                         // Cov(x_ki, x_kj): Φ(ki, kj) P_kj when ki ≥ kj, else its transpose.
-                        let block = if ki >= kj {
-                            crate::propagate::cross_covariance(
-                                &self.dm,
-                                self.analytic.cov[kj].as_ref(),
-                                kj,
-                                ki,
-                            )
+                        let (block, transposed) = if ki >= kj {
+                            (cross.get(kj, ki), false)
                         } else {
-                            crate::propagate::cross_covariance(
-                                &self.dm,
-                                self.analytic.cov[ki].as_ref(),
-                                ki,
-                                kj,
-                            )
-                            .transpose()
-                            .to_owned()
+                            (cross.get(ki, kj), true)
                         };
                         for i in 0..n {
                             for j in 0..n {
-                                a_cov[(bi * n + i) * d + bj * n + j] = block[(i, j)];
+                                a_cov[(bi * n + i) * d + bj * n + j] = if transposed {
+                                    block[(j, i)]
+                                } else {
+                                    block[(i, j)]
+                                };
                             }
                         }
                     }

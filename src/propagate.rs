@@ -4,7 +4,8 @@
 //! cross-checks hold against each other:
 //! - the **discrete recursion** μ_{k+1} = Φ_k μ_k + Γ_k u_k, P_{k+1} = Φ_k P_k Φ_kᵀ + Qd_k on the
 //!   *same* Φ_k, Qd_k the simulator uses ([`propagate`], [`Propagator`]), plus the cross-epoch
-//!   covariance Φ(k_j, k_i) P_{k_i} ([`transition`], [`cross_covariance`]);
+//!   covariance Φ(k_j, k_i) P_{k_i} ([`transition`], [`cross_covariance`], and all pairs of a
+//!   set of steps in one walk, [`joint_cross_covariances`]);
 //! - the **continuous route** Ṗ = F P + P Fᵀ + G Q Gᵀ, μ̇ = F μ + B u integrated by an adaptive
 //!   Dormand–Prince 5(4) method with F(t), u(t) evaluated continuously ([`continuous_moments`]);
 //! - the **steady state** of a stable LTI model, F P + P Fᵀ + G Q Gᵀ = 0 ([`steady_state`]).
@@ -55,6 +56,10 @@ pub struct Propagator<'a> {
     qd: Dense,
     /// Step index whose Φ, Qd are loaded in `phi`, `qd`.
     loaded: Option<usize>,
+    /// Scratch of `advance` (the next mean, Φ P, the next P), so a step allocates nothing.
+    next_mean: Vec<f64>,
+    phi_p: Dense,
+    next_cov: Dense,
 }
 
 impl<'a> Propagator<'a> {
@@ -73,6 +78,9 @@ impl<'a> Propagator<'a> {
             phi: Dense::zeros(n, n),
             qd: Dense::zeros(n, n),
             loaded: None,
+            next_mean: vec![0.0; n],
+            phi_p: Dense::zeros(n, n),
+            next_cov: Dense::zeros(n, n),
         }
     }
 
@@ -100,26 +108,25 @@ impl<'a> Propagator<'a> {
         let idx = if self.dm.is_constant() { 0 } else { k };
         if self.loaded != Some(idx) {
             let s = self.dm.step(k);
-            self.phi = Dense::from_mat(s.phi.as_ref());
-            self.qd = Dense::from_mat(s.qd.as_ref());
+            self.phi.copy_from_mat(s.phi.as_ref());
+            self.qd.copy_from_mat(s.qd.as_ref());
             self.loaded = Some(idx);
         }
         let n = self.dm.n();
-        let mut next = vec![0.0; n];
-        for (i, v) in next.iter_mut().enumerate() {
+        for (i, v) in self.next_mean.iter_mut().enumerate() {
             let row = &self.phi.data()[i * n..(i + 1) * n];
             *v = row.iter().zip(&self.mean).map(|(a, b)| a * b).sum();
         }
         if let Some(g) = self.dm.input(k) {
-            for (v, gi) in next.iter_mut().zip(g) {
+            for (v, gi) in self.next_mean.iter_mut().zip(g) {
                 *v += gi;
             }
         }
-        self.mean = next;
-        let mut p = Dense::sandwich(&self.phi, &self.cov);
-        p.axpy(1.0, &self.qd);
-        p.symmetrize();
-        self.cov = p;
+        std::mem::swap(&mut self.mean, &mut self.next_mean);
+        Dense::sandwich_into(&mut self.next_cov, &mut self.phi_p, &self.phi, &self.cov);
+        self.next_cov.axpy(1.0, &self.qd);
+        self.next_cov.symmetrize();
+        std::mem::swap(&mut self.cov, &mut self.next_cov);
         self.k += 1;
         true
     }
@@ -169,12 +176,97 @@ pub fn transition(dm: &DiscreteModel, from: usize, to: usize) -> Mat<f64> {
     let n = dm.n();
     let mut acc = Dense::identity(n);
     let mut tmp = Dense::zeros(n, n);
+    let mut phi = Dense::zeros(n, n);
     for k in from..to {
-        let phi = Dense::from_mat(dm.step(k).phi.as_ref());
+        phi.copy_from_mat(dm.step(k).phi.as_ref());
         Dense::matmul_into(&mut tmp, &phi, &acc);
         std::mem::swap(&mut acc, &mut tmp);
     }
     acc.to_mat()
+}
+
+/// The blocks Φ(t_b, t_a) P_a of the joint-in-time covariance for every pair a ≤ b of `steps`
+/// (see [`joint_cross_covariances`]).
+#[derive(Debug, Clone)]
+pub struct CrossCovariances {
+    /// The distinct steps, increasing.
+    steps: Vec<usize>,
+    /// blocks[i·m + j] = Φ(steps[j], steps[i]) P_{steps[i]} for i ≤ j (m = steps.len()).
+    blocks: Vec<Option<Mat<f64>>>,
+}
+
+impl CrossCovariances {
+    /// Cov(x_to, x_from) = Φ(t_to, t_from) P_from for two of the steps with from ≤ to.
+    pub fn get(&self, from: usize, to: usize) -> &Mat<f64> {
+        let m = self.steps.len();
+        let pos = |k: usize| {
+            self.steps
+                .binary_search(&k)
+                .expect("step is not one of the joint steps")
+        };
+        let (i, j) = (pos(from), pos(to));
+        assert!(i <= j, "CrossCovariances::get needs from ≤ to");
+        self.blocks[i * m + j].as_ref().unwrap()
+    }
+}
+
+/// [`cross_covariance`] for every pair from ≤ to of `steps` (any order, repeats allowed), with
+/// `p(k)` = P_k, in one walk over the steps from the smallest to the largest.
+///
+/// # Algorithm
+/// Along the walk, one running product Φ(k, k_i) per step k_i already passed is kept and
+/// multiplied on the left by Φ_k at every step, exactly as [`transition`] builds it; when the
+/// walk reaches a step k_j, Φ(k_j, k_i) P_{k_i} is taken for every earlier k_i. Each block is
+/// therefore bit for bit the [`cross_covariance`] of the pair, at one walk in total instead of
+/// one per pair.
+pub fn joint_cross_covariances<'p>(
+    dm: &DiscreteModel,
+    steps: &[usize],
+    p: impl Fn(usize) -> MatRef<'p, f64>,
+) -> CrossCovariances {
+    let mut uniq = steps.to_vec();
+    uniq.sort_unstable();
+    uniq.dedup();
+    assert!(
+        uniq.last().is_none_or(|&k| k <= dm.n_steps()),
+        "joint steps must be ≤ K"
+    );
+    let n = dm.n();
+    let m = uniq.len();
+    let mut blocks: Vec<Option<Mat<f64>>> = vec![None; m * m];
+    let block = |acc: &Dense, k: usize| Dense::matmul(acc, &Dense::from_mat(p(k))).to_mat();
+    // acc[i] = Φ(k, uniq[i]) for the steps uniq[i] ≤ k passed so far.
+    let mut acc: Vec<Dense> = Vec::with_capacity(m);
+    let mut tmp = Dense::zeros(n, n);
+    let mut phi = Dense::zeros(n, n);
+    let mut next = 0;
+    let first = uniq.first().copied().unwrap_or(0);
+    let last = uniq.last().copied().unwrap_or(0);
+    for k in first..=last {
+        // Reached step k: close the blocks ending here, then start the product from here.
+        if next < m && uniq[next] == k {
+            let j = next;
+            for (i, a) in acc.iter().enumerate() {
+                blocks[i * m + j] = Some(block(a, uniq[i]));
+            }
+            let id = Dense::identity(n);
+            blocks[j * m + j] = Some(block(&id, k));
+            acc.push(id);
+            next += 1;
+        }
+        if k == last {
+            break;
+        }
+        phi.copy_from_mat(dm.step(k).phi.as_ref());
+        for a in acc.iter_mut() {
+            Dense::matmul_into(&mut tmp, &phi, a);
+            std::mem::swap(a, &mut tmp);
+        }
+    }
+    CrossCovariances {
+        steps: uniq,
+        blocks,
+    }
 }
 
 /// Cov(x_to, x_from) = E[(x_to − μ_to)(x_from − μ_from)ᵀ] = Φ(t_to, t_from) P_from, the
