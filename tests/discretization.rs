@@ -1346,3 +1346,115 @@ fn golden_example_4_18_steps_through_the_time_varying_path() {
         assert_eq!(zero_abs(s.phi.as_ref(), mat(&c.Phi).as_ref()), 0.0);
     }
 }
+
+// ------------------------------------------------------------------------------------------------
+// Parallel time-varying discretization: bit for bit the serial one
+// ------------------------------------------------------------------------------------------------
+
+/// `DiscreteModel::new` on a rayon pool of `threads` threads.
+fn discretize_on(
+    threads: usize,
+    m: &LinearModel,
+    grid: &TimeGrid,
+    method: QdMethod,
+) -> DiscreteModel {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap()
+        .install(|| DiscreteModel::new(m, grid, method).unwrap())
+}
+
+fn assert_bits_equal(a: &Mat<f64>, b: &Mat<f64>, what: &str) {
+    assert_eq!((a.nrows(), a.ncols()), (b.nrows(), b.ncols()), "{what}");
+    for j in 0..a.ncols() {
+        for i in 0..a.nrows() {
+            assert_eq!(
+                a[(i, j)].to_bits(),
+                b[(i, j)].to_bits(),
+                "{what} [{i}][{j}]: {:e} vs {:e}",
+                a[(i, j)],
+                b[(i, j)]
+            );
+        }
+    }
+}
+
+#[test]
+fn parallel_time_varying_discretization_is_bit_identical_to_serial() {
+    use truthsim::scenario::Scenario;
+    let s = Scenario::load("ex4_18_ins_1d").unwrap();
+    assert!(s.model.is_time_varying());
+    // 3 midpoint sub-steps, 1 500 steps (many rayon tasks), and the scenario's own grid cut short.
+    let grids = [
+        TimeGrid::new(0.01, 15.0, Evaluate::Midpoint, 3).unwrap(),
+        TimeGrid::new(0.01, 10.0, Evaluate::Left, 1).unwrap(),
+    ];
+    for grid in &grids {
+        for method in [QdMethod::Exact, QdMethod::Taylor, QdMethod::FirstOrder] {
+            let serial = discretize_on(1, &s.model, grid, method);
+            for threads in [2, 4] {
+                let par = discretize_on(threads, &s.model, grid, method);
+                assert_eq!(
+                    par.report(),
+                    serial.report(),
+                    "{threads} threads, {method:?}"
+                );
+                assert_eq!(par.n_steps(), serial.n_steps());
+                for k in 0..serial.n_steps() {
+                    let (a, b) = (par.step(k), serial.step(k));
+                    let what = format!("{threads} threads, {method:?}, step {k}");
+                    assert_bits_equal(&a.phi, &b.phi, &format!("Φ {what}"));
+                    assert_bits_equal(&a.qd, &b.qd, &format!("Qd {what}"));
+                    assert_bits_equal(&a.factor, &b.factor, &format!("L {what}"));
+                }
+            }
+        }
+    }
+}
+
+/// F(t) = ramp: Φ or Qd overflows from some step on; every pool reports the same, first, failing
+/// step.
+#[test]
+fn parallel_time_varying_discretization_reports_the_first_error() {
+    let mut p = parts(
+        mat(&[vec![0.0, 1.0], vec![0.0, 0.0]]),
+        mat(&[vec![0.0], vec![1.0]]),
+        diag(&[1.0]),
+        Mat::zeros(2, 2),
+    );
+    p.f_varying = vec![VaryingEntry {
+        row: 0,
+        col: 0,
+        scale: 1.0,
+        profile: Profile::Table {
+            t_s: vec![0.0, 1000.0],
+            value: vec![0.0, 1e4],
+        },
+    }];
+    let m = LinearModel::new(p).unwrap();
+    let grid = TimeGrid::new(1.0, 1000.0, Evaluate::Left, 1).unwrap();
+    let errors: Vec<String> = [1, 2, 4]
+        .iter()
+        .map(|&threads| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| DiscreteModel::new(&m, &grid, QdMethod::Exact))
+                .expect_err("Φ overflows")
+                .to_string()
+        })
+        .collect();
+    assert!(errors.iter().all(|e| *e == errors[0]), "{errors:?}");
+    // It is the first failing step: the grid that stops just before it discretizes.
+    let k: usize = errors[0]
+        .split("discretization step ")
+        .nth(1)
+        .and_then(|r| r.split(|c: char| !c.is_ascii_digit()).next())
+        .and_then(|d| d.parse().ok())
+        .unwrap_or_else(|| panic!("no step in {}", errors[0]));
+    assert!(k > 1 && k < 1000, "{}", errors[0]);
+    let before = TimeGrid::new(1.0, k as f64, Evaluate::Left, 1).unwrap();
+    assert!(DiscreteModel::new(&m, &before, QdMethod::Exact).is_ok());
+}

@@ -499,3 +499,33 @@ fn long_horizon_stays_symmetric_psd_with_exact_zeros() {
     // Position variance grows without bound (tilt and velocity random walks), but stays finite.
     assert!(prop.cov()[(0, 0)].is_finite() && prop.cov()[(0, 0)] > 1.0);
 }
+
+/// The one-walk joint blocks are bit for bit the pairwise `cross_covariance`.
+#[test]
+fn joint_cross_covariances_match_pairwise_bit_for_bit() {
+    use truthsim::propagate::{cross_covariance, joint_cross_covariances, propagate};
+    let m = example_4_18();
+    let grid = TimeGrid::new(0.05, 20.0, Evaluate::Midpoint, 2).unwrap();
+    let dm = discretize(&m, &grid);
+    let an = propagate(&m, &grid, &dm);
+    let steps = [250, 3, 400, 3, 0, 17, 399];
+    let cross = joint_cross_covariances(&dm, &steps, |k| an.cov[k].as_ref());
+    for &a in &steps {
+        for &b in &steps {
+            if a > b {
+                continue;
+            }
+            let want = cross_covariance(&dm, an.cov[a].as_ref(), a, b);
+            let got = cross.get(a, b);
+            for i in 0..5 {
+                for j in 0..5 {
+                    assert_eq!(
+                        got[(i, j)].to_bits(),
+                        want[(i, j)].to_bits(),
+                        "({a}, {b}) [{i}][{j}]"
+                    );
+                }
+            }
+        }
+    }
+}
