@@ -775,18 +775,19 @@ fn factor_impl(a: &Dense, strict: bool) -> Result<Dense, NumericalError> {
         return Ok(l);
     }
     let d: Vec<f64> = support.iter().map(|&i| sym[(i, i)].sqrt()).collect();
-    let c = Mat::from_fn(m, m, |p, q| {
-        if p == q {
-            1.0
-        } else {
-            sym[(support[p], support[q])] / (d[p] * d[q])
-        }
-    });
-    let evd = c
-        .self_adjoint_eigen(faer::Side::Lower)
+    let evd = EVD
+        .with_borrow_mut(|w| {
+            w.decompose(m, |p, q| {
+                if p == q {
+                    1.0
+                } else {
+                    sym[(support[p], support[q])] / (d[p] * d[q])
+                }
+            })
+        })
         .map_err(|e| NumericalError::new(ctx, format!("eigendecomposition failed: {e:?}")))?;
-    let u = evd.U();
-    let s = evd.S().column_vector();
+    let u = evd.u.as_ref();
+    let s = evd.s.column_vector();
     let lam_max = (0..m).map(|k| s[k]).fold(0.0_f64, f64::max);
     let lam_min = (0..m).map(|k| s[k]).fold(f64::INFINITY, f64::min);
     if strict && lam_min < -PSD_TOL * lam_max {
@@ -808,7 +809,92 @@ fn factor_impl(a: &Dense, strict: bool) -> Result<Dense, NumericalError> {
             l[(i, col)] = d[p] * u[(p, k)] * root;
         }
     }
+    EVD.with_borrow_mut(|w| w.give_back(evd));
     Ok(l)
+}
+
+/// U and S of a symmetric eigendecomposition.
+struct Evd {
+    u: Mat<f64>,
+    s: faer::diag::Diag<f64>,
+}
+
+/// A thread's reusable storage for faer's symmetric eigensolver: the input matrix, the scratch
+/// buffer (allocating these afresh was most of the cost of a 5×5 factor) and the U, S of the
+/// last call.
+///
+/// [`EvdWorkspace::decompose`] runs the very routine `Mat::self_adjoint_eigen` runs
+/// (`faer::linalg::evd::self_adjoint_evd` on the lower triangle, with faer's global parallelism
+/// and default parameters), on zeroed U and S like the ones it allocates, so the results are
+/// the same bits; only the memory is reused.
+struct EvdWorkspace {
+    a: Mat<f64>,
+    req: faer::dyn_stack::StackReq,
+    buffer: faer::dyn_stack::MemBuffer,
+    spare: Option<Evd>,
+}
+
+thread_local! {
+    static EVD: std::cell::RefCell<EvdWorkspace> = std::cell::RefCell::new(EvdWorkspace {
+        a: Mat::zeros(0, 0),
+        req: faer::dyn_stack::StackReq::EMPTY,
+        buffer: faer::dyn_stack::MemBuffer::new(faer::dyn_stack::StackReq::EMPTY),
+        spare: None,
+    });
+}
+
+impl EvdWorkspace {
+    /// The decomposition of the symmetric n × n matrix with entries `entry(i, j)`.
+    fn decompose(
+        &mut self,
+        n: usize,
+        entry: impl Fn(usize, usize) -> f64,
+    ) -> Result<Evd, faer::linalg::evd::EvdError> {
+        use faer::linalg::evd;
+        if self.a.nrows() != n {
+            self.a = Mat::zeros(n, n);
+        }
+        for j in 0..n {
+            for i in 0..n {
+                self.a[(i, j)] = entry(i, j);
+            }
+        }
+        let par = faer::get_global_parallelism();
+        let req = evd::self_adjoint_evd_scratch::<f64>(
+            n,
+            evd::ComputeEigenvectors::Yes,
+            par,
+            Default::default(),
+        );
+        if req != self.req {
+            self.buffer = faer::dyn_stack::MemBuffer::new(req);
+            self.req = req;
+        }
+        let mut out = match self.spare.take() {
+            Some(mut e) if e.u.nrows() == n => {
+                e.u.fill(0.0);
+                e.s.column_vector_mut().fill(0.0);
+                e
+            }
+            _ => Evd {
+                u: Mat::zeros(n, n),
+                s: faer::diag::Diag::zeros(n),
+            },
+        };
+        evd::self_adjoint_evd(
+            self.a.as_ref(),
+            out.s.as_mut(),
+            Some(out.u.as_mut()),
+            par,
+            faer::dyn_stack::MemStack::new(&mut self.buffer),
+            Default::default(),
+        )?;
+        Ok(out)
+    }
+
+    fn give_back(&mut self, e: Evd) {
+        self.spare = Some(e);
+    }
 }
 
 // ------------------------------------------------------------------------------------------------
