@@ -98,10 +98,10 @@ impl Mutation {
 
     /// Whether the simulated side needs its own Φ/Qd/L (anything but the noise distribution).
     pub fn changes_discretization(&self) -> bool {
-        !(matches!(self.qd_method, None | Some(QdMethod::Exact))
-            && self.qd_scale == 1.0
-            && !self.qd_diagonal
-            && !self.noise_per_sample)
+        !matches!(self.qd_method, None | Some(QdMethod::Exact))
+            || self.qd_scale != 1.0
+            || self.qd_diagonal
+            || self.noise_per_sample
     }
 }
 
