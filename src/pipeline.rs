@@ -280,6 +280,8 @@ pub struct Evidence {
     pub joint: Option<(Vec<usize>, Vec<f64>, Vec<f64>)>,
     /// Per checkpoint: (step, raw states of the first runs, runs × n row-major).
     pub samples: Vec<(usize, Vec<f64>)>,
+    /// Per recorded measurement epoch: (step, sample mean of y (m), covariance (m·m)).
+    pub measurements: Vec<(usize, Vec<f64>, Vec<f64>)>,
 }
 
 impl Evidence {
@@ -316,6 +318,11 @@ impl Evidence {
             checkpoints,
             joint,
             samples,
+            measurements: r
+                .measurement_epochs
+                .iter()
+                .map(|e| (e.step, e.mean.clone(), e.cov.clone()))
+                .collect(),
         }
     }
 }
@@ -442,11 +449,56 @@ impl Prepared {
             .collect();
         AcceptanceInput {
             states: self.scenario.model.states().to_vec(),
+            measurements: self.measurement_moments(ev),
             checkpoints,
             joint,
             normality,
             external: Vec::new(),
         }
+    }
+
+    /// The measurement moments at the checkpoints that are measurement epochs: sample moments
+    /// of y from `ev` against H μ_k and H P_k Hᵀ + R of the (correct) model.
+    fn measurement_moments(&self, ev: &Evidence) -> Vec<crate::acceptance::CheckpointMoments> {
+        let model = &self.scenario.model;
+        let (Some(h), Some(r)) = (model.h(), model.r()) else {
+            return Vec::new();
+        };
+        let (m, n) = (h.nrows(), h.ncols());
+        ev.measurements
+            .iter()
+            .filter(|(k, _, _)| ev.checkpoints.iter().any(|(c, _, _)| c == k))
+            .map(|(k, mean, cov)| {
+                let (mu, p) = (&self.analytic.mean[*k], &self.analytic.cov[*k]);
+                let analytic_mean: Vec<f64> = (0..m)
+                    .map(|i| (0..n).map(|j| h[(i, j)] * mu[j]).sum())
+                    .collect();
+                let hp = h * p;
+                let mut analytic_cov = vec![0.0; m * m];
+                for i in 0..m {
+                    for j in 0..m {
+                        let hph: f64 = (0..n).map(|l| hp[(i, l)] * h[(j, l)]).sum();
+                        analytic_cov[i * m + j] = hph + r[(i, j)];
+                    }
+                }
+                // Exact symmetry (the two triangles come from different sums).
+                for i in 0..m {
+                    for j in 0..i {
+                        let v = 0.5 * (analytic_cov[i * m + j] + analytic_cov[j * m + i]);
+                        analytic_cov[i * m + j] = v;
+                        analytic_cov[j * m + i] = v;
+                    }
+                }
+                crate::acceptance::CheckpointMoments {
+                    step: *k,
+                    runs: ev.runs as usize,
+                    analytic_mean,
+                    analytic_cov,
+                    sample_mean: mean.clone(),
+                    sample_cov: cov.clone(),
+                }
+            })
+            .collect()
     }
 }
 
@@ -475,6 +527,11 @@ impl Evidence {
                 .samples
                 .iter()
                 .map(|s| (s.step as usize, s.x.clone()))
+                .collect(),
+            measurements: log
+                .measurements
+                .iter()
+                .map(|y| (y.step as usize, y.mean.clone(), y.cov.clone()))
                 .collect(),
         }
     }
@@ -544,6 +601,8 @@ impl Evidence {
                 )
             }),
             samples: checkpoints.iter().copied().zip(samples).collect(),
+            // Another simulator's states only: its measurements are not read.
+            measurements: Vec::new(),
         })
     }
 }

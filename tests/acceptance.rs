@@ -454,6 +454,7 @@ fn family_wise_error_of_the_whole_suite_is_at_most_alpha() {
                 })
                 .collect(),
             external: Vec::new(),
+            measurements: Vec::new(),
         };
         let r = evaluate(&input, alpha);
         assert!(r.structural.iter().all(|f| f.passed), "{}", r.table());

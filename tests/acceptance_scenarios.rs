@@ -182,3 +182,61 @@ fn every_builtin_scenario_has_an_acceptance_test() {
         "add a test for every scenario in scenarios/"
     );
 }
+
+/// The measurement model is under test too: a simulator whose R is 1.5× the model's, or
+/// which forgets the measurement noise (R = 0), is rejected (Example 4.18, y = δp + ζ + μ,
+/// N = 1000, α = 1e-3), and only by the `y_` tests — the states are simulated exactly right.
+/// The correct model at the same seed passes (the built-in scenario tests of this file run it
+/// with these tests in the family). R × 0.5 is not reliably seen at this N and α (adjusted p
+/// 0.006 with this seed): R is a large part of Var(y) only at the first measurement
+/// checkpoint (k = 100, Var(y) = 2.25 m², of which R = 1 m²); P grows past it later.
+#[test]
+fn wrong_measurement_noise_is_rejected_by_the_measurement_tests() {
+    let reference = prepare(
+        "ex4_18_ins_1d",
+        &Overrides {
+            alpha: Some(ALPHA_FIXED_SEED),
+            ..Overrides::default()
+        },
+    );
+    let s = &reference.scenario;
+    let (checkpoints, joint_steps, normality_steps) = pipeline::acceptance_design(s);
+    let cfg = reference.ensemble_config(&checkpoints, Execution::default());
+    for scale in [1.5, 0.0] {
+        let wrong = s
+            .model
+            .with_parts(|p| {
+                let r = p.r.clone().expect("Example 4.18 has R");
+                p.r = Some(faer::Mat::from_fn(r.nrows(), r.ncols(), |i, j| {
+                    scale * r[(i, j)]
+                }));
+            })
+            .expect("a valid model");
+        let stop = AtomicBool::new(false);
+        let result = run_ensemble(reference.simulated(), &wrong, &cfg, &mut (), &stop)
+            .expect("the ensemble runs");
+        let ev = Evidence::from_result(&result, reference.dm.n());
+        let input = reference.acceptance_input(&ev, &joint_steps, &normality_steps);
+        assert!(!input.measurements.is_empty(), "no measurement moments");
+        let report = acceptance::evaluate(&input, ALPHA_FIXED_SEED);
+        assert!(
+            !report.accepted(),
+            "R × {scale} passes:\n{}",
+            report.table()
+        );
+        let rejected: Vec<_> = report.rejected_tests().collect();
+        assert!(
+            rejected.iter().all(|t| t.test.starts_with("y_"))
+                && report.structural_failures().next().is_none(),
+            "R × {scale}: a state test rejects exact states:\n{}",
+            rejections(&report)
+        );
+        println!(
+            "R × {scale}: rejected by {} measurement tests, e.g. {} at step {} (adjusted p {:.1e})",
+            rejected.len(),
+            rejected[0].test,
+            rejected[0].step,
+            rejected[0].p_adjusted
+        );
+    }
+}

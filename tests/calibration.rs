@@ -248,6 +248,7 @@ fn expected_evidence(sim: &Prepared, reference: &Prepared) -> Evidence {
             .collect(),
         joint: (c >= 2).then_some((checkpoints.clone(), mean, cov)),
         samples: Vec::new(),
+        measurements: Vec::new(),
     }
 }
 

@@ -120,6 +120,11 @@ pub struct AcceptanceInput {
     pub joint: Vec<JointMoments>,
     pub normality: Vec<NormalitySample>,
     pub external: Vec<ExternalTest>,
+    /// Moments of the measurements y_k = H x_k + v_k at measurement epochs (analytic side:
+    /// H μ_k and H P_k Hᵀ + R), tested like a checkpoint with the per-component and whole-vector
+    /// tests, named with a `y_` prefix (`state` is then the measurement component). Empty
+    /// without a measurement model.
+    pub measurements: Vec<CheckpointMoments>,
 }
 
 /// Which tests form the family and the structural tolerances. The defaults are the suite of
@@ -437,6 +442,35 @@ impl AcceptanceInput {
                 return Err(InputError::at(
                     format!("{key}.step"),
                     format!("step {} appears twice", c.step),
+                ));
+            }
+        }
+        let mut y_steps = std::collections::BTreeSet::new();
+        let m = self
+            .measurements
+            .first()
+            .map_or(0, |y| y.analytic_mean.len());
+        for (i, y) in self.measurements.iter().enumerate() {
+            let key = format!("measurements[{i}]");
+            if m == 0 {
+                return Err(InputError::at(
+                    format!("{key}.analytic_mean"),
+                    "a measurement vector needs at least one component",
+                ));
+            }
+            check_moments(
+                &key,
+                m,
+                y.runs,
+                &y.analytic_mean,
+                &y.analytic_cov,
+                &y.sample_mean,
+                &y.sample_cov,
+            )?;
+            if !y_steps.insert(y.step) {
+                return Err(InputError::at(
+                    format!("{key}.step"),
+                    format!("step {} appears twice", y.step),
                 ));
             }
         }
@@ -776,8 +810,43 @@ pub fn try_evaluate_with(
             whitenings.push((step, None));
             continue;
         }
-        checkpoint_tests(&view, step, &st.whitening, config, &mut fam);
+        checkpoint_tests(&view, step, &st.whitening, config, "", &mut fam);
         whitenings.push((step, Some(st.whitening)));
+    }
+
+    for (yi, y) in input.measurements.iter().enumerate() {
+        let view = View {
+            dim: y.analytic_mean.len(),
+            runs: y.runs,
+            mu: &y.analytic_mean,
+            p: &y.analytic_cov,
+            xbar: &y.sample_mean,
+            c: &y.sample_cov,
+        };
+        let step = y.step;
+        let st = structural_pass(&view, config, step, &|i| (step, i))
+            .map_err(|e| InputError::at(format!("measurements[{yi}].analytic_cov"), e))?;
+        structural.extend(st.findings.into_iter().map(|mut f| {
+            f.check = format!("{MEASUREMENT_PREFIX}{}", f.check);
+            f
+        }));
+        if !st.finite {
+            fam.skip(
+                "y_checkpoint",
+                -1,
+                step,
+                "non-finite measurement moments: no test computed",
+            );
+            continue;
+        }
+        checkpoint_tests(
+            &view,
+            step,
+            &st.whitening,
+            config,
+            MEASUREMENT_PREFIX,
+            &mut fam,
+        );
     }
 
     let mut joint_steps = Vec::new();
@@ -881,13 +950,19 @@ pub fn try_evaluate_with(
     })
 }
 
+/// Prefix of the names of the tests and structural checks on measurement moments.
+pub const MEASUREMENT_PREFIX: &str = "y_";
+
+/// The per-checkpoint tests on one moment set (states, or measurements with `prefix` "y_").
 fn checkpoint_tests(
     v: &View<'_>,
     step: usize,
     w: &Whitening,
     config: &AcceptanceConfig,
+    prefix: &str,
     fam: &mut Family,
 ) {
+    let name = |t: &str| format!("{prefix}{t}");
     let n = v.dim;
     for &i in &w.active {
         let var = v.p[i * n + i];
@@ -895,7 +970,7 @@ fn checkpoint_tests(
         let state = i as i64;
         if config.mean_z {
             fam.push(
-                "mean_z",
+                &name("mean_z"),
                 state,
                 -1,
                 step,
@@ -904,7 +979,7 @@ fn checkpoint_tests(
         }
         if config.var_known_mean {
             fam.push(
-                "var_chi2_known_mean",
+                &name("var_chi2_known_mean"),
                 state,
                 -1,
                 step,
@@ -913,7 +988,7 @@ fn checkpoint_tests(
         }
         if config.var_sample_mean {
             fam.push(
-                "var_chi2_sample_mean",
+                &name("var_chi2_sample_mean"),
                 state,
                 -1,
                 step,
@@ -931,7 +1006,7 @@ fn checkpoint_tests(
     let r = w.rank;
     if config.mean_chi2 {
         fam.push(
-            "mean_chi2",
+            &name("mean_chi2"),
             -1,
             -1,
             step,
@@ -941,9 +1016,9 @@ fn checkpoint_tests(
     let nf = v.runs as f64;
     if config.cov_lrt {
         match statistics::cov_lrt(&sz, r, nf - 1.0, true) {
-            Some(s) => fam.push("cov_lrt_bartlett", -1, -1, step, s),
+            Some(s) => fam.push(&name("cov_lrt_bartlett"), -1, -1, step, s),
             None => fam.skip(
-                "cov_lrt_bartlett",
+                &name("cov_lrt_bartlett"),
                 -1,
                 step,
                 &format!("needs N − 1 > rank = {r} runs"),
@@ -953,16 +1028,16 @@ fn checkpoint_tests(
     if config.cov_trace
         && let Some(s) = statistics::cov_trace(&sz, r, nf - 1.0)
     {
-        fam.push("cov_trace", -1, -1, step, s);
+        fam.push(&name("cov_trace"), -1, -1, step, s);
     }
     if config.cov_lrt_known_mean {
         let s0: Vec<f64> = (0..r * r)
             .map(|k| ((nf - 1.0) * sz[k] + nf * zbar[k / r] * zbar[k % r]) / nf)
             .collect();
         match statistics::cov_lrt(&s0, r, nf, true) {
-            Some(s) => fam.push("cov_lrt_bartlett_known_mean", -1, -1, step, s),
+            Some(s) => fam.push(&name("cov_lrt_bartlett_known_mean"), -1, -1, step, s),
             None => fam.skip(
-                "cov_lrt_bartlett_known_mean",
+                &name("cov_lrt_bartlett_known_mean"),
                 -1,
                 step,
                 &format!("needs N > rank = {r} runs"),

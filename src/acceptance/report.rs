@@ -24,6 +24,11 @@ fn p_cell(t: Option<&TestResult>) -> String {
 }
 
 /// Renders the report as a plain-text table (ends with a newline).
+/// A test or structural check on the measurement moments.
+fn is_measurement(name: &str) -> bool {
+    name.starts_with(super::MEASUREMENT_PREFIX)
+}
+
 pub fn format_table(r: &AcceptanceReport) -> String {
     let mut out = String::new();
     let n_rejected = r.tests.iter().filter(|t| !t.passed).count();
@@ -80,12 +85,11 @@ pub fn format_table(r: &AcceptanceReport) -> String {
             let mine: Vec<&TestResult> = r
                 .tests
                 .iter()
-                .filter(|t| t.state == state && t.step == cp.step)
+                .filter(|t| t.state == state && t.step == cp.step && !is_measurement(&t.test))
                 .collect();
-            let structural_fail = r
-                .structural
-                .iter()
-                .any(|f| !f.passed && f.state == state && f.step == cp.step);
+            let structural_fail = r.structural.iter().any(|f| {
+                !f.passed && f.state == state && f.step == cp.step && !is_measurement(&f.check)
+            });
             let p_adj = mine
                 .iter()
                 .map(|t| t.p_adjusted)
@@ -118,7 +122,12 @@ pub fn format_table(r: &AcceptanceReport) -> String {
         let joint: Vec<&TestResult> = r
             .tests
             .iter()
-            .filter(|t| t.state == -1 && t.step == cp.step && !t.test.starts_with("joint_"))
+            .filter(|t| {
+                t.state == -1
+                    && t.step == cp.step
+                    && !t.test.starts_with("joint_")
+                    && !is_measurement(&t.test)
+            })
             .collect();
         if !joint.is_empty() {
             let mut line = String::from("  joint:");
@@ -154,6 +163,34 @@ pub fn format_table(r: &AcceptanceReport) -> String {
                 );
             }
             let _ = writeln!(out, "{line}");
+        }
+        let y: Vec<&TestResult> = r
+            .tests
+            .iter()
+            .filter(|t| t.step == cp.step && is_measurement(&t.test))
+            .collect();
+        if !y.is_empty() {
+            let worst = y
+                .iter()
+                .min_by(|a, b| a.p_adjusted.total_cmp(&b.p_adjusted))
+                .expect("not empty");
+            let y_struct_fail = r
+                .structural
+                .iter()
+                .any(|f| !f.passed && f.step == cp.step && is_measurement(&f.check));
+            let _ = writeln!(
+                out,
+                "  measurements y: {} tests, smallest p {} = {:.3} (adj {:.3}) {}",
+                y.len(),
+                worst.test,
+                worst.p_value,
+                worst.p_adjusted,
+                if y_struct_fail || y.iter().any(|t| !t.passed) {
+                    "REJECT"
+                } else {
+                    "ok"
+                }
+            );
         }
     }
     for (steps, t) in r
