@@ -133,7 +133,7 @@ pub const ACCEPTANCE_JSON: &str = r#"{
   "type": "object",
   "properties": {
     "test": { "type": "string", "description": "test name" },
-    "state": { "type": "integer", "minimum": -1, "description": "state index, or -1 for a joint test" },
+    "state": { "type": "integer", "minimum": -1, "description": "state index (measurement component for the y_ tests), or -1 for a joint test" },
     "step": { "type": "integer", "minimum": 0, "description": "checkpoint step (the last one for a joint-in-time test); log_time = step * dt_ns" },
     "statistic": { "type": "number", "description": "test statistic" },
     "dof": { "type": "number", "description": "degrees of freedom of the reference distribution (0 where none)" },
