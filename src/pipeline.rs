@@ -699,7 +699,12 @@ impl Prepared {
             checkpoints: checkpoints.iter().map(|&k| k as u64).collect(),
             // The log carries the moments stacked over every checkpoint; the joint-in-time test
             // uses the subset `joint_test_steps` of them.
-            joint_checkpoints: vec![checkpoints.iter().map(|&k| k as u64).collect()],
+            // (none when there are fewer than two checkpoints: a run of one step).
+            joint_checkpoints: if checkpoints.len() >= 2 {
+                vec![checkpoints.iter().map(|&k| k as u64).collect()]
+            } else {
+                Vec::new()
+            },
             keep_runs: s.ensemble.keep_runs as u64,
             sample_runs: (s.ensemble.runs as usize).min(crate::ensemble::DEFAULT_SAMPLE_CAP) as u64,
             extra,
@@ -738,7 +743,7 @@ pub fn write_ensemble(
             log.write_checkpoint(k as u64, e.count, &e.mean, &e.cov)?;
         }
     }
-    if r.joint.count >= 2 {
+    if r.joint.count >= 2 && r.joint.steps.len() >= 2 {
         let steps: Vec<u64> = r.joint.steps.iter().map(|&k| k as u64).collect();
         log.write_joint(&steps, r.joint.count, &r.joint.mean, &r.joint.cov)?;
     }

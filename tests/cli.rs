@@ -1402,3 +1402,30 @@ fn a_rejected_run_is_exit_1_with_a_complete_log() {
     assert_eq!(o.code, Some(1), "{o:?}");
     assert_eq!(o.stderr, "", "a closed stdout is not an error");
 }
+
+/// A run shortened to one step has one checkpoint and no joint-in-time stack: it is still a
+/// complete run whose log `check` accepts (it used to be refused as a bad run config).
+#[test]
+fn a_one_step_run_is_complete_and_checkable() {
+    let dir = TempDir::new("one_step");
+    // One step of each scenario's dt.
+    for (scenario, duration) in [("ex4_18_ins_1d", "0.01"), ("double_integrator", "1.0")] {
+        ok(
+            &dir.0,
+            &[
+                "run",
+                scenario,
+                "--runs",
+                "20",
+                "--duration",
+                duration,
+                "--quiet",
+                "--out",
+                "one.mcap",
+            ],
+        );
+        let inspect = ok(&dir.0, &["inspect", "one.mcap"]);
+        assert!(status_line(&inspect).contains("complete"), "{inspect}");
+        ok(&dir.0, &["check", "one.mcap"]);
+    }
+}
