@@ -17,9 +17,9 @@
 //! The bytes of the file depend only on the calls made: no wall-clock time anywhere (attachment
 //! `log_time` and `create_time` are 0), per-channel sequence numbers count from 0, channels are
 //! created in first-use order, every map is ordered. The batch writers (`write_*_all`) encode on
-//! the ambient rayon pool and emit in order: the same bytes as one call per message. zstd output is identical for any
-//! compression thread count ≥ 1 (measured in the tests); 0 threads (compression on the calling
-//! thread) gives other, equally deterministic, bytes.
+//! the ambient rayon pool and emit in order: the same bytes as one call per message. zstd output
+//! is identical for any compression thread count ≥ 1 (measured in the tests); 0 threads
+//! (compression on the calling thread) gives other, equally deterministic, bytes.
 
 use std::collections::BTreeMap;
 use std::fs::{self, File};
