@@ -305,7 +305,7 @@ fn header(svg: &mut String, log: &RunLog, bands: &Bands, runs: u64) {
             format!(
                 "{} on {} at t = {} s (Holm p = {:.2e})",
                 r.test,
-                log.state_label(r.state),
+                log.test_label(&r.test, r.state),
                 cfg.time(r.step),
                 r.p_adjusted
             )

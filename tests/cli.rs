@@ -1429,3 +1429,29 @@ fn a_one_step_run_is_complete_and_checkable() {
         ok(&dir.0, &["check", "one.mcap"]);
     }
 }
+
+/// More measurement components than states (one state seen by two sensors): the `y_` tests
+/// carry measurement indices beyond the state count, and run, check and plot accept them.
+#[test]
+fn more_measurements_than_states_run_check_and_plot() {
+    let dir = TempDir::new("two_sensors");
+    std::fs::write(
+        dir.0.join("two.toml"),
+        "name = \"two_sensors\"\n[time]\ndt_s = 1.0\nduration_s = 20.0\n[model]\nstates = [\"x\"]\n\
+         F = [[0.0]]\nG = [[1.0]]\nQ = [[0.01]]\nP0 = [[1.0]]\nH = [[1.0], [2.0]]\n\
+         R = [[0.5, 0.1], [0.1, 0.3]]\n[ensemble]\nruns = 500\nseed = 3\n",
+    )
+    .unwrap();
+    ok(&dir.0, &["run", "two.toml", "--quiet", "--out", "two.mcap"]);
+    let out = ok(&dir.0, &["check", "two.mcap", "--json"]);
+    let v = one_json(&out, "check --json");
+    let y_states: BTreeSet<i64> = v["report"]["tests"]
+        .as_array()
+        .expect("tests")
+        .iter()
+        .filter(|t| t["test"].as_str().is_some_and(|n| n.starts_with("y_")))
+        .filter_map(|t| t["state"].as_i64())
+        .collect();
+    assert_eq!(y_states, BTreeSet::from([-1, 0, 1]), "{out}");
+    ok(&dir.0, &["plot", "two.mcap", "--out", "two.svg"]);
+}

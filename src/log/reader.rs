@@ -304,9 +304,11 @@ impl Collected {
             schema::TOPIC_ACCEPTANCE => {
                 let v: AcceptanceMsg = json(topic, h.sequence, data)?;
                 let at = epoch(cfg, topic, v.step, None, h)?;
-                if !(-1..n as i64).contains(&v.state) {
+                // A state index, or a measurement component for the `y_` tests.
+                let limit = n.max(m);
+                if !(-1..limit as i64).contains(&v.state) {
                     return Err(at.err(format!(
-                        "test `{}` has state {}, not −1 or an index < {n}",
+                        "test `{}` has state {}, not −1 or an index < {limit}",
                         v.test, v.state
                     )));
                 }
@@ -792,5 +794,17 @@ impl RunLog {
             .and_then(|i| self.config.states.get(i))
             .cloned()
             .unwrap_or_else(|| "joint".to_string())
+    }
+
+    /// The label of a test record: the measurement name for a `y_` test, else
+    /// [`state_label`](Self::state_label).
+    pub fn test_label(&self, test: &str, state: i64) -> String {
+        if test.starts_with(crate::acceptance::MEASUREMENT_PREFIX) {
+            return usize::try_from(state)
+                .ok()
+                .and_then(|i| self.config.measurements.get(i))
+                .map_or_else(|| "measurements".to_string(), |y| format!("y {y}"));
+        }
+        self.state_label(state)
     }
 }

@@ -808,11 +808,12 @@ impl LogWriter {
         assert!(!self.acceptance_written, "write_acceptance called twice");
         let shown = self.final_path.display().to_string();
         summary.check().map_err(|e| e.in_file(&shown))?;
-        let n = self.config.n() as i64;
+        // A state index, or a measurement component for the tests of the measurement moments.
+        let n = self.config.n().max(self.config.m()) as i64;
         for r in results {
             assert!(
                 (-1..n).contains(&r.state),
-                "acceptance `{}`: state {} is not −1 or a state index < {n}",
+                "acceptance `{}`: state {} is not −1 or a state/measurement index < {n}",
                 r.test,
                 r.state
             );
