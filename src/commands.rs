@@ -298,7 +298,14 @@ pub fn run(args: RunArgs) -> Outcome {
     if args.replay_run.is_none() {
         check_kept_memory(&s, args.keep_runs.is_some())?;
     }
-    let prepared = Prepared::new(s)?;
+    // The discretization of a time-varying model runs on the ambient rayon pool: give it the
+    // thread count the run was given.
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(execution.threads())
+        .build()
+        .map_err(|e| Error::io("building the thread pool", std::io::Error::other(e)))?;
+    let prepared = pool.install(|| Prepared::new(s))?;
+    drop(pool);
     if let Some(run) = args.replay_run {
         return replay(&prepared, run);
     }
@@ -348,7 +355,7 @@ pub fn run(args: RunArgs) -> Outcome {
             result.runs_completed,
             s.grid.steps(),
             s.ensemble.seed,
-            prepared.simulated().report().description
+            prepared.simulated_description()
         ));
         emit(&report.table());
         emit(&format!("log: {}\n", out.display()));
@@ -499,6 +506,13 @@ pub fn check(args: CheckArgs) -> Outcome {
                 "scenario.toml"
             };
             let s = pipeline::scenario_for_log(&base, &log, what).map_err(|e| e.in_file(&shown))?;
+            for note in s
+                .notes
+                .iter()
+                .filter(|n| n.starts_with("measurement tests skipped"))
+            {
+                eprintln!("note: {note}");
+            }
             let prepared = Prepared::new(s)?;
             let ev = Evidence::from_log(&log);
             if ev.checkpoints.is_empty() {

@@ -105,6 +105,18 @@ impl Prepared {
         self.dm_sim.as_ref().unwrap_or(&self.dm)
     }
 
+    /// What the simulator runs, in words: the discretization's description, with the
+    /// `[mutation]` named even when it leaves the discretization alone (uniform noise).
+    pub fn simulated_description(&self) -> String {
+        let d = &self.simulated().report().description;
+        match &self.scenario.mutation {
+            Some(m) if self.dm_sim.is_none() && !m.is_identity() => {
+                format!("{d} [mutated: {}]", m.description)
+            }
+            _ => d.clone(),
+        }
+    }
+
     /// The engine settings for this scenario: checkpoints, cadences, kept runs.
     pub fn ensemble_config(&self, checkpoints: &[usize], execution: Execution) -> EnsembleConfig {
         ensemble_config(&self.scenario, checkpoints, execution)
@@ -467,7 +479,7 @@ impl Prepared {
         let (m, n) = (h.nrows(), h.ncols());
         ev.measurements
             .iter()
-            .filter(|(k, _, _)| ev.checkpoints.iter().any(|(c, _, _)| c == k))
+            .filter(|(k, mean, _)| mean.len() == m && ev.checkpoints.iter().any(|(c, _, _)| c == k))
             .map(|(k, mean, cov)| {
                 let (mu, p) = (&self.analytic.mean[*k], &self.analytic.cov[*k]);
                 let analytic_mean: Vec<f64> = (0..m)
@@ -642,6 +654,26 @@ pub fn scenario_for_log(
     };
     s.ensemble.runs = cfg.runs;
     s.ensemble.seed = cfg.seed;
+    // The measurement tests compare the log's y moments with this scenario's H and R: only
+    // meaningful for the same measurement vector. Otherwise the states are still checked.
+    let y_names = s.model.measurement_names();
+    if y_names != cfg.measurements.as_slice()
+        && !(y_names.is_empty() && cfg.measurements.is_empty())
+    {
+        let note = format!(
+            "measurement tests skipped: the scenario's measurements {:?} differ from the log's {:?}",
+            y_names, cfg.measurements
+        );
+        s.model = s
+            .model
+            .with_parts(|p| {
+                p.h = None;
+                p.r = None;
+                p.measurement_names.clear();
+            })
+            .map_err(|e| InputError::at(what, e.reason))?;
+        s.notes.push(note);
+    }
     Ok(s)
 }
 
@@ -693,7 +725,7 @@ impl Prepared {
             } else {
                 0
             },
-            qd_method: p.simulated().report().description.clone(),
+            qd_method: p.simulated_description(),
             rng: crate::seed::RNG_DESCRIPTION.to_string(),
             record_every: s.record_every as u64,
             checkpoints: checkpoints.iter().map(|&k| k as u64).collect(),

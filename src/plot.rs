@@ -239,10 +239,12 @@ fn checkpoint_marks(log: &RunLog, i: usize) -> Vec<(f64, bool)> {
     cfg.checkpoints
         .iter()
         .map(|&k| {
-            let rejected = log
-                .acceptance
-                .iter()
-                .any(|r| r.step == k && !r.passed && (r.state == i as i64 || r.state < 0));
+            let rejected = log.acceptance.iter().any(|r| {
+                r.step == k
+                    && !r.passed
+                    && !r.test.starts_with(crate::acceptance::MEASUREMENT_PREFIX)
+                    && (r.state == i as i64 || r.state < 0)
+            });
             (cfg.time(k), rejected)
         })
         .collect()

@@ -1454,4 +1454,29 @@ fn more_measurements_than_states_run_check_and_plot() {
         .collect();
     assert_eq!(y_states, BTreeSet::from([-1, 0, 1]), "{out}");
     ok(&dir.0, &["plot", "two.mcap", "--out", "two.svg"]);
+    // Against a scenario with another sensor set: the states are checked, the measurement
+    // tests are skipped with a note (they would compare other sensors).
+    let one = "name = \"one_sensor\"\n[time]\ndt_s = 1.0\nduration_s = 20.0\n[model]\n\
+               states = [\"x\"]\nF = [[0.0]]\nG = [[1.0]]\nQ = [[0.01]]\nP0 = [[1.0]]\n\
+               H = [[1.0]]\nR = [[0.5]]\n[ensemble]\nruns = 500\nseed = 3\n";
+    std::fs::write(dir.0.join("one.toml"), one).unwrap();
+    let o = truthsim(
+        &dir.0,
+        &["check", "two.mcap", "--against", "one.toml", "--json"],
+    );
+    assert_eq!(o.code, Some(0), "{}", o.stderr);
+    assert!(
+        o.stderr.contains("measurement tests skipped"),
+        "{}",
+        o.stderr
+    );
+    let v = one_json(&o.stdout, "check --against --json");
+    assert!(
+        v["report"]["tests"]
+            .as_array()
+            .expect("tests")
+            .iter()
+            .all(|t| t["test"].as_str().is_some_and(|n| !n.starts_with("y_"))),
+        "y tests against another sensor set"
+    );
 }

@@ -1190,4 +1190,23 @@ fn batch_writers_match_one_by_one_writing() {
         );
     }
     assert!(!dir.join("bad.mcap").exists(), "a failed writer left a log");
+    // After the error the log holds what one-by-one writing would: every record before it.
+    let by_one = dir.join("bad_one.mcap");
+    let mut w = LogWriter::create(&by_one, &cfg).unwrap();
+    for (step, runs, mean, cov) in &bad {
+        if w.write_ensemble(*step, *runs, mean, cov).is_err() {
+            break;
+        }
+    }
+    w.finish(Status::Interrupted, 1000).unwrap();
+    let by_batch = dir.join("bad_batch.mcap");
+    pool.install(|| {
+        let mut w = LogWriter::create(&by_batch, &cfg).unwrap();
+        assert!(w.write_ensemble_all(&view(&bad)).is_err());
+        w.finish(Status::Interrupted, 1000).unwrap();
+    });
+    assert!(
+        std::fs::read(&by_one).unwrap() == std::fs::read(&by_batch).unwrap(),
+        "after an invalid record the batch writer left other messages than one-by-one writing"
+    );
 }

@@ -814,6 +814,11 @@ pub fn try_evaluate_with(
         whitenings.push((step, Some(st.whitening)));
     }
 
+    // The per-state magnitude floors are in the states' units: none apply to measurements.
+    let y_config = AcceptanceConfig {
+        zero_magnitude_floor_per_state: Vec::new(),
+        ..config.clone()
+    };
     for (yi, y) in input.measurements.iter().enumerate() {
         let view = View {
             dim: y.analytic_mean.len(),
@@ -824,7 +829,7 @@ pub fn try_evaluate_with(
             c: &y.sample_cov,
         };
         let step = y.step;
-        let st = structural_pass(&view, config, step, &|i| (step, i))
+        let st = structural_pass(&view, &y_config, step, &|i| (step, i))
             .map_err(|e| InputError::at(format!("measurements[{yi}].analytic_cov"), e))?;
         structural.extend(st.findings.into_iter().map(|mut f| {
             f.check = format!("{MEASUREMENT_PREFIX}{}", f.check);
@@ -843,7 +848,7 @@ pub fn try_evaluate_with(
             &view,
             step,
             &st.whitening,
-            config,
+            &y_config,
             MEASUREMENT_PREFIX,
             &mut fam,
         );

@@ -23,12 +23,29 @@ fn p_cell(t: Option<&TestResult>) -> String {
     }
 }
 
-/// Renders the report as a plain-text table (ends with a newline).
 /// A test or structural check on the measurement moments.
 fn is_measurement(name: &str) -> bool {
     name.starts_with(super::MEASUREMENT_PREFIX)
 }
 
+/// Who a test or structural finding is about: a state name, a measurement component `y[i]`
+/// (the report carries no measurement names), the measurement vector, a null direction / a
+/// component, or the whole checkpoint.
+fn subject(r: &AcceptanceReport, name: &str, state: i64, component: i64, whole: &str) -> String {
+    match (is_measurement(name), state >= 0) {
+        (true, true) => format!("y[{state}]"),
+        (true, false) => "measurements".into(),
+        (false, true) => r
+            .states
+            .get(state as usize)
+            .cloned()
+            .unwrap_or_else(|| format!("state {state}")),
+        (false, false) if component >= 0 => format!("component {component}"),
+        (false, false) => whole.into(),
+    }
+}
+
+/// Renders the report as a plain-text table (ends with a newline).
 pub fn format_table(r: &AcceptanceReport) -> String {
     let mut out = String::new();
     let n_rejected = r.tests.iter().filter(|t| !t.passed).count();
@@ -248,15 +265,10 @@ pub fn format_table(r: &AcceptanceReport) -> String {
     if !failures.is_empty() {
         let _ = writeln!(out, "\nstructural failures (outside the α budget):");
         for f in failures {
-            let who = if f.state >= 0 {
-                r.states
-                    .get(f.state as usize)
-                    .cloned()
-                    .unwrap_or_else(|| format!("state {}", f.state))
-            } else if f.component >= 0 {
+            let who = if f.state < 0 && f.component >= 0 {
                 format!("null direction {}", f.component)
             } else {
-                "checkpoint".into()
+                subject(r, &f.check, f.state, -1, "checkpoint")
             };
             let _ = writeln!(
                 out,
@@ -269,13 +281,7 @@ pub fn format_table(r: &AcceptanceReport) -> String {
     if !rejected.is_empty() {
         let _ = writeln!(out, "\nrejected tests:");
         for t in rejected {
-            let who = if t.state >= 0 {
-                r.states.get(t.state as usize).cloned().unwrap_or_default()
-            } else if t.component >= 0 {
-                format!("component {}", t.component)
-            } else {
-                "joint".into()
-            };
+            let who = subject(r, &t.test, t.state, t.component, "joint");
             let _ = writeln!(
                 out,
                 "  {} step {} {}: statistic {:.4} (dof {}), p = {:.3e}, adjusted {:.3e}",

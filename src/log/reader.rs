@@ -305,7 +305,11 @@ impl Collected {
                 let v: AcceptanceMsg = json(topic, h.sequence, data)?;
                 let at = epoch(cfg, topic, v.step, None, h)?;
                 // A state index, or a measurement component for the `y_` tests.
-                let limit = n.max(m);
+                let limit = if v.test.starts_with(crate::acceptance::MEASUREMENT_PREFIX) {
+                    m
+                } else {
+                    n
+                };
                 if !(-1..limit as i64).contains(&v.state) {
                     return Err(at.err(format!(
                         "test `{}` has state {}, not −1 or an index < {limit}",
@@ -729,7 +733,7 @@ impl RunLog {
                     self.acceptance.iter().filter(|r| !r.passed).collect();
                 const SHOWN: usize = 20;
                 for r in rejected.iter().take(SHOWN) {
-                    let state = self.state_label(r.state);
+                    let state = self.test_label(&r.test, r.state);
                     let _ = writeln!(
                         s,
                         "    rejected: {} on {state} at step {} (t = {} s): statistic {:.4}, dof {}, p = {:.3e}, Holm p = {:.3e}",

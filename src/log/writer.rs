@@ -512,44 +512,48 @@ impl LogWriter {
         const WINDOW: usize = 16 * PIECE;
         for window in epochs.chunks(WINDOW) {
             let config = &self.config;
-            let pieces: Vec<Result<(Vec<u8>, Vec<usize>)>> = window
+            // Each piece: the messages it encoded, and the error that stopped it, if any (the
+            // messages before an invalid record are written, as one-by-one writing would).
+            type Piece = (Vec<u8>, Vec<usize>, Option<Error>);
+            let pieces: Vec<Piece> = window
                 .par_chunks(PIECE)
                 .map(|piece| {
                     let (mut json, mut std) = (Vec::new(), Vec::new());
                     let mut bytes = Vec::new();
                     let mut ends = Vec::with_capacity(piece.len());
                     for at in piece {
-                        encode_moments(config, which, dim, at, &mut std, &mut json)?;
+                        if let Err(e) = encode_moments(config, which, dim, at, &mut std, &mut json)
+                        {
+                            return (bytes, ends, Some(e));
+                        }
                         bytes.extend_from_slice(&json);
                         ends.push(bytes.len());
                     }
-                    Ok((bytes, ends))
+                    (bytes, ends, None)
                 })
                 .collect();
-            let mut channel = match self.fixed[which as usize] {
-                Some(c) => c,
-                None => self.add_channel(which.topic())?,
-            };
-            let mut r = Ok(());
-            'pieces: for (piece, ats) in pieces.into_iter().zip(window.chunks(PIECE)) {
-                let (bytes, ends) = match piece {
-                    Ok(p) => p,
-                    Err(e) => {
-                        r = Err(e);
-                        break;
+            for ((bytes, ends, error), ats) in pieces.into_iter().zip(window.chunks(PIECE)) {
+                if !ends.is_empty() {
+                    let mut channel = match self.fixed[which as usize] {
+                        Some(c) => c,
+                        None => self.add_channel(which.topic())?,
+                    };
+                    let mut start = 0;
+                    let mut r = Ok(());
+                    for (&end, at) in ends.iter().zip(ats) {
+                        r = self.emit_bytes(&mut channel, at.step, &bytes[start..end]);
+                        if r.is_err() {
+                            break;
+                        }
+                        start = end;
                     }
-                };
-                let mut start = 0;
-                for (&end, at) in ends.iter().zip(ats) {
-                    r = self.emit_bytes(&mut channel, at.step, &bytes[start..end]);
-                    if r.is_err() {
-                        break 'pieces;
-                    }
-                    start = end;
+                    self.fixed[which as usize] = Some(channel);
+                    r?;
+                }
+                if let Some(e) = error {
+                    return Err(e);
                 }
             }
-            self.fixed[which as usize] = Some(channel);
-            r?;
         }
         Ok(())
     }
@@ -808,12 +812,16 @@ impl LogWriter {
         assert!(!self.acceptance_written, "write_acceptance called twice");
         let shown = self.final_path.display().to_string();
         summary.check().map_err(|e| e.in_file(&shown))?;
-        // A state index, or a measurement component for the tests of the measurement moments.
-        let n = self.config.n().max(self.config.m()) as i64;
         for r in results {
+            // A state index, or a measurement component for the tests of the measurement moments.
+            let n = if r.test.starts_with(crate::acceptance::MEASUREMENT_PREFIX) {
+                self.config.m()
+            } else {
+                self.config.n()
+            } as i64;
             assert!(
                 (-1..n).contains(&r.state),
-                "acceptance `{}`: state {} is not −1 or a state/measurement index < {n}",
+                "acceptance `{}`: state {} is not −1 or an index < {n}",
                 r.test,
                 r.state
             );
