@@ -22,9 +22,7 @@ use std::time::Instant;
 use truthsim::discrete::{DiscreteModel, QdMethod};
 use truthsim::ensemble::{Execution, run_ensemble};
 use truthsim::log::{LogWriter, Status};
-use truthsim::pipeline::{
-    Evidence, Prepared, acceptance_design, ensemble_config, write_acceptance,
-};
+use truthsim::pipeline::{Evidence, Prepared, acceptance_design, ensemble_config};
 use truthsim::scenario::Scenario;
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -46,26 +44,38 @@ fn no_log(s: &Scenario, log_to: Option<&PathBuf>) -> f64 {
     let t = Instant::now();
     let p = Prepared::new(s.clone()).expect("prepare");
     let (checkpoints, joint, normality) = acceptance_design(&p.scenario);
-    let mut log = log_to.map(|path| {
+    let log = log_to.map(|path| {
         let mut log = LogWriter::create(path, &p.run_config(&checkpoints, &joint)).expect("log");
         log.attach("scenario.toml", p.scenario.source.text.as_bytes())
             .expect("attach");
         log
     });
     let stop = AtomicBool::new(false);
-    let r = match log.as_mut() {
-        Some(log) => p.simulate_logged(log, &checkpoints, Execution::default(), &mut (), &stop),
-        None => p.simulate(&checkpoints, Execution::default(), &mut (), &stop),
-    }
-    .expect("run");
-    let ev = Evidence::from_result(&r, p.dm.n());
-    let input = p.acceptance_input(&ev, &joint, &normality);
-    let rep = truthsim::acceptance::evaluate(&input, p.scenario.acceptance.alpha);
-    if let Some(mut log) = log {
-        write_acceptance(&mut log, &rep).expect("acceptance");
-        log.finish(Status::Complete, r.runs_completed)
-            .expect("finish");
-    }
+    let ex = Execution::default();
+    let rep = match log {
+        Some(mut log) => {
+            let (r, rep) = p
+                .run_logged(
+                    &mut log,
+                    &checkpoints,
+                    &joint,
+                    &normality,
+                    ex,
+                    &mut (),
+                    &stop,
+                )
+                .expect("run");
+            log.finish(Status::Complete, r.runs_completed)
+                .expect("finish");
+            rep.expect("a complete run has its report")
+        }
+        None => {
+            let r = p.simulate(&checkpoints, ex, &mut (), &stop).expect("run");
+            let ev = Evidence::from_result(&r, p.dm.n());
+            let input = p.acceptance_input(&ev, &joint, &normality);
+            truthsim::acceptance::evaluate(&input, p.scenario.acceptance.alpha)
+        }
+    };
     std::hint::black_box(rep.accepted());
     t.elapsed().as_secs_f64()
 }

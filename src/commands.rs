@@ -321,9 +321,17 @@ pub fn run(args: RunArgs) -> Outcome {
 
     let progress = Progress::new(s.ensemble.runs, args.quiet);
     let mut bar = Bar(progress);
-    let result = prepared.simulate_logged(&mut log, &checkpoints, execution, &mut bar, &STOP);
+    let run = prepared.run_logged(
+        &mut log,
+        &checkpoints,
+        &joint_steps,
+        &normality_steps,
+        execution,
+        &mut bar,
+        &STOP,
+    );
     bar.0.finish();
-    let result = result?;
+    let (result, report) = run?;
 
     if result.interrupted {
         // Never clobber an existing log with a partial one: write beside it.
@@ -343,10 +351,7 @@ pub fn run(args: RunArgs) -> Outcome {
         return Err(Error::Interrupted);
     }
 
-    let ev = Evidence::from_result(&result, prepared.dm.n());
-    let input = prepared.acceptance_input(&ev, &joint_steps, &normality_steps);
-    let report = acceptance::evaluate(&input, s.acceptance.alpha);
-    pipeline::write_acceptance(&mut log, &report)?;
+    let report = report.expect("a complete ensemble has its acceptance report");
     log.finish(Status::Complete, result.runs_completed)?;
     if !args.quiet {
         emit(&format!(

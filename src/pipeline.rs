@@ -134,53 +134,83 @@ impl Prepared {
         run_ensemble(self.simulated(), &self.scenario.model, &cfg, observer, stop)
     }
 
-    /// What `truthsim run` does between creating the log and the acceptance tests: runs the
-    /// ensemble while a second thread writes the analytic side into `log` (the analytic moments
-    /// are known before the first run starts, so their encoding and compression overlap the
-    /// simulation instead of adding to it), then writes the ensemble's records.
+    /// What `truthsim run` does between creating the log and finishing it:
     ///
-    /// The log's bytes are those of writing the analytic side first and the ensemble after
-    /// (nothing else writes to `log` meanwhile). An error of either half is returned, the
-    /// analytic writer's first; an interrupted ensemble is still written (its `interrupted`
-    /// flag is set) so that the caller can finish the log as partial.
-    pub fn simulate_logged(
+    /// 1. runs the ensemble while a second thread writes the analytic side into `log` (the
+    ///    analytic moments are known before the first run starts, so their encoding and
+    ///    compression overlap the simulation instead of adding to it);
+    /// 2. writes the ensemble's records while the main thread evaluates the acceptance tests
+    ///    at `alpha` on the design `checkpoints` / `joint_steps` / `normality_steps` (both only
+    ///    read the finished ensemble);
+    /// 3. writes the acceptance records.
+    ///
+    /// The log's bytes are those of doing the three one after the other (nothing else writes to
+    /// `log` meanwhile). An error is returned, the earliest step's first. An interrupted
+    /// ensemble gets no acceptance tests (`None`): its records are written and the caller
+    /// finishes the log as partial.
+    #[allow(clippy::too_many_arguments)]
+    pub fn run_logged(
         &self,
         log: &mut LogWriter,
         checkpoints: &[usize],
+        joint_steps: &[usize],
+        normality_steps: &[usize],
         execution: Execution,
         observer: &mut dyn Observer,
         stop: &AtomicBool,
-    ) -> Result<EnsembleResult, Error> {
+    ) -> Result<(EnsembleResult, Option<AcceptanceReport>), Error> {
         let (written, result) = std::thread::scope(|scope| {
             let writer = std::thread::Builder::new()
                 .name("truthsim-log".into())
                 .spawn_scoped(scope, || self.write_analytic(log));
             let result = self.simulate(checkpoints, execution, observer, stop);
-            let written = writer.ok().map(|handle| {
-                handle
-                    .join()
-                    .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
-            });
-            (written, result)
+            (writer.ok().map(join_scoped), result)
         });
         // No thread to be had: the same work, one after the other.
-        let written = written.unwrap_or_else(|| self.write_analytic(log));
-        written?;
+        written.unwrap_or_else(|| self.write_analytic(log))?;
         let result = result?;
+
         // The log's JSON is encoded on as many threads as the engine was given.
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(execution.threads())
             .thread_name(|i| format!("truthsim-log-{i}"))
             .build()
             .map_err(|e| Error::io("building the thread pool", std::io::Error::other(e)))?;
-        pool.install(|| write_ensemble(log, &result, self.scenario.record_every))?;
-        Ok(result)
+        let record_every = self.scenario.record_every;
+        let accept = || {
+            (!result.interrupted).then(|| {
+                let ev = Evidence::from_result(&result, self.dm.n());
+                let input = self.acceptance_input(&ev, joint_steps, normality_steps);
+                crate::acceptance::evaluate(&input, self.scenario.acceptance.alpha)
+            })
+        };
+        let (written, report) = std::thread::scope(|scope| {
+            let writer = std::thread::Builder::new()
+                .name("truthsim-log".into())
+                .spawn_scoped(scope, || {
+                    pool.install(|| write_ensemble(log, &result, record_every))
+                });
+            let report = accept();
+            (writer.ok().map(join_scoped), report)
+        });
+        written.unwrap_or_else(|| pool.install(|| write_ensemble(log, &result, record_every)))?;
+        if let Some(report) = &report {
+            write_acceptance(log, report)?;
+        }
+        Ok((result, report))
     }
 
     /// The epochs the moment topics carry: 0, r, 2r, … and K.
     pub fn recorded_steps(&self) -> Vec<usize> {
         recorded_steps(self.scenario.grid.steps(), self.scenario.record_every)
     }
+}
+
+/// The value of a finished scoped thread, its panic passed on.
+fn join_scoped<T>(handle: std::thread::ScopedJoinHandle<'_, T>) -> T {
+    handle
+        .join()
+        .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
 }
 
 /// The engine settings of a scenario: runs, seed, record cadence, checkpoints, measurement
