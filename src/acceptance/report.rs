@@ -189,7 +189,7 @@ pub fn format_table(r: &AcceptanceReport) -> String {
         if !y.is_empty() {
             let worst = y
                 .iter()
-                .min_by(|a, b| a.p_adjusted.total_cmp(&b.p_adjusted))
+                .min_by(|a, b| a.p_value.total_cmp(&b.p_value))
                 .expect("not empty");
             let y_struct_fail = r
                 .structural
