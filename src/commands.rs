@@ -300,10 +300,7 @@ pub fn run(args: RunArgs) -> Outcome {
     }
     // The discretization of a time-varying model runs on the ambient rayon pool: give it the
     // thread count the run was given.
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(execution.threads())
-        .build()
-        .map_err(|e| Error::io("building the thread pool", std::io::Error::other(e)))?;
+    let pool = execution.pool("truthsim-prepare")?;
     let prepared = pool.install(|| Prepared::new(s))?;
     drop(pool);
     if let Some(run) = args.replay_run {

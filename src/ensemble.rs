@@ -60,6 +60,16 @@ impl Default for Execution {
 
 impl Execution {
     /// The number of threads this mode uses on this machine.
+    /// A local rayon pool of [`threads`](Self::threads) threads named `{name}-{i}` (one thread
+    /// for `Serial`).
+    pub fn pool(&self, name: &'static str) -> Result<rayon::ThreadPool, Error> {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(self.threads())
+            .thread_name(move |i| format!("{name}-{i}"))
+            .build()
+            .map_err(|e| Error::io("building the thread pool", std::io::Error::other(e)))
+    }
+
     pub fn threads(&self) -> usize {
         match *self {
             Execution::Serial => 1,
@@ -359,13 +369,7 @@ pub fn run_ensemble(
     let threads = cfg.execution.threads();
     let pool = match cfg.execution {
         Execution::Serial => None,
-        Execution::Parallel { .. } => Some(
-            rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .thread_name(|i| format!("truthsim-{i}"))
-                .build()
-                .map_err(|e| Error::io("building the thread pool", std::io::Error::other(e)))?,
-        ),
+        Execution::Parallel { .. } => Some(cfg.execution.pool("truthsim")?),
     };
     let plan = match &pool {
         Some(pool) => {

@@ -16,7 +16,7 @@ use crate::ensemble::{
     EnsembleConfig, EnsembleResult, Execution, Observer, ProcessNoise, run_ensemble,
 };
 use crate::error::{Error, InputError, NumericalError};
-use crate::linalg::psd_factor;
+use crate::linalg::{Dense, psd_factor};
 use crate::log::{AcceptanceRecord, AcceptanceSummary, LogWriter, MomentsAt, RunConfig};
 use crate::propagate::{Analytic, propagate};
 use crate::scenario::{Mutation, NoiseDistribution, Scenario};
@@ -159,41 +159,26 @@ impl Prepared {
         observer: &mut dyn Observer,
         stop: &AtomicBool,
     ) -> Result<(EnsembleResult, Option<AcceptanceReport>), Error> {
-        let (written, result) = std::thread::scope(|scope| {
-            let writer = std::thread::Builder::new()
-                .name("truthsim-log".into())
-                .spawn_scoped(scope, || self.write_analytic(log));
-            let result = self.simulate(checkpoints, execution, observer, stop);
-            (writer.ok().map(join_scoped), result)
-        });
-        // No thread to be had: the same work, one after the other.
-        written.unwrap_or_else(|| self.write_analytic(log))?;
+        let (written, result) = alongside(
+            || self.write_analytic(log),
+            || self.simulate(checkpoints, execution, observer, stop),
+        );
+        written?;
         let result = result?;
 
         // The log's JSON is encoded on as many threads as the engine was given.
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(execution.threads())
-            .thread_name(|i| format!("truthsim-log-{i}"))
-            .build()
-            .map_err(|e| Error::io("building the thread pool", std::io::Error::other(e)))?;
-        let record_every = self.scenario.record_every;
-        let accept = || {
-            (!result.interrupted).then(|| {
-                let ev = Evidence::from_result(&result, self.dm.n());
-                let input = self.acceptance_input(&ev, joint_steps, normality_steps);
-                crate::acceptance::evaluate(&input, self.scenario.acceptance.alpha)
-            })
-        };
-        let (written, report) = std::thread::scope(|scope| {
-            let writer = std::thread::Builder::new()
-                .name("truthsim-log".into())
-                .spawn_scoped(scope, || {
-                    pool.install(|| write_ensemble(log, &result, record_every))
-                });
-            let report = accept();
-            (writer.ok().map(join_scoped), report)
-        });
-        written.unwrap_or_else(|| pool.install(|| write_ensemble(log, &result, record_every)))?;
+        let pool = execution.pool("truthsim-log")?;
+        let (written, report) = alongside(
+            || pool.install(|| write_ensemble(log, &result, self.scenario.record_every)),
+            || {
+                (!result.interrupted).then(|| {
+                    let ev = Evidence::from_result(&result, self.dm.n());
+                    let input = self.acceptance_input(&ev, joint_steps, normality_steps);
+                    crate::acceptance::evaluate(&input, self.scenario.acceptance.alpha)
+                })
+            },
+        );
+        written?;
         if let Some(report) = &report {
             write_acceptance(log, report)?;
         }
@@ -206,11 +191,30 @@ impl Prepared {
     }
 }
 
-/// The value of a finished scoped thread, its panic passed on.
-fn join_scoped<T>(handle: std::thread::ScopedJoinHandle<'_, T>) -> T {
-    handle
-        .join()
-        .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+/// Runs `side` on a second thread (`truthsim-log`) while `main` runs on this one, and returns
+/// both results; when no thread can be had, `side` runs after `main`. A panic of either is
+/// passed on.
+fn alongside<A: Send, B>(side: impl FnOnce() -> A + Send, main: impl FnOnce() -> B) -> (A, B) {
+    // The closure stays here if the thread cannot be spawned, so it can still run.
+    let side = std::sync::Mutex::new(Some(side));
+    let take = || {
+        side.lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .take()
+    };
+    let (a, b) = std::thread::scope(|scope| {
+        let handle = std::thread::Builder::new()
+            .name("truthsim-log".into())
+            .spawn_scoped(scope, || take().map(|f| f()));
+        let b = main();
+        let a = handle.ok().and_then(|h| {
+            h.join()
+                .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+        });
+        (a, b)
+    });
+    let a = a.unwrap_or_else(|| take().expect("the side work has not run")());
+    (a, b)
 }
 
 /// The engine settings of a scenario: runs, seed, record cadence, checkpoints, measurement
@@ -507,6 +511,7 @@ impl Prepared {
             return Vec::new();
         };
         let (m, n) = (h.nrows(), h.ncols());
+        let (hd, rd) = (Dense::from_mat(h.as_ref()), Dense::from_mat(r.as_ref()));
         ev.measurements
             .iter()
             .filter(|(k, mean, _)| mean.len() == m && ev.checkpoints.iter().any(|(c, _, _)| c == k))
@@ -515,22 +520,11 @@ impl Prepared {
                 let analytic_mean: Vec<f64> = (0..m)
                     .map(|i| (0..n).map(|j| h[(i, j)] * mu[j]).sum())
                     .collect();
-                let hp = h * p;
-                let mut analytic_cov = vec![0.0; m * m];
-                for i in 0..m {
-                    for j in 0..m {
-                        let hph: f64 = (0..n).map(|l| hp[(i, l)] * h[(j, l)]).sum();
-                        analytic_cov[i * m + j] = hph + r[(i, j)];
-                    }
-                }
-                // Exact symmetry (the two triangles come from different sums).
-                for i in 0..m {
-                    for j in 0..i {
-                        let v = 0.5 * (analytic_cov[i * m + j] + analytic_cov[j * m + i]);
-                        analytic_cov[i * m + j] = v;
-                        analytic_cov[j * m + i] = v;
-                    }
-                }
+                // H P Hᵀ + R, exactly symmetric.
+                let mut y_cov = Dense::sandwich(&hd, &Dense::from_mat(p.as_ref()));
+                y_cov.axpy(1.0, &rd);
+                y_cov.symmetrize();
+                let analytic_cov = y_cov.data().to_vec();
                 crate::acceptance::CheckpointMoments {
                     step: *k,
                     runs: ev.runs as usize,
