@@ -511,7 +511,7 @@ pub fn check(args: CheckArgs) -> Outcome {
             for note in s
                 .notes
                 .iter()
-                .filter(|n| n.starts_with("measurement tests skipped"))
+                .filter(|n| n.starts_with(pipeline::MEASUREMENTS_SKIPPED))
             {
                 eprintln!("note: {note}");
             }

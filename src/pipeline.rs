@@ -643,6 +643,9 @@ impl Evidence {
     }
 }
 
+/// How the note of [`scenario_for_log`] begins when it drops the measurement tests.
+pub const MEASUREMENTS_SKIPPED: &str = "measurement tests skipped";
+
 /// A scenario made to match a log's effective run: the same duration (steps·dt) as the log.
 /// Errors when the states or the time step differ (the log cannot be checked against it).
 pub fn scenario_for_log(
@@ -685,7 +688,7 @@ pub fn scenario_for_log(
         && !(y_names.is_empty() && cfg.measurements.is_empty())
     {
         let note = format!(
-            "measurement tests skipped: the scenario's measurements {:?} differ from the log's {:?}",
+            "{MEASUREMENTS_SKIPPED}: the scenario's measurements {:?} differ from the log's {:?}",
             y_names, cfg.measurements
         );
         s.model = s

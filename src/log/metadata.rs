@@ -132,6 +132,16 @@ impl RunConfig {
         self.measurements.len()
     }
 
+    /// Exclusive bound of the `state` index of an acceptance record of `test`: m for the tests of
+    /// the measurement moments (`y_…`, the index is a measurement component), n otherwise.
+    pub fn index_bound(&self, test: &str) -> usize {
+        if test.starts_with(crate::acceptance::MEASUREMENT_PREFIX) {
+            self.m()
+        } else {
+            self.n()
+        }
+    }
+
     /// Duration K·dt_s, in seconds.
     pub fn duration_s(&self) -> f64 {
         self.steps as f64 * self.dt_s

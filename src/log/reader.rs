@@ -304,12 +304,7 @@ impl Collected {
             schema::TOPIC_ACCEPTANCE => {
                 let v: AcceptanceMsg = json(topic, h.sequence, data)?;
                 let at = epoch(cfg, topic, v.step, None, h)?;
-                // A state index, or a measurement component for the `y_` tests.
-                let limit = if v.test.starts_with(crate::acceptance::MEASUREMENT_PREFIX) {
-                    m
-                } else {
-                    n
-                };
+                let limit = cfg.index_bound(&v.test);
                 if !(-1..limit as i64).contains(&v.state) {
                     return Err(at.err(format!(
                         "test `{}` has state {}, not −1 or an index < {limit}",

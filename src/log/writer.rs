@@ -813,12 +813,7 @@ impl LogWriter {
         let shown = self.final_path.display().to_string();
         summary.check().map_err(|e| e.in_file(&shown))?;
         for r in results {
-            // A state index, or a measurement component for the tests of the measurement moments.
-            let n = if r.test.starts_with(crate::acceptance::MEASUREMENT_PREFIX) {
-                self.config.m()
-            } else {
-                self.config.n()
-            } as i64;
+            let n = self.config.index_bound(&r.test) as i64;
             assert!(
                 (-1..n).contains(&r.state),
                 "acceptance `{}`: state {} is not −1 or an index < {n}",
