@@ -12,6 +12,10 @@ use truthsim::model::{
     Evaluate, LinearModel, ModelParts, Profile, StateInfo, TimeGrid, VaryingEntry,
 };
 
+/// The allocator the `truthsim` binary uses, so the numbers are the product's.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn diag(v: &[f64]) -> Mat<f64> {
     Mat::from_fn(v.len(), v.len(), |i, j| if i == j { v[i] } else { 0.0 })
 }

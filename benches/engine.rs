@@ -21,6 +21,10 @@ use truthsim::normal::{LaneNormals, SimdPath};
 use truthsim::seed::{Purpose, StreamId, mix64};
 use truthsim::sim::{dense_affine_for_bench, psd_factor};
 
+/// The allocator the `truthsim` binary uses, so the numbers are the product's.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn parts(n: usize, f: Mat<f64>, q: Mat<f64>, p0: Mat<f64>) -> ModelParts {
     ModelParts {
         states: (0..n)

@@ -25,6 +25,10 @@ use truthsim::log::{LogWriter, Status};
 use truthsim::pipeline::{Evidence, Prepared, acceptance_design, ensemble_config};
 use truthsim::scenario::Scenario;
 
+/// The allocator the `truthsim` binary uses, so the numbers are the product's.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]

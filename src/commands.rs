@@ -14,6 +14,7 @@ use truthsim::log::{LogWriter, RunLog, Status};
 use truthsim::pipeline::{self, Evidence, Overrides, Prepared};
 use truthsim::propagate::propagate;
 use truthsim::scenario::{self, Scenario};
+use truthsim::timing;
 
 use crate::cli::{AnalyticArgs, CheckArgs, InspectArgs, PlotArgs, Progress, RunArgs};
 
@@ -301,6 +302,7 @@ pub fn run(args: RunArgs) -> Outcome {
     // The discretization of a time-varying model runs on the ambient rayon pool: give it the
     // thread count the run was given.
     let pool = execution.pool("truthsim-prepare")?;
+    timing::mark("scenario loaded");
     let prepared = pool.install(|| Prepared::new(s))?;
     drop(pool);
     if let Some(run) = args.replay_run {
@@ -316,6 +318,7 @@ pub fn run(args: RunArgs) -> Outcome {
         log.attach(name, bytes)?;
     }
 
+    timing::mark("log created");
     let progress = Progress::new(s.ensemble.runs, args.quiet);
     let mut bar = Bar(progress);
     let run = prepared.run_logged(
@@ -350,6 +353,7 @@ pub fn run(args: RunArgs) -> Outcome {
 
     let report = report.expect("a complete ensemble has its acceptance report");
     log.finish(Status::Complete, result.runs_completed)?;
+    timing::mark("log finished");
     if !args.quiet {
         emit(&format!(
             "{} — {} runs × {} steps, seed {}, {}\n",

@@ -377,6 +377,7 @@ pub fn run_ensemble(
         }
         None => SimPlan::new(dm, model, rec, cfg.seed, cfg.process_noise, false),
     };
+    crate::timing::mark("engine: steps packed");
     let path = chosen_path(cfg);
     let n_blocks = (cfg.runs as usize).div_ceil(REDUCTION_BLOCK_RUNS);
     let mut merger = Merger::new(&plan);
@@ -472,6 +473,7 @@ pub fn run_ensemble(
         }
     }
 
+    crate::timing::mark("engine: blocks merged");
     let n = plan.n;
     let done = merger.runs > 0;
     let epochs = if done {

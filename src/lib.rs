@@ -57,4 +57,5 @@ pub mod scenario;
 pub mod seed;
 pub mod sim;
 pub mod stats;
+pub mod timing;
 pub mod units;

@@ -12,22 +12,15 @@ use clap::Parser;
 
 use cli::{Cli, Command};
 
-/// glibc's allocator grows the heaps of its per-thread arenas a few pages at a time (one
-/// `mprotect` per growth, serialized on the address-space lock while the other threads fault in
-/// pages): a time-varying run discretized on two threads made 6 300 such calls. Asking for
-/// 16 MiB of headroom per growth (and keeping that much when trimming) makes it ~30. Address
-/// space only: memory is resident when touched, as before.
-fn tune_allocator() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt only sets a tuning parameter of the C allocator; it is called before any
-    // thread exists.
-    unsafe {
-        libc::mallopt(libc::M_TOP_PAD, 16 << 20);
-    }
-}
+/// The allocator (measured in `docs/performance.md`): mimalloc backs its segments with
+/// transparent huge pages, so a fresh process first-touches its memory in 2 MiB instead of 4 KiB
+/// pages. The W2 bench run made ~14 800 page faults with glibc's malloc and ~2 800 with
+/// mimalloc, and spent about a fifth less CPU time.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() {
-    tune_allocator();
+    truthsim::timing::start();
     // A panic is a bug in truthsim, never a reaction to input: say so in one paragraph, without
     // a backtrace unless one is asked for (RUST_BACKTRACE=1).
     let default_hook = std::panic::take_hook();

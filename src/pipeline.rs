@@ -20,6 +20,7 @@ use crate::linalg::{Dense, psd_factor};
 use crate::log::{AcceptanceRecord, AcceptanceSummary, LogWriter, MomentsAt, RunConfig};
 use crate::propagate::{Analytic, propagate};
 use crate::scenario::{Mutation, NoiseDistribution, Scenario};
+use crate::timing;
 
 /// Command-line values that override the scenario file (`None` keeps the file's value).
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -87,7 +88,9 @@ impl Prepared {
     /// Discretizes (exactly), propagates, and builds the mutated simulated side if any.
     pub fn new(scenario: Scenario) -> Result<Prepared, Error> {
         let dm = DiscreteModel::new(&scenario.model, &scenario.grid, QdMethod::Exact)?;
+        timing::mark("discretized");
         let analytic = propagate(&scenario.model, &scenario.grid, &dm);
+        timing::mark("analytic side propagated");
         let dm_sim = match &scenario.mutation {
             Some(m) if m.changes_discretization() => Some(mutated(&scenario, &dm, m)?),
             _ => None,
@@ -160,8 +163,16 @@ impl Prepared {
         stop: &AtomicBool,
     ) -> Result<(EnsembleResult, Option<AcceptanceReport>), Error> {
         let (written, result) = alongside(
-            || self.write_analytic(log),
-            || self.simulate(checkpoints, execution, observer, stop),
+            || {
+                let written = self.write_analytic(log);
+                timing::mark("analytic moments logged");
+                written
+            },
+            || {
+                let result = self.simulate(checkpoints, execution, observer, stop);
+                timing::mark("ensemble simulated");
+                result
+            },
         );
         written?;
         let result = result?;
@@ -169,12 +180,20 @@ impl Prepared {
         // The log's JSON is encoded on as many threads as the engine was given.
         let pool = execution.pool("truthsim-log")?;
         let (written, report) = alongside(
-            || pool.install(|| write_ensemble(log, &result, self.scenario.record_every)),
+            || {
+                let written =
+                    pool.install(|| write_ensemble(log, &result, self.scenario.record_every));
+                timing::mark("ensemble records logged");
+                written
+            },
             || {
                 (!result.interrupted).then(|| {
                     let ev = Evidence::from_result(&result, self.dm.n());
                     let input = self.acceptance_input(&ev, joint_steps, normality_steps);
-                    crate::acceptance::evaluate(&input, self.scenario.acceptance.alpha)
+                    let report =
+                        crate::acceptance::evaluate(&input, self.scenario.acceptance.alpha);
+                    timing::mark("acceptance evaluated");
+                    report
                 })
             },
         );
@@ -182,6 +201,7 @@ impl Prepared {
         if let Some(report) = &report {
             write_acceptance(log, report)?;
         }
+        timing::mark("acceptance logged");
         Ok((result, report))
     }
 
@@ -707,12 +727,12 @@ pub fn scenario_for_log(
 impl Prepared {
     /// Writes the analytic moments at the recorded epochs (`/analytic/moments`).
     pub fn write_analytic(&self, log: &mut LogWriter) -> Result<(), Error> {
+        let mut cov = Vec::new();
         for k in self.recorded_steps() {
-            log.write_analytic(
-                k as u64,
-                &self.analytic.mean[k],
-                &row_major(&self.analytic.cov[k]),
-            )?;
+            let p = &self.analytic.cov[k];
+            cov.clear();
+            cov.extend((0..p.nrows()).flat_map(|i| (0..p.ncols()).map(move |j| p[(i, j)])));
+            log.write_analytic(k as u64, &self.analytic.mean[k], &cov)?;
         }
         Ok(())
     }

@@ -236,6 +236,14 @@ pub struct MomentsAt<'a> {
 }
 
 /// Checks one moments record and encodes it as JSON into `json` (`std` is scratch).
+/// Encoded messages of one piece of a batch: their bytes back to back, each message's end, and
+/// the error that stopped the piece, if any (the messages before an invalid record are kept).
+type Piece = (Vec<u8>, Vec<usize>, Option<Error>);
+
+/// Messages per parallel piece of a batch, and pieces per window.
+const PIECE: usize = 256;
+const WINDOW: usize = 16 * PIECE;
+
 fn encode_moments(
     config: &RunConfig,
     which: Fixed,
@@ -507,22 +515,17 @@ impl LogWriter {
     /// time, so memory stays bounded), and the first invalid record in order is the error.
     fn moments_all(&mut self, which: Fixed, dim: usize, epochs: &[MomentsAt<'_>]) -> Result<()> {
         use rayon::prelude::*;
-        /// Messages per parallel piece, and pieces per window.
-        const PIECE: usize = 256;
-        const WINDOW: usize = 16 * PIECE;
-        for window in epochs.chunks(WINDOW) {
-            let config = &self.config;
-            // Each piece: the messages it encoded, and the error that stopped it, if any (the
-            // messages before an invalid record are written, as one-by-one writing would).
-            type Piece = (Vec<u8>, Vec<usize>, Option<Error>);
-            let pieces: Vec<Piece> = window
+        // Encoding only reads the run config; a copy lets it go on while `self` writes.
+        let config = self.config.clone();
+        let encode = |window: &[MomentsAt<'_>]| -> Vec<Piece> {
+            window
                 .par_chunks(PIECE)
                 .map(|piece| {
                     let (mut json, mut std) = (Vec::new(), Vec::new());
                     let mut bytes = Vec::new();
                     let mut ends = Vec::with_capacity(piece.len());
                     for at in piece {
-                        if let Err(e) = encode_moments(config, which, dim, at, &mut std, &mut json)
+                        if let Err(e) = encode_moments(&config, which, dim, at, &mut std, &mut json)
                         {
                             return (bytes, ends, Some(e));
                         }
@@ -531,28 +534,51 @@ impl LogWriter {
                     }
                     (bytes, ends, None)
                 })
-                .collect();
-            for ((bytes, ends, error), ats) in pieces.into_iter().zip(window.chunks(PIECE)) {
-                if !ends.is_empty() {
-                    let mut channel = match self.fixed[which as usize] {
-                        Some(c) => c,
-                        None => self.add_channel(which.topic())?,
-                    };
-                    let mut start = 0;
-                    let mut r = Ok(());
-                    for (&end, at) in ends.iter().zip(ats) {
-                        r = self.emit_bytes(&mut channel, at.step, &bytes[start..end]);
-                        if r.is_err() {
-                            break;
-                        }
-                        start = end;
+                .collect()
+        };
+        // A pipeline of windows: window w + 1 is encoded while window w is written.
+        let mut windows = epochs.chunks(WINDOW);
+        let mut current = windows.next().map(|w| (w, encode(w)));
+        while let Some((window, pieces)) = current.take() {
+            let following = windows.next();
+            let (next, written) = rayon::join(
+                || following.map(|w| (w, encode(w))),
+                || self.write_pieces(which, window, pieces),
+            );
+            written?;
+            current = next;
+        }
+        Ok(())
+    }
+
+    /// Writes encoded pieces of `window` in order, up to the first record that failed to encode
+    /// (whose error is returned): what writing the records one by one leaves.
+    fn write_pieces(
+        &mut self,
+        which: Fixed,
+        window: &[MomentsAt<'_>],
+        pieces: Vec<Piece>,
+    ) -> Result<()> {
+        for ((bytes, ends, error), ats) in pieces.into_iter().zip(window.chunks(PIECE)) {
+            if !ends.is_empty() {
+                let mut channel = match self.fixed[which as usize] {
+                    Some(c) => c,
+                    None => self.add_channel(which.topic())?,
+                };
+                let mut start = 0;
+                let mut r = Ok(());
+                for (&end, at) in ends.iter().zip(ats) {
+                    r = self.emit_bytes(&mut channel, at.step, &bytes[start..end]);
+                    if r.is_err() {
+                        break;
                     }
-                    self.fixed[which as usize] = Some(channel);
-                    r?;
+                    start = end;
                 }
-                if let Some(e) = error {
-                    return Err(e);
-                }
+                self.fixed[which as usize] = Some(channel);
+                r?;
+            }
+            if let Some(e) = error {
+                return Err(e);
             }
         }
         Ok(())
