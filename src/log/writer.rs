@@ -159,7 +159,75 @@ struct PendingSamples {
     x: Vec<f64>,
 }
 
-type McapFile = mcap::Writer<BufWriter<File>>;
+type McapFile = mcap::Writer<BufWriter<LogFile>>;
+
+/// Bytes appended to the log between two requests to start writing them to disk.
+const WRITEBACK_BYTES: u64 = 2 << 20;
+
+/// The temporary log file with early write-back: whenever [`WRITEBACK_BYTES`] more have been
+/// appended, the kernel is asked to start writing them out (Linux `sync_file_range`, which does
+/// not wait), so the fsync in [`LogWriter::finish`] waits for the last few MiB only instead of
+/// the whole file (W2: 2.7 ms for 4.5 MB). Advisory: errors are ignored here and any real
+/// failure is reported by that fsync.
+struct LogFile {
+    file: File,
+    pos: u64,
+    /// Highest offset written so far, and how far write-back has been started.
+    end: u64,
+    started: u64,
+}
+
+impl LogFile {
+    fn new(file: File) -> Self {
+        LogFile {
+            file,
+            pos: 0,
+            end: 0,
+            started: 0,
+        }
+    }
+
+    fn start_writeback(&mut self) {
+        if self.end - self.started < WRITEBACK_BYTES {
+            return;
+        }
+        #[cfg(target_os = "linux")]
+        {
+            use std::os::fd::AsRawFd;
+            // SAFETY: sync_file_range only reads its integer arguments; the descriptor is open.
+            unsafe {
+                libc::sync_file_range(
+                    self.file.as_raw_fd(),
+                    self.started as libc::off64_t,
+                    (self.end - self.started) as libc::off64_t,
+                    libc::SYNC_FILE_RANGE_WRITE,
+                );
+            }
+        }
+        self.started = self.end;
+    }
+}
+
+impl io::Write for LogFile {
+    fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+        let n = self.file.write(buf)?;
+        self.pos += n as u64;
+        self.end = self.end.max(self.pos);
+        self.start_writeback();
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> io::Result<()> {
+        self.file.flush()
+    }
+}
+
+impl io::Seek for LogFile {
+    fn seek(&mut self, to: io::SeekFrom) -> io::Result<u64> {
+        self.pos = self.file.seek(to)?;
+        Ok(self.pos)
+    }
+}
 
 /// Writes one run's log. See the module docs for the crash-safety and determinism contract.
 pub struct LogWriter {
@@ -372,7 +440,7 @@ impl LogWriter {
         };
         // From here on `writer`'s Drop removes the temporary file on any error.
         let mcap = write_options
-            .create(BufWriter::with_capacity(1 << 16, file))
+            .create(BufWriter::with_capacity(1 << 16, LogFile::new(file)))
             .map_err(|e| writer.err("starting", e))?;
         writer.mcap = Some(mcap);
         writer.metadata(metadata::RUN_CONFIG, config.to_metadata())?;
@@ -940,7 +1008,8 @@ impl LogWriter {
         let temp = self.temp_path.display().to_string();
         let file = buffered
             .into_inner()
-            .map_err(|e| Error::io(format!("flushing {temp}"), e.into_error()))?;
+            .map_err(|e| Error::io(format!("flushing {temp}"), e.into_error()))?
+            .file;
         file.sync_all()
             .map_err(|e| Error::io(format!("syncing {temp}"), e))?;
         drop(file);
