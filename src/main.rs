@@ -12,10 +12,13 @@ use clap::Parser;
 
 use cli::{Cli, Command};
 
-/// The allocator (measured in `docs/performance.md`): mimalloc backs its segments with
-/// transparent huge pages, so a fresh process first-touches its memory in 2 MiB instead of 4 KiB
-/// pages. The W2 bench run made ~14 800 page faults with glibc's malloc and ~2 800 with
-/// mimalloc, and spent about a fifth less CPU time.
+/// The allocator (measured in `docs/performance.md`): mimalloc's thread-local free lists make
+/// the many small allocations of the discretization, the analytic side and the log cheaper than
+/// glibc's per-thread arenas (whole `truthsim run`: −5 % on W2, −6 % on W1, −13 % on the default
+/// scenario against glibc with a 16 MiB `M_TOP_PAD`). Built with `no_thp`: with transparent huge
+/// pages a W2 run was another 8 % faster, but the peak RSS of the same W1 run varied between 52
+/// and 64 MB (memory is committed in 2 MiB pages, wherever a thread first touches it), against a
+/// steady 26 MB with 4 KiB pages — and the peak memory must not depend on the number of runs.
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
