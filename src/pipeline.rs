@@ -520,7 +520,55 @@ impl Prepared {
             joint,
             normality,
             external: Vec::new(),
+            innovations: self.innovations(ev),
         }
+    }
+
+    /// The one-step innovations w = x_{k+1} − Φ_k x_k − Γ_k u_k of the sampled runs, with the
+    /// exact Φ_k and Γ_k u_k, at every step k where the sample holds both k and k+1 (the
+    /// default checkpoints include the pairs 1, 2 and K − 1, K); the analytic side is Qd_k.
+    fn innovations(&self, ev: &Evidence) -> Vec<crate::acceptance::InnovationSample> {
+        let n = self.dm.n();
+        let mut out = Vec::new();
+        for (k, xk) in &ev.samples {
+            let k = *k;
+            if k >= self.dm.n_steps() || xk.len() < 2 * n {
+                continue;
+            }
+            let Some((_, next)) = ev
+                .samples
+                .iter()
+                .find(|(j, x)| *j == k + 1 && x.len() == xk.len())
+            else {
+                continue;
+            };
+            let step = self.dm.step(k);
+            let phi = Dense::from_mat(step.phi.as_ref());
+            let phi = phi.data();
+            let input = self.dm.input(k);
+            let mut w = Vec::with_capacity(xk.len());
+            for (a, b) in xk.chunks_exact(n).zip(next.chunks_exact(n)) {
+                for i in 0..n {
+                    let row = &phi[i * n..(i + 1) * n];
+                    let predicted: f64 = row.iter().zip(a).map(|(p, x)| p * x).sum();
+                    w.push(b[i] - predicted - input.map_or(0.0, |g| g[i]));
+                }
+            }
+            let mut qd = Dense::from_mat(step.qd.as_ref());
+            qd.symmetrize();
+            let magnitude = |j: usize, i: usize| {
+                self.analytic.mean[j][i].abs() + self.analytic.cov[j][(i, i)].max(0.0).sqrt()
+            };
+            out.push(crate::acceptance::InnovationSample {
+                step: k,
+                qd: qd.data().to_vec(),
+                w,
+                scale: (0..n)
+                    .map(|i| magnitude(k, i).max(magnitude(k + 1, i)))
+                    .collect(),
+            });
+        }
+        out
     }
 
     /// The measurement moments at the checkpoints that are measurement epochs: sample moments

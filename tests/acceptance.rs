@@ -455,6 +455,7 @@ fn family_wise_error_of_the_whole_suite_is_at_most_alpha() {
                 .collect(),
             external: Vec::new(),
             measurements: Vec::new(),
+            innovations: Vec::new(),
         };
         let r = evaluate(&input, alpha);
         assert!(r.structural.iter().all(|f| f.passed), "{}", r.table());
@@ -1310,5 +1311,90 @@ fn welch_power_against_a_level_error() {
             .collect();
         let tests = welch_tests(&x, &r, l, 1.0, 2, 3);
         assert!(tests.last().unwrap().p_value < 1e-3);
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// One-step innovations (`w_` tests): N(0, Qd) samples, a noise-free state among them.
+
+/// Qd of a double integrator over T = 1 (q = 1) with a third, noise-free state: correlation
+/// √3/2 between the first two, the third row and column exactly zero.
+fn innovation_qd() -> Vec<f64> {
+    vec![1.0 / 3.0, 0.5, 0.0, 0.5, 1.0, 0.0, 0.0, 0.0, 0.0]
+}
+
+fn innovation_input(w: Vec<f64>, qd: Vec<f64>) -> AcceptanceInput {
+    AcceptanceInput {
+        states: states(3),
+        innovations: vec![truthsim::acceptance::InnovationSample {
+            step: 1,
+            qd,
+            w,
+            scale: vec![10.0, 10.0, 10.0],
+        }],
+        ..AcceptanceInput::default()
+    }
+}
+
+/// Under the model every `w_` test's p-value is U(0, 1) (KS at α = 1e-3 over 1000 replications
+/// of N = 500), the noise-free component passes the structural check with rounding-level
+/// leakage (1e-15 of its scale) and fails it with a real one (1e-6); innovations drawn without
+/// the cross-covariance are rejected by the innovation LRT at every one of 20 seeds (α = 1e-3).
+#[test]
+fn innovation_tests_are_calibrated_structural_and_powerful() {
+    let qd = innovation_qd();
+    let l = factor(&qd, 3);
+    let zero = [0.0; 3];
+    let mut by_test: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
+    let mut g = rng(0x1_77e5);
+    for _ in 0..1000 {
+        let w = draw(&mut g, &zero, &l, 500);
+        let r = evaluate(&innovation_input(w, qd.clone()), 1e-3);
+        assert!(r.structural.iter().all(|f| f.passed), "{}", r.table());
+        for t in &r.tests {
+            assert!(t.test.starts_with("w_"), "{}", t.test);
+            by_test
+                .entry(format!("{} {} {}", t.test, t.state, t.component))
+                .or_default()
+                .push(t.p_value);
+        }
+    }
+    assert!(by_test.keys().any(|k| k.starts_with("w_cov_lrt_bartlett")));
+    assert!(by_test.keys().any(|k| k.starts_with("w_normality_ad")));
+    for (key, p) in &by_test {
+        let (d, ks_p) = ks_uniform(p);
+        assert!(
+            ks_p > 1e-3 / by_test.len() as f64,
+            "{key}: KS D = {d}, p = {ks_p}"
+        );
+    }
+
+    let mut leak = draw(&mut g, &zero, &l, 500);
+    for (r, w) in leak.chunks_exact_mut(3).enumerate() {
+        w[2] = if r % 2 == 0 { 1e-14 } else { -1e-14 };
+    }
+    let r = evaluate(&innovation_input(leak.clone(), qd.clone()), 1e-3);
+    assert!(r.accepted(), "rounding-level leakage fails:\n{}", r.table());
+    for w in leak.chunks_exact_mut(3) {
+        w[2] *= 1e8;
+    }
+    let r = evaluate(&innovation_input(leak, qd.clone()), 1e-3);
+    let f = r
+        .structural
+        .iter()
+        .find(|f| f.check == "w_zero_variance_state")
+        .expect("the noise-free component is checked");
+    assert!(!f.passed && f.state == 2, "{f:?}");
+
+    let diagonal = vec![1.0 / 3.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0];
+    let ld = factor(&diagonal, 3);
+    for _ in 0..20 {
+        let w = draw(&mut g, &zero, &ld, 500);
+        let r = evaluate(&innovation_input(w, qd.clone()), 1e-3);
+        assert!(
+            rejected_by(&r, "w_cov_lrt_bartlett"),
+            "diagonal innovations pass:\n{}",
+            r.table()
+        );
     }
 }

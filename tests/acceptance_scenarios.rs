@@ -240,3 +240,98 @@ fn wrong_measurement_noise_is_rejected_by_the_measurement_tests() {
         );
     }
 }
+
+/// The one-step innovation tests (`w_`) see Qd defects that the checkpoint moments cannot
+/// resolve at the scenario's own N (`docs/statistics.md` §10.5): Example 4.17 simulated with a
+/// diagonal Qd (P0 and the turn-on bias dominate every variance) and Example 4.18 simulated with
+/// the first-order Qd (1.6e-4 of P at the worst checkpoint). Without the innovations in the
+/// family both pass at α = 1e-3; with them both are rejected, by `w_` tests at step 1 only:
+/// under the model the innovation over one step is N(0, Qd_k) whatever P_k is.
+#[test]
+fn innovation_tests_see_qd_defects_the_checkpoints_cannot() {
+    use truthsim::discrete::QdMethod;
+    use truthsim::scenario::{Mutation, NoiseDistribution};
+    let defects = [
+        (
+            "ex4_17_rw_bias",
+            Mutation {
+                description: "diagonal Qd".into(),
+                qd_method: None,
+                qd_scale: 1.0,
+                qd_diagonal: true,
+                noise_per_sample: false,
+                distribution: NoiseDistribution::Normal,
+            },
+        ),
+        (
+            "ex4_18_ins_1d",
+            Mutation {
+                description: "first-order Qd".into(),
+                qd_method: Some(QdMethod::FirstOrder),
+                qd_scale: 1.0,
+                qd_diagonal: false,
+                noise_per_sample: false,
+                distribution: NoiseDistribution::Normal,
+            },
+        ),
+    ];
+    for (name, defect) in defects {
+        let reference = prepare(
+            name,
+            &Overrides {
+                alpha: Some(ALPHA_FIXED_SEED),
+                ..Overrides::default()
+            },
+        );
+        let mut s = reference.scenario.clone();
+        s.mutation = Some(defect.clone());
+        let sim = Prepared::new(s).expect("the mutated scenario prepares");
+        let (checkpoints, joint_steps, normality_steps) =
+            pipeline::acceptance_design(&reference.scenario);
+        let cfg = sim.ensemble_config(&checkpoints, Execution::default());
+        let result = run_ensemble(
+            sim.simulated(),
+            &sim.scenario.model,
+            &cfg,
+            &mut (),
+            &AtomicBool::new(false),
+        )
+        .expect("the ensemble runs");
+        let ev = Evidence::from_result(&result, reference.dm.n());
+        let mut input = reference.acceptance_input(&ev, &joint_steps, &normality_steps);
+        // The shipped checkpoints hold the pair (1, 2) and no other adjacent pair.
+        let steps: Vec<usize> = input.innovations.iter().map(|w| w.step).collect();
+        assert_eq!(steps, vec![1], "{name}: innovation steps");
+        let with = acceptance::evaluate(&input, ALPHA_FIXED_SEED);
+        input.innovations.clear();
+        let without = acceptance::evaluate(&input, ALPHA_FIXED_SEED);
+        assert!(
+            without.accepted(),
+            "{name} with {}: the checkpoint moments alone now see it:\n{}",
+            defect.description,
+            rejections(&without)
+        );
+        assert!(
+            !with.accepted(),
+            "{name} with {}: the innovation tests miss it:\n{}",
+            defect.description,
+            with.table()
+        );
+        let rejected: Vec<_> = with.rejected_tests().collect();
+        assert!(
+            rejected
+                .iter()
+                .all(|t| t.test.starts_with(acceptance::INNOVATION_PREFIX)),
+            "{name}: a non-innovation test rejects:\n{}",
+            rejections(&with)
+        );
+        println!(
+            "{name} with {}: {} innovation tests reject, the smallest adjusted p {:.1e} ({} at step {})",
+            defect.description,
+            rejected.len(),
+            rejected[0].p_adjusted,
+            rejected[0].test,
+            rejected[0].step
+        );
+    }
+}

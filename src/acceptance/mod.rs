@@ -13,8 +13,9 @@
 //! [`default_checkpoints`]), optionally one or more stacked joint-in-time moment sets
 //! ([`default_joint_steps`], cut out of a stack over all checkpoints with [`select_stack`]),
 //! the raw states of the first runs at early checkpoints for the normality test
-//! ([`split_checkpoint_sample`]), and any single-run p-values ([`ExternalTest`]); call
-//! [`evaluate`].
+//! ([`split_checkpoint_sample`]), the one-step innovations of those runs wherever the sample holds
+//! two consecutive steps ([`InnovationSample`]), and any single-run p-values ([`ExternalTest`]);
+//! call [`evaluate`].
 //!
 //! # Algorithm
 //!
@@ -29,6 +30,8 @@
 //!    the r whitened range coordinates the joint mean χ², the Bartlett-corrected covariance LRT
 //!    (sample mean, n = N − 1) and the scale test n tr S_z ~ χ²_{nr}; the joint-in-time LRT and
 //!    scale test on the stack; and Anderson–Darling on each whitened component at early steps.
+//!    The per-checkpoint tests run again on the measurement moments (`y_`) and, with AD, on the
+//!    one-step innovations w = x_{k+1} − Φ_k x_k − Γ_k u_k against N(0, Qd_k) (`w_`).
 //! 3. **Holm** over every p-value of the run (all tests, states, checkpoints, external tests).
 //!
 //! The verdict is *rejected* iff a structural check fails or Holm rejects any test.
@@ -100,6 +103,31 @@ pub struct NormalitySample {
     pub states: Vec<f64>,
 }
 
+/// One-step innovations of the sampled runs over step k → k+1: w = x_{k+1} − Φ_k x_k − Γ_k u_k
+/// with the exact Φ_k. Under the model w ~ N(0, Qd_k), independent of x_k whatever P_k is, so
+/// the tests on w see a wrong Qd (its scale, its cross-covariances, its distribution) that the
+/// moments of x_k hide under a large P_k.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InnovationSample {
+    /// k: the innovation is over the step k → k+1.
+    pub step: usize,
+    /// Qd_k (n·n, row-major).
+    pub qd: Vec<f64>,
+    /// Row-major: run r's innovation is `w[r·n .. (r+1)·n]`.
+    pub w: Vec<f64>,
+    /// Per state, the magnitude of x at k and k+1 (e.g. |μ| + σ, the larger of the two): the
+    /// scale of the rounding error in w, which sets the tolerance of the exact-zero check of
+    /// a state whose Qd variance is zero.
+    pub scale: Vec<f64>,
+}
+
+impl InnovationSample {
+    /// Number of runs in the sample.
+    pub fn runs(&self, n: usize) -> usize {
+        self.w.len() / n.max(1)
+    }
+}
+
 /// A p-value computed elsewhere (a single-run test, a measurement test) that joins the Holm
 /// family.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -125,6 +153,10 @@ pub struct AcceptanceInput {
     /// tests, named with a `y_` prefix (`state` is then the measurement component). Empty
     /// without a measurement model.
     pub measurements: Vec<CheckpointMoments>,
+    /// One-step innovations at the steps where the sample holds both k and k+1, tested against
+    /// N(0, Qd_k) with the per-component and whole-vector tests and Anderson–Darling, named
+    /// with a `w_` prefix ([`INNOVATION_PREFIX`]; `state` is the state component of w).
+    pub innovations: Vec<InnovationSample>,
 }
 
 /// Which tests form the family and the structural tolerances. The defaults are the suite of
@@ -324,8 +356,9 @@ pub fn evaluate_with(
 }
 
 /// Default checkpoint steps for a K-step run: the early steps 1, 2, 5, 10 (those ≤ K), where
-/// discretization errors and non-Gaussian noise are most visible, six log-spaced later steps
-/// and the last step K. Sorted, distinct. Empty for K = 0.
+/// discretization errors and non-Gaussian noise are most visible, six log-spaced later steps,
+/// and the last two steps K − 1 and K (with 1, 2 the pairs whose one-step innovations are
+/// tested). Sorted, distinct. Empty for K = 0.
 pub fn default_checkpoints(n_steps: usize) -> Vec<usize> {
     let k = n_steps;
     let mut out: Vec<usize> = [1usize, 2, 5, 10].into_iter().filter(|&s| s <= k).collect();
@@ -338,6 +371,9 @@ pub fn default_checkpoints(n_steps: usize) -> Vec<usize> {
     }
     if k >= 1 {
         out.push(k);
+    }
+    if k >= 2 {
+        out.push(k - 1);
     }
     out.sort_unstable();
     out.dedup();
@@ -504,13 +540,24 @@ impl AcceptanceInput {
                     format!("no checkpoint at step {}", s.step),
                 ));
             }
-            if s.states.is_empty() || s.states.len() % n != 0 {
+            rows_of(&format!("{key}.states"), &s.states, n)?;
+        }
+        let mut w_steps = std::collections::BTreeSet::new();
+        for (i, w) in self.innovations.iter().enumerate() {
+            let key = format!("innovations[{i}]");
+            rows_of(&format!("{key}.w"), &w.w, n)?;
+            if w.scale.len() != n || w.scale.iter().any(|v| !v.is_finite() || *v < 0.0) {
                 return Err(InputError::at(
-                    format!("{key}.states"),
-                    format!(
-                        "length {} is not a positive multiple of {n} states",
-                        s.states.len()
-                    ),
+                    format!("{key}.scale"),
+                    format!("expected {n} finite magnitudes ≥ 0"),
+                ));
+            }
+            let (mean, cov) = sample_moments(&w.w, n);
+            check_moments(&key, n, w.runs(n), &vec![0.0; n], &w.qd, &mean, &cov)?;
+            if !w_steps.insert(w.step) {
+                return Err(InputError::at(
+                    format!("{key}.step"),
+                    format!("step {} appears twice", w.step),
                 ));
             }
         }
@@ -531,6 +578,20 @@ impl AcceptanceInput {
         }
         Ok(())
     }
+}
+
+/// `rows` is a non-empty row-major table of `n`-vectors.
+fn rows_of(key: &str, rows: &[f64], n: usize) -> Result<(), InputError> {
+    if rows.is_empty() || !rows.len().is_multiple_of(n) {
+        return Err(InputError::at(
+            key,
+            format!(
+                "length {} is not a positive multiple of {n} states",
+                rows.len()
+            ),
+        ));
+    }
+    Ok(())
 }
 
 fn check_moments(
@@ -828,30 +889,54 @@ pub fn try_evaluate_with(
             xbar: &y.sample_mean,
             c: &y.sample_cov,
         };
-        let step = y.step;
-        let st = structural_pass(&view, &y_config, step, &|i| (step, i))
-            .map_err(|e| InputError::at(format!("measurements[{yi}].analytic_cov"), e))?;
-        structural.extend(st.findings.into_iter().map(|mut f| {
-            f.check = format!("{MEASUREMENT_PREFIX}{}", f.check);
-            f
-        }));
-        if !st.finite {
-            fam.skip(
-                "y_checkpoint",
-                -1,
-                step,
-                "non-finite measurement moments: no test computed",
-            );
-            continue;
-        }
-        checkpoint_tests(
+        derived_tests(
             &view,
-            step,
-            &st.whitening,
+            y.step,
             &y_config,
             MEASUREMENT_PREFIX,
+            &format!("measurements[{yi}].analytic_cov"),
+            &mut structural,
             &mut fam,
-        );
+        )?;
+    }
+
+    for (wi, inn) in input.innovations.iter().enumerate() {
+        let runs = inn.runs(n);
+        let (mean, cov) = sample_moments(&inn.w, n);
+        let zero = vec![0.0; n];
+        let view = View {
+            dim: n,
+            runs,
+            mu: &zero,
+            p: &inn.qd,
+            xbar: &mean,
+            c: &cov,
+        };
+        // A zero-variance component of w is exact up to the rounding of x_{k+1} − Φ x_k,
+        // which scales with x, not with Qd.
+        let w_config = AcceptanceConfig {
+            zero_magnitude_floor_per_state: inn.scale.clone(),
+            ..config.clone()
+        };
+        let whitening = derived_tests(
+            &view,
+            inn.step,
+            &w_config,
+            INNOVATION_PREFIX,
+            &format!("innovations[{wi}].qd"),
+            &mut structural,
+            &mut fam,
+        )?;
+        let Some(whitening) = whitening else {
+            continue;
+        };
+        if config.normality_ad {
+            let sample = NormalitySample {
+                step: inn.step,
+                states: inn.w.clone(),
+            };
+            normality_tests(&sample, n, &zero, &whitening, INNOVATION_PREFIX, &mut fam);
+        }
     }
 
     let mut joint_steps = Vec::new();
@@ -913,7 +998,7 @@ pub fn try_evaluate_with(
                 continue;
             };
             let mu = &input.checkpoints[ci].analytic_mean;
-            normality_tests(s, n, mu, w, &mut fam);
+            normality_tests(s, n, mu, w, "", &mut fam);
         }
     }
 
@@ -957,6 +1042,77 @@ pub fn try_evaluate_with(
 
 /// Prefix of the names of the tests and structural checks on measurement moments.
 pub const MEASUREMENT_PREFIX: &str = "y_";
+
+/// Prefix of the names of the tests and structural checks on one-step innovations.
+pub const INNOVATION_PREFIX: &str = "w_";
+
+/// Mean and unbiased covariance (n·n, row-major, divisor N − 1) of row-major samples of
+/// dimension n, by the two-pass formula.
+fn sample_moments(rows: &[f64], n: usize) -> (Vec<f64>, Vec<f64>) {
+    let runs = rows.len() / n.max(1);
+    let mut mean = vec![0.0; n];
+    for r in rows.chunks_exact(n) {
+        for (m, x) in mean.iter_mut().zip(r) {
+            *m += x;
+        }
+    }
+    for m in &mut mean {
+        *m /= runs as f64;
+    }
+    let mut cov = vec![0.0; n * n];
+    let mut d = vec![0.0; n];
+    for r in rows.chunks_exact(n) {
+        for i in 0..n {
+            d[i] = r[i] - mean[i];
+        }
+        for i in 0..n {
+            for j in 0..=i {
+                cov[i * n + j] += d[i] * d[j];
+            }
+        }
+    }
+    let div = (runs as f64 - 1.0).max(1.0);
+    for i in 0..n {
+        for j in 0..=i {
+            let v = cov[i * n + j] / div;
+            cov[i * n + j] = v;
+            cov[j * n + i] = v;
+        }
+    }
+    (mean, cov)
+}
+
+/// The structural pass and the per-checkpoint tests of a derived moment set (the measurements,
+/// the innovations) at `step`, every check and test named with `prefix`; `key` names the
+/// analytic covariance in an input error. Returns the set's whitening when its moments are
+/// finite (otherwise the tests are skipped).
+fn derived_tests(
+    view: &View<'_>,
+    step: usize,
+    config: &AcceptanceConfig,
+    prefix: &str,
+    key: &str,
+    structural: &mut Vec<StructuralFinding>,
+    fam: &mut Family,
+) -> Result<Option<Whitening>, InputError> {
+    let st =
+        structural_pass(view, config, step, &|i| (step, i)).map_err(|e| InputError::at(key, e))?;
+    structural.extend(st.findings.into_iter().map(|mut f| {
+        f.check = format!("{prefix}{}", f.check);
+        f
+    }));
+    if !st.finite {
+        fam.skip(
+            &format!("{prefix}checkpoint"),
+            -1,
+            step,
+            "non-finite sample moments: no test computed",
+        );
+        return Ok(None);
+    }
+    checkpoint_tests(view, step, &st.whitening, config, prefix, fam);
+    Ok(Some(st.whitening))
+}
 
 /// The per-checkpoint tests on one moment set (states, or measurements with `prefix` "y_").
 fn checkpoint_tests(
@@ -1054,14 +1210,22 @@ fn checkpoint_tests(
 /// Smallest sample for which Marsaglia's finite-n p-value is accurate (their advice: n ≥ 7).
 const AD_MIN_SAMPLE: usize = 8;
 
-fn normality_tests(s: &NormalitySample, n: usize, mu: &[f64], w: &Whitening, fam: &mut Family) {
+fn normality_tests(
+    s: &NormalitySample,
+    n: usize,
+    mu: &[f64],
+    w: &Whitening,
+    prefix: &str,
+    fam: &mut Family,
+) {
+    let name = format!("{prefix}normality_ad");
     let runs = s.states.len() / n;
     if w.rank == 0 {
         return;
     }
     if runs < AD_MIN_SAMPLE {
         fam.skip(
-            "normality_ad",
+            &name,
             -1,
             s.step,
             &format!("needs at least {AD_MIN_SAMPLE} runs, got {runs}"),
@@ -1082,17 +1246,12 @@ fn normality_tests(s: &NormalitySample, n: usize, mu: &[f64], w: &Whitening, fam
     }
     for (j, z) in comps.iter().enumerate() {
         if z.iter().any(|v| !v.is_finite()) {
-            fam.skip(
-                "normality_ad",
-                -1,
-                s.step,
-                "non-finite states in the sample",
-            );
+            fam.skip(&name, -1, s.step, "non-finite states in the sample");
             continue;
         }
         let a2 = normality::anderson_darling_statistic(z);
         fam.push(
-            "normality_ad",
+            &name,
             -1,
             j as i64,
             s.step,
@@ -1113,13 +1272,14 @@ mod tests {
     fn default_checkpoints_cover_early_and_late_steps() {
         assert_eq!(default_checkpoints(0), Vec::<usize>::new());
         assert_eq!(default_checkpoints(1), vec![1]);
-        assert_eq!(default_checkpoints(7), vec![1, 2, 5, 7]);
-        assert_eq!(default_checkpoints(10), vec![1, 2, 5, 10]);
+        assert_eq!(default_checkpoints(2), vec![1, 2]);
+        assert_eq!(default_checkpoints(7), vec![1, 2, 5, 6, 7]);
+        assert_eq!(default_checkpoints(10), vec![1, 2, 5, 9, 10]);
         let c = default_checkpoints(100);
-        assert_eq!(c, vec![1, 2, 5, 10, 14, 19, 27, 37, 52, 72, 100]);
+        assert_eq!(c, vec![1, 2, 5, 10, 14, 19, 27, 37, 52, 72, 99, 100]);
         let c = default_checkpoints(1_000_000);
-        assert_eq!(c.len(), 11);
-        assert_eq!(*c.last().unwrap(), 1_000_000);
+        assert_eq!(c.len(), 12);
+        assert_eq!(c[c.len() - 2..], [999_999, 1_000_000]);
         assert_eq!(default_checkpoints(12), vec![1, 2, 5, 10, 11, 12]);
     }
 

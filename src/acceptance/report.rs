@@ -28,6 +28,15 @@ fn is_measurement(name: &str) -> bool {
     name.starts_with(super::MEASUREMENT_PREFIX)
 }
 
+fn is_innovation(name: &str) -> bool {
+    name.starts_with(super::INNOVATION_PREFIX)
+}
+
+/// Tests and checks of the state moments themselves (not of y, not of the innovations).
+fn is_state_moment(name: &str) -> bool {
+    !is_measurement(name) && !is_innovation(name)
+}
+
 /// Who a test or structural finding is about: a state name, a measurement component `y[i]`
 /// (the report carries no measurement names), the measurement vector, a null direction / a
 /// component, or the whole checkpoint.
@@ -42,6 +51,49 @@ fn subject(r: &AcceptanceReport, name: &str, state: i64, component: i64, whole: 
             .unwrap_or_else(|| format!("state {state}")),
         (false, false) if component >= 0 => format!("component {component}"),
         (false, false) => whole.into(),
+    }
+}
+
+/// One line for the tests of a derived moment set at `step` (measurements, innovations): how
+/// many, the smallest raw p and whether any of them, or a structural check of the set, rejects.
+fn summary_line(
+    out: &mut String,
+    r: &AcceptanceReport,
+    step: usize,
+    label: &str,
+    belongs: fn(&str) -> bool,
+) {
+    let tests: Vec<&TestResult> = r
+        .tests
+        .iter()
+        .filter(|t| t.step == step && belongs(&t.test))
+        .collect();
+    let structural: Vec<_> = r
+        .structural
+        .iter()
+        .filter(|f| f.step == step && belongs(&f.check))
+        .collect();
+    let failed = structural.iter().any(|f| !f.passed) || tests.iter().any(|t| !t.passed);
+    let verdict = if failed { "REJECT" } else { "ok" };
+    match tests.iter().min_by(|a, b| a.p_value.total_cmp(&b.p_value)) {
+        Some(worst) => {
+            let _ = writeln!(
+                out,
+                "  {label}: {} tests, smallest p {} = {:.3} (adj {:.3}) {verdict}",
+                tests.len(),
+                worst.test,
+                worst.p_value,
+                worst.p_adjusted,
+            );
+        }
+        None if !structural.is_empty() => {
+            let _ = writeln!(
+                out,
+                "  {label}: {} structural checks {verdict}",
+                structural.len()
+            );
+        }
+        None => {}
     }
 }
 
@@ -102,10 +154,10 @@ pub fn format_table(r: &AcceptanceReport) -> String {
             let mine: Vec<&TestResult> = r
                 .tests
                 .iter()
-                .filter(|t| t.state == state && t.step == cp.step && !is_measurement(&t.test))
+                .filter(|t| t.state == state && t.step == cp.step && is_state_moment(&t.test))
                 .collect();
             let structural_fail = r.structural.iter().any(|f| {
-                !f.passed && f.state == state && f.step == cp.step && !is_measurement(&f.check)
+                !f.passed && f.state == state && f.step == cp.step && is_state_moment(&f.check)
             });
             let p_adj = mine
                 .iter()
@@ -143,7 +195,7 @@ pub fn format_table(r: &AcceptanceReport) -> String {
                 t.state == -1
                     && t.step == cp.step
                     && !t.test.starts_with("joint_")
-                    && !is_measurement(&t.test)
+                    && is_state_moment(&t.test)
             })
             .collect();
         if !joint.is_empty() {
@@ -181,33 +233,18 @@ pub fn format_table(r: &AcceptanceReport) -> String {
             }
             let _ = writeln!(out, "{line}");
         }
-        let y: Vec<&TestResult> = r
-            .tests
-            .iter()
-            .filter(|t| t.step == cp.step && is_measurement(&t.test))
-            .collect();
-        if !y.is_empty() {
-            let worst = y
-                .iter()
-                .min_by(|a, b| a.p_value.total_cmp(&b.p_value))
-                .expect("not empty");
-            let y_struct_fail = r
-                .structural
-                .iter()
-                .any(|f| !f.passed && f.step == cp.step && is_measurement(&f.check));
-            let _ = writeln!(
-                out,
-                "  measurements y: {} tests, smallest p {} = {:.3} (adj {:.3}) {}",
-                y.len(),
-                worst.test,
-                worst.p_value,
-                worst.p_adjusted,
-                if y_struct_fail || y.iter().any(|t| !t.passed) {
-                    "REJECT"
-                } else {
-                    "ok"
-                }
-            );
+        let what = [
+            (
+                "measurements y".to_string(),
+                is_measurement as fn(&str) -> bool,
+            ),
+            (
+                format!("innovations w ({} → {})", cp.step, cp.step + 1),
+                is_innovation,
+            ),
+        ];
+        for (label, belongs) in what {
+            summary_line(&mut out, r, cp.step, &label, belongs);
         }
     }
     for (steps, t) in r
