@@ -72,6 +72,7 @@ pub fn analytic(args: AnalyticArgs) -> Outcome {
         )
     })?;
     let s = load(Some(&args.scenario))?;
+    check_step_memory(&s, false)?;
     let dm = DiscreteModel::new(&s.model, &s.grid, method)?;
     let an = propagate(&s.model, &s.grid, &dm);
     let steps = pipeline::recorded_steps(s.grid.steps(), s.record_every);
@@ -299,6 +300,7 @@ pub fn run(args: RunArgs) -> Outcome {
     if args.replay_run.is_none() {
         check_kept_memory(&s, args.keep_runs.is_some())?;
     }
+    check_step_memory(&s, args.duration.is_some())?;
     // The discretization of a time-varying model runs on the ambient rayon pool: give it the
     // thread count the run was given.
     let pool = execution.pool("truthsim-prepare")?;
@@ -398,6 +400,48 @@ fn check_kept_memory(s: &Scenario, from_flag: bool) -> Result<(), Error> {
         InputError::at("ensemble.keep_runs", reason).in_file(&s.source.origin)
     }
     .into())
+}
+
+/// A time-varying model keeps matrices for every step (Φ_k, Qd_k and L_k, the kernel's packed
+/// copy, the analytic P_k): refuse, as bad input, a run whose per-step storage would not fit in
+/// the memory this machine has available, instead of being killed half-way through the
+/// discretization. No check where the available memory is unknown (no `/proc/meminfo`).
+fn check_step_memory(s: &Scenario, from_flag: bool) -> Result<(), Error> {
+    if !s.model.is_time_varying() {
+        return Ok(());
+    }
+    let Some(available) = available_memory() else {
+        return Ok(());
+    };
+    let n = s.model.n() as u64;
+    // Four n × n faer matrices (columns padded to 8 entries), the packed rows, μ_k, headers.
+    let per_step = (4 * n * n.div_ceil(8) * 8 + 3 * n * n + n) * 8 + 256;
+    let bytes = per_step.saturating_mul(s.grid.steps() as u64);
+    if bytes <= available {
+        return Ok(());
+    }
+    let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
+    let reason = format!(
+        "a time-varying model keeps its {n}-state matrices for each of the {} steps: about {:.1} GiB, \
+         more than the {:.1} GiB of memory available; shorten the run or use a longer time.dt_s",
+        s.grid.steps(),
+        gib(bytes),
+        gib(available)
+    );
+    Err(if from_flag {
+        InputError::at("--duration", reason)
+    } else {
+        InputError::at("time.duration_s", reason).in_file(&s.source.origin)
+    }
+    .into())
+}
+
+/// `MemAvailable` of `/proc/meminfo`, in bytes.
+fn available_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
 }
 
 fn interrupted_path(out: &Path) -> PathBuf {

@@ -519,6 +519,66 @@ fn bad_flags_and_bad_logs_are_exit_2_with_a_clear_message() {
     assert_eq!(dir.entries(), before, "a refused command wrote a file");
 }
 
+/// A time-varying run whose per-step matrices would not fit in the available memory is refused
+/// up front (exit 2, naming the key and the sizes), instead of being killed part-way through
+/// the discretization: Example 4.18 over 9e8 steps would need about 2 TB. Only where the
+/// available memory is known (`/proc/meminfo`); elsewhere the check does not apply.
+#[test]
+fn a_time_varying_run_too_long_for_memory_is_refused() {
+    if !std::fs::read_to_string("/proc/meminfo").is_ok_and(|t| t.contains("MemAvailable:")) {
+        return;
+    }
+    let dir = TempDir::new("steps");
+    let before = dir.entries();
+    for args in [
+        vec![
+            "run",
+            "--duration",
+            "9000000",
+            "--keep-runs",
+            "0",
+            "--out",
+            "x.mcap",
+        ],
+        vec![
+            "run",
+            "ex4_18_raw",
+            "--duration",
+            "9000000",
+            "--keep-runs",
+            "0",
+        ],
+    ] {
+        assert_input_error(
+            &truthsim(&dir.0, &args),
+            &args,
+            &["--duration", "time-varying", "GiB", "available"],
+        );
+    }
+    let long = dir.0.join("long.toml");
+    let text = Scenario::load("ex4_18_ins_1d")
+        .expect("built-in")
+        .source
+        .text;
+    std::fs::write(
+        &long,
+        text.replace("duration_s = 100.0", "duration_s = 9000000.0"),
+    )
+    .expect("write");
+    let l = long.display().to_string();
+    let args = ["analytic", l.as_str()];
+    assert_input_error(
+        &truthsim(&dir.0, &args),
+        &args,
+        &["long.toml", "time.duration_s", "GiB"],
+    );
+    assert_eq!(
+        dir.entries().len(),
+        before.len() + 1,
+        "only the scenario file was written"
+    );
+}
+
 /// Help and version are not errors: exit 0 on stdout.
 #[test]
 fn help_and_version_exit_0() {
