@@ -402,15 +402,19 @@ fn check_kept_memory(s: &Scenario, from_flag: bool) -> Result<(), Error> {
     .into())
 }
 
+/// Significant digits text samples need for the one-step innovation tests.
+const MIN_INNOVATION_DIGITS: usize = 15;
+
 /// A time-varying model keeps matrices for every step (Φ_k, Qd_k and L_k, the kernel's packed
 /// copy, the analytic P_k): refuse, as bad input, a run whose per-step storage would not fit in
-/// the memory this machine has available, instead of being killed half-way through the
-/// discretization. No check where the available memory is unknown (no `/proc/meminfo`).
+/// this machine's memory even when idle (`MemTotal`, so that the verdict does not depend on the
+/// load of the moment), instead of being killed half-way through the discretization. No check
+/// where the memory size is unknown (no `/proc/meminfo`).
 fn check_step_memory(s: &Scenario, from_flag: bool) -> Result<(), Error> {
     if !s.model.is_time_varying() {
         return Ok(());
     }
-    let Some(available) = available_memory() else {
+    let Some(available) = total_memory() else {
         return Ok(());
     };
     let n = s.model.n() as u64;
@@ -423,7 +427,8 @@ fn check_step_memory(s: &Scenario, from_flag: bool) -> Result<(), Error> {
     let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
     let reason = format!(
         "a time-varying model keeps its {n}-state matrices for each of the {} steps: about {:.1} GiB, \
-         more than the {:.1} GiB of memory available; shorten the run or use a longer time.dt_s",
+         more than the {:.1} GiB of memory of this machine; shorten the run or use a longer \
+         time.dt_s",
         s.grid.steps(),
         gib(bytes),
         gib(available)
@@ -436,10 +441,10 @@ fn check_step_memory(s: &Scenario, from_flag: bool) -> Result<(), Error> {
     .into())
 }
 
-/// `MemAvailable` of `/proc/meminfo`, in bytes.
-fn available_memory() -> Option<u64> {
+/// `MemTotal` of `/proc/meminfo`, in bytes.
+fn total_memory() -> Option<u64> {
     let text = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let line = text.lines().find(|l| l.starts_with("MemTotal:"))?;
     let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kib * 1024)
 }
@@ -527,6 +532,9 @@ pub fn check(args: CheckArgs) -> Outcome {
     };
     // Set when the log is a partial (interrupted) ensemble, to say so beside the verdict.
     let mut partial: Option<(u64, u64)> = None;
+    // Relative precision of the states tested, and the digits of text samples.
+    let mut precision = f64::EPSILON / 2.0;
+    let mut text_digits: Option<usize> = None;
     let (prepared, ev, joint_steps, normality_steps) = match (&args.log, &args.samples) {
         (Some(_), Some(_)) => {
             return Err(
@@ -591,14 +599,30 @@ pub fn check(args: CheckArgs) -> Outcome {
             })?;
             let prepared = Prepared::new(Scenario::load(against)?)?;
             let (checkpoints, joint, norm) = pipeline::acceptance_design(&prepared.scenario);
-            let ev = truthsim::samples::read(samples, &prepared.scenario, &checkpoints)?;
-            (prepared, ev, joint, norm)
+            let read = truthsim::samples::read(samples, &prepared.scenario, &checkpoints)?;
+            precision = read.relative_precision();
+            text_digits = read.digits;
+            (prepared, read.evidence, joint, norm)
         }
     };
     let alpha = alpha.unwrap_or(prepared.scenario.acceptance.alpha);
-    let input = prepared.acceptance_input(&ev, &joint_steps, &normality_steps);
-    let report =
-        acceptance::try_evaluate_with(&input, alpha, &acceptance::AcceptanceConfig::default())?;
+    let mut input = prepared.acceptance_input(&ev, &joint_steps, &normality_steps);
+    // Samples written with fewer digits than a double carries: the exact-zero checks allow
+    // their rounding, and the innovations x_{k+1} − Φ_k x_k — differences of nearly equal
+    // numbers — are not compared with Qd below 15 digits.
+    let mut config = acceptance::AcceptanceConfig::default();
+    config.zero_rel_tol = config.zero_rel_tol.max(10.0 * precision);
+    if let Some(d) = text_digits.filter(|&d| d < MIN_INNOVATION_DIGITS)
+        && !input.innovations.is_empty()
+    {
+        input.innovations.clear();
+        eprintln!(
+            "note: one-step innovation tests skipped: the samples carry {d} significant digits, \
+             the innovations x(k+1) − Φ x(k) need at least {MIN_INNOVATION_DIGITS} (write them \
+             with %.17g or in shortest round-trip form)"
+        );
+    }
+    let report = acceptance::try_evaluate_with(&input, alpha, &config)?;
     if args.json {
         let v = serde_json::to_value(&report).map_err(|e| {
             NumericalError::new(

@@ -559,13 +559,20 @@ impl Prepared {
             let magnitude = |j: usize, i: usize| {
                 self.analytic.mean[j][i].abs() + self.analytic.cov[j][(i, i)].max(0.0).sqrt()
             };
+            // w_i is the difference of x_{k+1,i} and Σ_j Φ_ij x_{k,j}: rounding of x (or of its
+            // text) scales with |x_{k+1,i}| + Σ_j |Φ_ij x_{k,j}|, taken with |μ| + σ for |x|.
+            let scale = (0..n)
+                .map(|i| {
+                    let row = &phi[i * n..(i + 1) * n];
+                    let predicted: f64 = (0..n).map(|j| row[j].abs() * magnitude(k, j)).sum();
+                    magnitude(k + 1, i) + predicted
+                })
+                .collect();
             out.push(crate::acceptance::InnovationSample {
                 step: k,
                 qd: qd.data().to_vec(),
                 w,
-                scale: (0..n)
-                    .map(|i| magnitude(k, i).max(magnitude(k + 1, i)))
-                    .collect(),
+                scale,
             });
         }
         out

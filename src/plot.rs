@@ -243,6 +243,7 @@ fn checkpoint_marks(log: &RunLog, i: usize) -> Vec<(f64, bool)> {
                 r.step == k
                     && !r.passed
                     && !r.test.starts_with(crate::acceptance::MEASUREMENT_PREFIX)
+                    && !r.test.starts_with(crate::acceptance::INNOVATION_PREFIX)
                     && (r.state == i as i64 || r.state < 0)
             });
             (cfg.time(k), rejected)

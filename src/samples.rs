@@ -4,7 +4,9 @@
 //! `t` column and the scenario's measurement columns are allowed and ignored; states are matched
 //! by name, in any order), and an MCAP file with `/runs/<i>/state` topics (truthsim's own kept
 //! runs, or any tool writing that schema). Only the acceptance checkpoints are kept in memory.
-//! Errors name the file, the line or topic, and the column.
+//! Errors name the file, the line or topic, and the column. Text input also reports how many
+//! significant digits its values carry ([`Samples::digits`]): the structural checks and the
+//! one-step innovation tests depend on it.
 
 use std::io::BufRead;
 use std::path::Path;
@@ -17,11 +19,43 @@ use crate::scenario::Scenario;
 const SAMPLE_CAP: usize = crate::ensemble::DEFAULT_SAMPLE_CAP;
 
 /// Reads `path` (CSV, or MCAP by its magic bytes) into acceptance evidence at `checkpoints`.
+/// Another simulator's ensemble, reduced to what the acceptance tests read.
+#[derive(Debug, Clone)]
+pub struct Samples {
+    pub evidence: Evidence,
+    /// The most significant digits any state value was written with, for text (CSV) input;
+    /// `None` for binary doubles (MCAP), which are exact. A CSV printed with `%.9g` says 9; one
+    /// in shortest round-trip form (as `truthsim run --replay-run` writes) says 16–17.
+    pub digits: Option<usize>,
+}
+
+impl Samples {
+    /// Relative precision of the state values: half a unit of the last written digit, relative
+    /// to the leading one (at least the double-precision unit roundoff).
+    pub fn relative_precision(&self) -> f64 {
+        match self.digits {
+            Some(d) => (0.5 * 10f64.powi(1 - d as i32)).max(f64::EPSILON / 2.0),
+            None => f64::EPSILON / 2.0,
+        }
+    }
+}
+
+/// Significant digits of a decimal number as written: from the first nonzero digit to the last
+/// digit of the mantissa (`"1.2300e-4"` → 5, `"0.05"` → 1, `"100"` → 3).
+fn significant_digits(text: &str) -> usize {
+    let mantissa = text.split(['e', 'E']).next().unwrap_or("");
+    mantissa
+        .chars()
+        .filter(char::is_ascii_digit)
+        .skip_while(|&c| c == '0')
+        .count()
+}
+
 pub fn read(
     path: &Path,
     scenario: &Scenario,
     checkpoints: &[usize],
-) -> Result<Evidence, InputError> {
+) -> Result<Samples, InputError> {
     let shown = path.display().to_string();
     let mut head = [0u8; 8];
     let is_mcap = std::fs::File::open(path)
@@ -55,9 +89,18 @@ pub fn read(
             }
             Ok(())
         })
+        .map(|evidence| Samples {
+            evidence,
+            digits: None,
+        })
     } else {
+        let mut digits = 0;
         Evidence::from_trajectories(n, checkpoints, SAMPLE_CAP, &mut |visit| {
-            read_csv(path, scenario, visit)
+            read_csv(path, scenario, &mut digits, visit)
+        })
+        .map(|evidence| Samples {
+            evidence,
+            digits: Some(digits),
         })
     };
     result.map_err(|e| e.in_file(&shown))
@@ -66,6 +109,7 @@ pub fn read(
 fn read_csv(
     path: &Path,
     scenario: &Scenario,
+    digits: &mut usize,
     visit: &mut dyn FnMut(u64, usize, &[f64]),
 ) -> Result<(), InputError> {
     let file = std::fs::File::open(path)
@@ -156,9 +200,30 @@ fn read_csv(
                     format!("must be finite, got {v}"),
                 ));
             }
+            *digits = (*digits).max(significant_digits(fields[c]));
             x[j] = v;
         }
         visit(run, step, &x);
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::significant_digits;
+
+    #[test]
+    fn significant_digits_count_the_written_mantissa() {
+        for (text, d) in [
+            ("1.2300e-4", 5),
+            ("0.05", 1),
+            ("100", 3),
+            ("-3.141592653589793", 16),
+            ("0e0", 0),
+            ("1.3710622108070988e-1", 17),
+            ("+7.5E+3", 2),
+        ] {
+            assert_eq!(significant_digits(text), d, "{text}");
+        }
+    }
 }

@@ -1323,9 +1323,14 @@ fn innovation_qd() -> Vec<f64> {
     vec![1.0 / 3.0, 0.5, 0.0, 0.5, 1.0, 0.0, 0.0, 0.0, 0.0]
 }
 
+/// Innovations at step 1, beside a checkpoint there (exact N(0, I) states, 500 runs, seeded)
+/// that the report needs to show them.
 fn innovation_input(w: Vec<f64>, qd: Vec<f64>) -> AcceptanceInput {
+    let identity = vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+    let x = draw(&mut rng(0x5eed_0001), &[0.0; 3], &identity, 500);
     AcceptanceInput {
         states: states(3),
+        checkpoints: vec![checkpoint(1, &[0.0; 3], &identity, &x)],
         innovations: vec![truthsim::acceptance::InnovationSample {
             step: 1,
             qd,
@@ -1351,8 +1356,7 @@ fn innovation_tests_are_calibrated_structural_and_powerful() {
         let w = draw(&mut g, &zero, &l, 500);
         let r = evaluate(&innovation_input(w, qd.clone()), 1e-3);
         assert!(r.structural.iter().all(|f| f.passed), "{}", r.table());
-        for t in &r.tests {
-            assert!(t.test.starts_with("w_"), "{}", t.test);
+        for t in r.tests.iter().filter(|t| t.test.starts_with("w_")) {
             by_test
                 .entry(format!("{} {} {}", t.test, t.state, t.component))
                 .or_default()

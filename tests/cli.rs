@@ -525,7 +525,7 @@ fn bad_flags_and_bad_logs_are_exit_2_with_a_clear_message() {
 /// available memory is known (`/proc/meminfo`); elsewhere the check does not apply.
 #[test]
 fn a_time_varying_run_too_long_for_memory_is_refused() {
-    if !std::fs::read_to_string("/proc/meminfo").is_ok_and(|t| t.contains("MemAvailable:")) {
+    if !std::fs::read_to_string("/proc/meminfo").is_ok_and(|t| t.contains("MemTotal:")) {
         return;
     }
     let dir = TempDir::new("steps");
@@ -552,7 +552,12 @@ fn a_time_varying_run_too_long_for_memory_is_refused() {
         assert_input_error(
             &truthsim(&dir.0, &args),
             &args,
-            &["--duration", "time-varying", "GiB", "available"],
+            &[
+                "--duration",
+                "time-varying",
+                "GiB",
+                "memory of this machine",
+            ],
         );
     }
     let long = dir.0.join("long.toml");
@@ -1365,6 +1370,7 @@ fn check_samples_from_csv_and_mcap() {
         ],
     );
     assert!(out.contains("checked 100 runs"), "{out}");
+    assert!(out.contains("innovations w (1 → 2)"), "{out}");
     let o = truthsim(
         &dir.0,
         &[
@@ -1378,6 +1384,46 @@ fn check_samples_from_csv_and_mcap() {
         ],
     );
     assert_eq!(o.code, Some(1), "{o:?}");
+
+    // The same runs written with 9 significant digits: the states are still checked (and pass),
+    // the one-step innovations, differences of nearly equal numbers, are skipped with a note.
+    let text = std::fs::read_to_string(&csv_path).expect("read");
+    let mut short = String::new();
+    for (i, line) in text.lines().enumerate() {
+        if i == 0 {
+            short.push_str(line);
+        } else {
+            let fields: Vec<String> = line
+                .split(',')
+                .enumerate()
+                .map(|(j, f)| match (j, f.parse::<f64>()) {
+                    (0 | 1, _) | (_, Err(_)) => f.to_string(),
+                    (_, Ok(v)) => format!("{v:.8e}"),
+                })
+                .collect();
+            short.push_str(&fields.join(","));
+        }
+        short.push('\n');
+    }
+    let short_path = dir.join("runs9.csv");
+    std::fs::write(&short_path, short).expect("write");
+    let s9 = short_path.display().to_string();
+    let args = [
+        "check",
+        "--samples",
+        &s9,
+        "--against",
+        "double_integrator",
+        "--alpha",
+        "0.001",
+    ];
+    let o = truthsim(&dir.0, &args);
+    assert_eq!(o.code, Some(0), "{o:?}");
+    assert!(
+        o.stderr.contains("innovation tests skipped") && o.stderr.contains("9 significant digits"),
+        "{o:?}"
+    );
+    assert!(!o.stdout.contains("innovations w"), "{}", o.stdout);
 
     let log = good_log(&dir, "kept.mcap").display().to_string();
     let out = ok(

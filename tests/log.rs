@@ -1104,12 +1104,10 @@ fn view(v: &[Epoch]) -> Vec<MomentsAt<'_>> {
         .collect()
 }
 
-/// The batch writers encode in parallel but must give the bytes of one-by-one writing, and
-/// report the first bad record in order whatever thread finds one first.
-#[test]
-fn batch_writers_match_one_by_one_writing() {
-    let steps = 5000u64; // ≫ the writers' 256-message pieces and 4096-message windows
-    let cfg = RunConfig {
+/// A run config with `steps` steps, one checkpoint at the end, no kept runs, no measurements:
+/// a log of moment records only.
+fn moments_only(steps: u64) -> RunConfig {
+    RunConfig {
         steps,
         checkpoints: vec![steps],
         joint_checkpoints: Vec::new(),
@@ -1117,7 +1115,15 @@ fn batch_writers_match_one_by_one_writing() {
         measurements: Vec::new(),
         measurement_every: 0,
         ..config()
-    };
+    }
+}
+
+/// The batch writers encode in parallel but must give the bytes of one-by-one writing, and
+/// report the first bad record in order whatever thread finds one first.
+#[test]
+fn batch_writers_match_one_by_one_writing() {
+    let steps = 5000u64; // ≫ the writers' 256-message pieces and 4096-message windows
+    let cfg = moments_only(steps);
     let n = 3;
     let epoch = |k: u64| {
         let x = k as f64;
@@ -1191,22 +1197,81 @@ fn batch_writers_match_one_by_one_writing() {
     }
     assert!(!dir.join("bad.mcap").exists(), "a failed writer left a log");
     // After the error the log holds what one-by-one writing would: every record before it.
-    let by_one = dir.join("bad_one.mcap");
-    let mut w = LogWriter::create(&by_one, &cfg).unwrap();
-    for (step, runs, mean, cov) in &bad {
-        if w.write_ensemble(*step, *runs, mean, cov).is_err() {
-            break;
+    // Returns the batch writer's error.
+    let after_error = |records: &[Epoch], name: &str| -> String {
+        let by_one = dir.join(format!("{name}_one.mcap"));
+        let mut w = LogWriter::create(&by_one, &cfg).unwrap();
+        for (step, runs, mean, cov) in records {
+            if w.write_ensemble(*step, *runs, mean, cov).is_err() {
+                break;
+            }
+        }
+        w.finish(Status::Interrupted, 1000).unwrap();
+        let by_batch = dir.join(format!("{name}_batch.mcap"));
+        let msg = pool.install(|| {
+            let mut w = LogWriter::create(&by_batch, &cfg).unwrap();
+            let e = w
+                .write_ensemble_all(&view(records))
+                .unwrap_err()
+                .to_string();
+            w.finish(Status::Interrupted, 1000).unwrap();
+            e
+        });
+        assert!(
+            std::fs::read(&by_one).unwrap() == std::fs::read(&by_batch).unwrap(),
+            "{name}: after an invalid record the batch writer left other messages than \
+             one-by-one writing"
+        );
+        msg
+    };
+    after_error(&bad, "bad");
+    // A bad record in the second window only: it is found while the first window is being
+    // written (the pipelined case).
+    let mut late = ensemble.clone();
+    late[4500].2[0] = f64::INFINITY;
+    let msg = after_error(&late, "late");
+    assert!(msg.contains("step 4500"), "{msg}");
+}
+
+/// A log of several MiB (so the writer asks the kernel for early write-back a few times, and
+/// mcap seeks back over those bytes to patch chunk headers) reads back complete and exact.
+#[test]
+fn a_log_larger_than_the_write_back_stride_reads_back_exactly() {
+    let steps = 80_000u64;
+    let cfg = moments_only(steps);
+    let n = 3;
+    // Digits that do not compress: a cheap hash of (k, i) as the mean.
+    let value = |k: u64, i: usize| {
+        let h = (k.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ (i as u64) << 7)
+            .wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        (h >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let cov: Vec<f64> = (0..n * n)
+        .map(|e| if e % (n + 1) == 0 { 1.0 } else { 0.0 })
+        .collect();
+    let dir = tmp("writeback");
+    let path = dir.join("big.mcap");
+    let mut w = LogWriter::create(&path, &cfg).unwrap();
+    for k in 0..=steps {
+        let mean: Vec<f64> = (0..n).map(|i| value(k, i)).collect();
+        w.write_ensemble(k, 1000, &mean, &cov).unwrap();
+    }
+    w.finish(Status::Complete, 1000).unwrap();
+    let size = std::fs::metadata(&path).unwrap().len();
+    assert!(
+        size > 3 << 20,
+        "only {size} bytes: the write-back path is not exercised"
+    );
+    let log = RunLog::open(&path).expect("the log reads back");
+    assert_eq!(log.ensemble.len() as u64, steps + 1);
+    for (k, m) in log.ensemble.iter().enumerate() {
+        assert_eq!(m.step, k as u64);
+        for i in 0..n {
+            assert_eq!(
+                m.mean[i].to_bits(),
+                value(k as u64, i).to_bits(),
+                "step {k}"
+            );
         }
     }
-    w.finish(Status::Interrupted, 1000).unwrap();
-    let by_batch = dir.join("bad_batch.mcap");
-    pool.install(|| {
-        let mut w = LogWriter::create(&by_batch, &cfg).unwrap();
-        assert!(w.write_ensemble_all(&view(&bad)).is_err());
-        w.finish(Status::Interrupted, 1000).unwrap();
-    });
-    assert!(
-        std::fs::read(&by_one).unwrap() == std::fs::read(&by_batch).unwrap(),
-        "after an invalid record the batch writer left other messages than one-by-one writing"
-    );
 }

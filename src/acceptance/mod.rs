@@ -115,9 +115,9 @@ pub struct InnovationSample {
     pub qd: Vec<f64>,
     /// Row-major: run r's innovation is `w[r·n .. (r+1)·n]`.
     pub w: Vec<f64>,
-    /// Per state, the magnitude of x at k and k+1 (e.g. |μ| + σ, the larger of the two): the
-    /// scale of the rounding error in w, which sets the tolerance of the exact-zero check of
-    /// a state whose Qd variance is zero.
+    /// Per state, the size of the terms whose difference w_i is, |x_{k+1,i}| + Σ_j |Φ_ij x_{k,j}|
+    /// (e.g. with |μ| + σ for |x|): the scale of the rounding error in w, which sets the
+    /// tolerance of the exact-zero check of a state whose Qd variance is zero.
     pub scale: Vec<f64>,
 }
 
@@ -186,7 +186,8 @@ pub struct AcceptanceConfig {
     /// (needs `joint_lrt`, which builds the stack's whitening).
     pub joint_trace: bool,
     /// Anderson–Darling on each whitened component of each [`NormalitySample`] whose step is
-    /// ≤ `normality_max_step`.
+    /// ≤ `normality_max_step`, and of every [`InnovationSample`] (whatever its step: an
+    /// innovation is one step of noise, not yet Gaussianised by the propagation).
     pub normality_ad: bool,
     pub normality_max_step: usize,
     /// Relative tolerance of the deterministic-state check.
@@ -545,6 +546,12 @@ impl AcceptanceInput {
         let mut w_steps = std::collections::BTreeSet::new();
         for (i, w) in self.innovations.iter().enumerate() {
             let key = format!("innovations[{i}]");
+            if !steps.contains(&w.step) {
+                return Err(InputError::at(
+                    format!("{key}.step"),
+                    format!("no checkpoint at step {}", w.step),
+                ));
+            }
             rows_of(&format!("{key}.w"), &w.w, n)?;
             if w.scale.len() != n || w.scale.iter().any(|v| !v.is_finite() || *v < 0.0) {
                 return Err(InputError::at(

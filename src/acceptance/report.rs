@@ -87,9 +87,14 @@ fn summary_line(
             );
         }
         None if !structural.is_empty() => {
+            let checks = if structural.len() == 1 {
+                "check"
+            } else {
+                "checks"
+            };
             let _ = writeln!(
                 out,
-                "  {label}: {} structural checks {verdict}",
+                "  {label}: {} structural {checks} {verdict}",
                 structural.len()
             );
         }

@@ -795,7 +795,8 @@ impl RunLog {
             .unwrap_or_else(|| "joint".to_string())
     }
 
-    /// The label of a test record: the measurement name for a `y_` test, else
+    /// The label of a test record: the measurement name for a `y_` test, `w <state>` or
+    /// `innovation w` for a one-step innovation test (its step k is that of k → k + 1), else
     /// [`state_label`](Self::state_label).
     pub fn test_label(&self, test: &str, state: i64) -> String {
         if test.starts_with(crate::acceptance::MEASUREMENT_PREFIX) {
@@ -803,6 +804,12 @@ impl RunLog {
                 .ok()
                 .and_then(|i| self.config.measurements.get(i))
                 .map_or_else(|| "measurements".to_string(), |y| format!("y {y}"));
+        }
+        if test.starts_with(crate::acceptance::INNOVATION_PREFIX) {
+            return usize::try_from(state)
+                .ok()
+                .and_then(|i| self.config.states.get(i))
+                .map_or_else(|| "innovation w".to_string(), |x| format!("w {x}"));
         }
         self.state_label(state)
     }

@@ -167,7 +167,7 @@ const WRITEBACK_BYTES: u64 = 2 << 20;
 /// The temporary log file with early write-back: whenever [`WRITEBACK_BYTES`] more have been
 /// appended, the kernel is asked to start writing them out (Linux `sync_file_range`, which does
 /// not wait), so the fsync in [`LogWriter::finish`] waits for the last few MiB only instead of
-/// the whole file (W2: 2.7 ms for 4.5 MB). Advisory: errors are ignored here and any real
+/// the whole file (W2, 4.5 MB: 3.4 ms → 0.5 ms). Advisory: errors are ignored here and any real
 /// failure is reported by that fsync.
 struct LogFile {
     file: File,
