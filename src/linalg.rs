@@ -114,6 +114,11 @@ impl Dense {
         &mut self.data
     }
 
+    /// The row-major entries.
+    pub(crate) fn into_data(self) -> Vec<f64> {
+        self.data
+    }
+
     pub(crate) fn is_finite(&self) -> bool {
         self.data.iter().all(|v| v.is_finite())
     }

@@ -461,7 +461,7 @@ impl Prepared {
             if let (true, Some((s_mean, s_cov))) = (steps.len() >= 2, sub) {
                 let d = steps.len() * n;
                 let mut a_mean = vec![0.0; d];
-                let mut a_cov = vec![0.0; d * d];
+                let mut a_cov = Dense::zeros(d, d);
                 // Every block Φ(k_b, k_a) P_{k_a}, a ≤ b, from one walk over the steps.
                 let cross = crate::propagate::joint_cross_covariances(&self.dm, &steps, |k| {
                     self.analytic.cov[k].as_ref()
@@ -477,7 +477,7 @@ impl Prepared {
                         };
                         for i in 0..n {
                             for j in 0..n {
-                                a_cov[(bi * n + i) * d + bj * n + j] = if transposed {
+                                a_cov[(bi * n + i, bj * n + j)] = if transposed {
                                     block[(j, i)]
                                 } else {
                                     block[(i, j)]
@@ -487,18 +487,12 @@ impl Prepared {
                     }
                 }
                 // Exact symmetry of the analytic stack (the blocks come from two products).
-                for i in 0..d {
-                    for j in 0..i {
-                        let v = 0.5 * (a_cov[i * d + j] + a_cov[j * d + i]);
-                        a_cov[i * d + j] = v;
-                        a_cov[j * d + i] = v;
-                    }
-                }
+                a_cov.symmetrize();
                 joint.push(JointMoments {
                     steps,
                     runs,
                     analytic_mean: a_mean,
-                    analytic_cov: a_cov,
+                    analytic_cov: a_cov.into_data(),
                     sample_mean: s_mean,
                     sample_cov: s_cov,
                 });
@@ -570,7 +564,7 @@ impl Prepared {
                 .collect();
             out.push(crate::acceptance::InnovationSample {
                 step: k,
-                qd: qd.data().to_vec(),
+                qd: qd.into_data(),
                 w,
                 scale,
             });
@@ -599,7 +593,7 @@ impl Prepared {
                 let mut y_cov = Dense::sandwich(&hd, &Dense::from_mat(p.as_ref()));
                 y_cov.axpy(1.0, &rd);
                 y_cov.symmetrize();
-                let analytic_cov = y_cov.data().to_vec();
+                let analytic_cov = y_cov.into_data();
                 crate::acceptance::CheckpointMoments {
                     step: *k,
                     runs: ev.runs as usize,
