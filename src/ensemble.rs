@@ -476,26 +476,31 @@ pub fn run_ensemble(
     crate::timing::mark("engine: blocks merged");
     let n = plan.n;
     let done = merger.runs > 0;
-    let epochs = if done {
-        plan.rec
-            .epochs
-            .iter()
-            .zip(&merger.epochs)
-            .map(|(&k, m)| m.to_epoch(k))
-            .collect()
-    } else {
-        Vec::new()
+    // Covariances and σ of every recorded epoch, each epoch on its own (so the pool cannot
+    // change a bit); on W2's 10 001 epochs this was a serial 3–5 ms after the last block.
+    let to_epochs = |steps: &[usize], moments: &[Moments]| -> Vec<EpochMoments> {
+        use rayon::prelude::*;
+        if !done {
+            return Vec::new();
+        }
+        match &pool {
+            Some(pool) => pool.install(|| {
+                steps
+                    .par_iter()
+                    .zip(moments.par_iter())
+                    .with_min_len(256)
+                    .map(|(&k, m)| m.to_epoch(k))
+                    .collect()
+            }),
+            None => steps
+                .iter()
+                .zip(moments)
+                .map(|(&k, m)| m.to_epoch(k))
+                .collect(),
+        }
     };
-    let measurement_epochs = if done {
-        plan.rec
-            .meas_epochs
-            .iter()
-            .zip(&merger.meas)
-            .map(|(&k, m)| m.to_epoch(k))
-            .collect()
-    } else {
-        Vec::new()
-    };
+    let epochs = to_epochs(&plan.rec.epochs, &merger.epochs);
+    let measurement_epochs = to_epochs(&plan.rec.meas_epochs, &merger.meas);
     let cn = plan.rec.checkpoints.len() * n;
     let joint = StackedMoments {
         steps: plan.rec.checkpoints.clone(),
