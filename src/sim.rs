@@ -113,28 +113,7 @@ pub(crate) struct SparseRows {
     ncols: usize,
 }
 
-/// A borrowed [`SparseRows`]: what the kernel reads (from an owned matrix or from the packed
-/// steps of a time-varying model).
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct Rows<'a> {
-    off: &'a [usize],
-    col: &'a [usize],
-    val: &'a [f64],
-    dense: &'a [f64],
-    ncols: usize,
-}
-
 impl SparseRows {
-    pub(crate) fn view(&self) -> Rows<'_> {
-        Rows {
-            off: &self.off,
-            col: &self.col,
-            val: &self.val,
-            dense: &self.dense,
-            ncols: self.ncols,
-        }
-    }
-
     /// Rows of `m` (rows × cols given by `get`), keeping nonzero entries; `col_map[j]` renames
     /// column j (None: column dropped, it must be all zero).
     fn fill_from(
@@ -230,115 +209,6 @@ impl PackedStep {
     }
 }
 
-/// Where one matrix of [`PackedSteps`] lies in its arrays.
-#[derive(Debug, Clone, Copy)]
-struct RowsAt {
-    off: usize,
-    rows: usize,
-    entries: usize,
-    len: usize,
-    dense: usize,
-    ncols: usize,
-}
-
-/// Φ_k and L_k of [`CHUNK_STEPS`] consecutive steps in kernel form, in four shared arrays.
-#[derive(Debug, Default)]
-struct PackedChunk {
-    /// Per step: Φ_k, L_k and the number of normals L_k takes.
-    index: Vec<(RowsAt, RowsAt, usize)>,
-    off: Vec<usize>,
-    col: Vec<usize>,
-    val: Vec<f64>,
-    dense: Vec<f64>,
-}
-
-impl PackedChunk {
-    fn push_rows(&mut self, m: &SparseRows) -> RowsAt {
-        let at = RowsAt {
-            off: self.off.len(),
-            rows: m.off.len() - 1,
-            entries: self.col.len(),
-            len: m.col.len(),
-            dense: self.dense.len(),
-            ncols: m.ncols,
-        };
-        self.off.extend_from_slice(&m.off);
-        self.col.extend_from_slice(&m.col);
-        self.val.extend_from_slice(&m.val);
-        self.dense.extend_from_slice(&m.dense);
-        at
-    }
-
-    fn push(&mut self, p: &PackedStep) {
-        let phi = self.push_rows(&p.phi);
-        let factor = self.push_rows(&p.factor.rows);
-        self.index.push((phi, factor, p.factor.dim));
-    }
-
-    /// Packs steps `range` of `dm`, in order.
-    fn of_range(dm: &DiscreteModel, range: std::ops::Range<usize>) -> Self {
-        let mut out = PackedChunk::default();
-        let mut scratch = PackedStep::default();
-        for k in range {
-            scratch.fill_from(dm.step(k));
-            out.push(&scratch);
-        }
-        out
-    }
-
-    fn rows(&self, at: RowsAt) -> Rows<'_> {
-        Rows {
-            off: &self.off[at.off..at.off + at.rows + 1],
-            col: &self.col[at.entries..at.entries + at.len],
-            val: &self.val[at.entries..at.entries + at.len],
-            dense: &self.dense[at.dense..at.dense + at.rows * at.ncols],
-            ncols: at.ncols,
-        }
-    }
-
-    #[inline]
-    fn step(&self, i: usize) -> (Rows<'_>, Rows<'_>, usize) {
-        let (phi, factor, dim) = self.index[i];
-        (self.rows(phi), self.rows(factor), dim)
-    }
-}
-
-/// Steps per [`PackedChunk`] (a power of two: step k is entry k % 512 of chunk k / 512).
-const CHUNK_STEPS: usize = 512;
-
-/// Φ_k and L_k of every step of a time-varying model in kernel form: chunks of 512 steps in
-/// four arrays each, instead of nine small vectors per step (W2: 90 000 allocations, and as
-/// many frees on the engine's serial path after the last block). Chunks are packed in
-/// parallel and kept as they are (no copy into one array).
-#[derive(Debug, Default)]
-pub(crate) struct PackedSteps {
-    chunks: Vec<PackedChunk>,
-}
-
-impl PackedSteps {
-    /// Every step of `dm`, chunks packed on the ambient rayon pool when `parallel` (each
-    /// chunk by itself, so the result does not depend on the pool).
-    fn of(dm: &DiscreteModel, parallel: bool) -> Self {
-        let k = dm.n_steps();
-        let chunk =
-            |c: usize| PackedChunk::of_range(dm, c * CHUNK_STEPS..((c + 1) * CHUNK_STEPS).min(k));
-        let n_chunks = k.div_ceil(CHUNK_STEPS);
-        let chunks = if parallel {
-            use rayon::prelude::*;
-            (0..n_chunks).into_par_iter().map(chunk).collect()
-        } else {
-            (0..n_chunks).map(chunk).collect()
-        };
-        PackedSteps { chunks }
-    }
-
-    /// (Φ_k, L_k, normals L_k takes) of step k.
-    #[inline]
-    fn step(&self, k: usize) -> (Rows<'_>, Rows<'_>, usize) {
-        self.chunks[k / CHUNK_STEPS].step(k % CHUNK_STEPS)
-    }
-}
-
 /// Marker for "not recorded" in the slot tables.
 pub(crate) const NO_SLOT: u32 = u32::MAX;
 
@@ -373,7 +243,7 @@ pub(crate) struct SimPlan<'a> {
     pub steps: usize,
     lti: Option<PackedStep>,
     /// Time-varying models: every step packed once, shared by all blocks (empty when LTI).
-    varying: PackedSteps,
+    varying: Vec<PackedStep>,
     x0_mean: Vec<f64>,
     p0: Factor,
     pub meas: Option<MeasPlan>,
@@ -405,10 +275,18 @@ impl<'a> SimPlan<'a> {
             p.fill_from(dm.step(0));
             p
         });
-        let varying = if lti.is_some() {
-            PackedSteps::default()
-        } else {
-            PackedSteps::of(dm, parallel)
+        let pack = |k: usize| {
+            let mut p = PackedStep::default();
+            p.fill_from(dm.step(k));
+            p
+        };
+        let varying: Vec<PackedStep> = match (lti.is_some(), parallel) {
+            (true, _) => Vec::new(),
+            (false, true) => {
+                use rayon::prelude::*;
+                (0..dm.n_steps()).into_par_iter().map(pack).collect()
+            }
+            (false, false) => (0..dm.n_steps()).map(pack).collect(),
         };
         let meas = match (model.h(), model.r()) {
             (Some(h), Some(r)) => {
@@ -531,9 +409,9 @@ fn affine(
     out: &mut [f64],
     rows: usize,
     stride: usize,
-    a: Rows<'_>,
+    a: &SparseRows,
     xa: &[f64],
-    b: Rows<'_>,
+    b: &SparseRows,
     xb: &[f64],
     offset: Option<&[f64]>,
 ) {
@@ -563,9 +441,9 @@ fn affine_tile<const W: usize>(
     rows: usize,
     stride: usize,
     t: usize,
-    a: Rows<'_>,
+    a: &SparseRows,
     xa: &[f64],
-    b: Rows<'_>,
+    b: &SparseRows,
     xb: &[f64],
     offset: Option<&[f64]>,
 ) {
@@ -599,7 +477,7 @@ const DENSE_LANES: usize = 16;
 #[inline(always)]
 fn dense_terms(
     acc: &mut [[f64; DENSE_LANES]; DENSE_ROWS],
-    m: Rows<'_>,
+    m: &SparseRows,
     x: &[f64],
     i: usize,
     stride: usize,
@@ -628,9 +506,9 @@ fn affine_dense(
     out: &mut [f64],
     rows: usize,
     stride: usize,
-    a: Rows<'_>,
+    a: &SparseRows,
     xa: &[f64],
-    b: Rows<'_>,
+    b: &SparseRows,
     xb: &[f64],
     offset: Option<&[f64]>,
 ) {
@@ -742,9 +620,9 @@ impl Work<'_, '_> {
                     &mut self.y,
                     m,
                     stride,
-                    mp_plan.h.view(),
+                    &mp_plan.h,
                     &self.x,
-                    mp_plan.r.rows.view(),
+                    &mp_plan.r.rows,
                     &self.v,
                     None,
                 );
@@ -843,9 +721,9 @@ fn simulate_block_generic(
         &mut w.x,
         n,
         stride,
-        plan.p0.rows.view(),
+        &plan.p0.rows,
         &z,
-        empty.view(),
+        &empty,
         &z,
         Some(&plan.x0_mean),
     );
@@ -869,7 +747,7 @@ fn simulate_block_generic(
         for s in 0..count {
             let dim = match &plan.lti {
                 Some(p) => p.factor.dim,
-                None => plan.varying.step(k + s).2,
+                None => plan.varying[k + s].factor.dim,
             };
             offsets[s] = total;
             total += dim;
@@ -882,15 +760,21 @@ fn simulate_block_generic(
             }
         }
         for s in 0..count {
-            let (phi, factor) = match &plan.lti {
-                Some(p) => (p.phi.view(), p.factor.rows.view()),
-                None => {
-                    let (phi, factor, _) = plan.varying.step(k);
-                    (phi, factor)
-                }
+            let step = match &plan.lti {
+                Some(p) => p,
+                None => &plan.varying[k],
             };
             let zs = &z[offsets[s] * stride..];
-            affine(&mut xn, n, stride, phi, &w.x, factor, zs, plan.dm.input(k));
+            affine(
+                &mut xn,
+                n,
+                stride,
+                &step.phi,
+                &w.x,
+                &step.factor.rows,
+                zs,
+                plan.dm.input(k),
+            );
             std::mem::swap(&mut w.x, &mut xn);
             k += 1;
             w.observe(k);
@@ -984,7 +868,7 @@ fn dense_affine_generic(
     a.fill_from(n, n, |i, j| phi[i * n + j], None);
     let mut b = SparseRows::default();
     b.fill_from(n, n, |i, j| l[i * n + j], None);
-    affine(out, n, stride, a.view(), x, b.view(), z, None);
+    affine(out, n, stride, &a, x, &b, z, None);
 }
 
 multiversion!(
