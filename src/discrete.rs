@@ -766,12 +766,28 @@ fn discretize(
             let step = finish(phi, qd, k, &mut local_notes)?;
             Ok((step, local_paths, local_notes.pop()))
         };
+        // The smallest step known to have failed: later steps are not computed (the merge
+        // below stops at the first error in step order, which is at or before it).
+        let failed = std::sync::atomic::AtomicUsize::new(usize::MAX);
         let results: Vec<StepResult> = (0..n_steps)
             .into_par_iter()
             .with_min_len(PAR_MIN_STEPS)
             .map_init(
                 || (f0.clone(), Dense::zeros(n, n)),
-                |(f, tmp), k| one_step(f, tmp, k),
+                |(f, tmp), k| {
+                    use std::sync::atomic::Ordering::Relaxed;
+                    if k > failed.load(Relaxed) {
+                        return Err(NumericalError::new(
+                            format!("step {k}"),
+                            "not computed: an earlier step failed",
+                        ));
+                    }
+                    let r = one_step(f, tmp, k);
+                    if r.is_err() {
+                        failed.fetch_min(k, Relaxed);
+                    }
+                    r
+                },
             )
             .collect();
         let mut steps = Vec::with_capacity(n_steps);
