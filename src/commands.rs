@@ -532,8 +532,7 @@ pub fn check(args: CheckArgs) -> Outcome {
     };
     // Set when the log is a partial (interrupted) ensemble, to say so beside the verdict.
     let mut partial: Option<(u64, u64)> = None;
-    // Relative precision of the states tested, and the digits of text samples.
-    let mut precision = f64::EPSILON / 2.0;
+    // The significant digits of text samples (None: the states are doubles).
     let mut text_digits: Option<usize> = None;
     let (prepared, ev, joint_steps, normality_steps) = match (&args.log, &args.samples) {
         (Some(_), Some(_)) => {
@@ -600,7 +599,6 @@ pub fn check(args: CheckArgs) -> Outcome {
             let prepared = Prepared::new(Scenario::load(against)?)?;
             let (checkpoints, joint, norm) = pipeline::acceptance_design(&prepared.scenario);
             let read = truthsim::samples::read(samples, &prepared.scenario, &checkpoints)?;
-            precision = read.relative_precision();
             text_digits = read.digits;
             (prepared, read.evidence, joint, norm)
         }
@@ -611,7 +609,9 @@ pub fn check(args: CheckArgs) -> Outcome {
     // their rounding, and the innovations x_{k+1} − Φ_k x_k — differences of nearly equal
     // numbers — are not compared with Qd below 15 digits.
     let mut config = acceptance::AcceptanceConfig::default();
-    config.zero_rel_tol = config.zero_rel_tol.max(10.0 * precision);
+    config.zero_rel_tol = config
+        .zero_rel_tol
+        .max(10.0 * truthsim::samples::relative_precision(text_digits));
     if let Some(d) = text_digits.filter(|&d| d < MIN_INNOVATION_DIGITS)
         && !input.innovations.is_empty()
     {

@@ -29,14 +29,13 @@ pub struct Samples {
     pub digits: Option<usize>,
 }
 
-impl Samples {
-    /// Relative precision of the state values: half a unit of the last written digit, relative
-    /// to the leading one (at least the double-precision unit roundoff).
-    pub fn relative_precision(&self) -> f64 {
-        match self.digits {
-            Some(d) => (0.5 * 10f64.powi(1 - d as i32)).max(f64::EPSILON / 2.0),
-            None => f64::EPSILON / 2.0,
-        }
+/// Relative precision of values written with `digits` significant digits (`None`: binary
+/// doubles): half a unit of the last written digit, relative to the leading one, and at least
+/// the double-precision unit roundoff.
+pub fn relative_precision(digits: Option<usize>) -> f64 {
+    match digits {
+        Some(d) => (0.5 * 10f64.powi(1 - d as i32)).max(f64::EPSILON / 2.0),
+        None => f64::EPSILON / 2.0,
     }
 }
 

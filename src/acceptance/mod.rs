@@ -475,12 +475,7 @@ impl AcceptanceInput {
                 &c.sample_mean,
                 &c.sample_cov,
             )?;
-            if !steps.insert(c.step) {
-                return Err(InputError::at(
-                    format!("{key}.step"),
-                    format!("step {} appears twice", c.step),
-                ));
-            }
+            distinct_step(&mut steps, &key, c.step)?;
         }
         let mut y_steps = std::collections::BTreeSet::new();
         let m = self
@@ -504,12 +499,7 @@ impl AcceptanceInput {
                 &y.sample_mean,
                 &y.sample_cov,
             )?;
-            if !y_steps.insert(y.step) {
-                return Err(InputError::at(
-                    format!("{key}.step"),
-                    format!("step {} appears twice", y.step),
-                ));
-            }
+            distinct_step(&mut y_steps, &key, y.step)?;
         }
         for (i, j) in self.joint.iter().enumerate() {
             let key = format!("joint[{i}]");
@@ -559,14 +549,8 @@ impl AcceptanceInput {
                     format!("expected {n} finite magnitudes ≥ 0"),
                 ));
             }
-            let (mean, cov) = sample_moments(&w.w, n);
-            check_moments(&key, n, w.runs(n), &vec![0.0; n], &w.qd, &mean, &cov)?;
-            if !w_steps.insert(w.step) {
-                return Err(InputError::at(
-                    format!("{key}.step"),
-                    format!("step {} appears twice", w.step),
-                ));
-            }
+            check_analytic(&key, n, w.runs(n), &vec![0.0; n], &w.qd)?;
+            distinct_step(&mut w_steps, &key, w.step)?;
         }
         for (i, e) in self.external.iter().enumerate() {
             let key = format!("external[{i}]");
@@ -585,6 +569,21 @@ impl AcceptanceInput {
         }
         Ok(())
     }
+}
+
+/// Records `step` for the entry `key`; an error when an earlier entry had it.
+fn distinct_step(
+    seen: &mut std::collections::BTreeSet<usize>,
+    key: &str,
+    step: usize,
+) -> Result<(), InputError> {
+    if seen.insert(step) {
+        return Ok(());
+    }
+    Err(InputError::at(
+        format!("{key}.step"),
+        format!("step {step} appears twice"),
+    ))
 }
 
 /// `rows` is a non-empty row-major table of `n`-vectors.
@@ -610,18 +609,33 @@ fn check_moments(
     xbar: &[f64],
     c: &[f64],
 ) -> Result<(), InputError> {
+    for (name, v, len) in [("sample_mean", xbar, n), ("sample_cov", c, n * n)] {
+        if v.len() != len {
+            return Err(InputError::at(
+                format!("{key}.{name}"),
+                format!("expected {len} entries, got {}", v.len()),
+            ));
+        }
+    }
+    check_analytic(key, n, runs, mu, p)
+}
+
+/// At least two runs, and an analytic mean (n) and covariance (n·n) that are finite, with a
+/// non-negative diagonal and symmetric.
+fn check_analytic(
+    key: &str,
+    n: usize,
+    runs: usize,
+    mu: &[f64],
+    p: &[f64],
+) -> Result<(), InputError> {
     if runs < 2 {
         return Err(InputError::at(
             format!("{key}.runs"),
             format!("at least 2 runs are needed, got {runs}"),
         ));
     }
-    for (name, v, len) in [
-        ("analytic_mean", mu, n),
-        ("analytic_cov", p, n * n),
-        ("sample_mean", xbar, n),
-        ("sample_cov", c, n * n),
-    ] {
+    for (name, v, len) in [("analytic_mean", mu, n), ("analytic_cov", p, n * n)] {
         if v.len() != len {
             return Err(InputError::at(
                 format!("{key}.{name}"),
@@ -938,11 +952,15 @@ pub fn try_evaluate_with(
             continue;
         };
         if config.normality_ad {
-            let sample = NormalitySample {
-                step: inn.step,
-                states: inn.w.clone(),
-            };
-            normality_tests(&sample, n, &zero, &whitening, INNOVATION_PREFIX, &mut fam);
+            normality_tests(
+                inn.step,
+                &inn.w,
+                n,
+                &zero,
+                &whitening,
+                INNOVATION_PREFIX,
+                &mut fam,
+            );
         }
     }
 
@@ -1005,7 +1023,7 @@ pub fn try_evaluate_with(
                 continue;
             };
             let mu = &input.checkpoints[ci].analytic_mean;
-            normality_tests(s, n, mu, w, "", &mut fam);
+            normality_tests(s.step, &s.states, n, mu, w, "", &mut fam);
         }
     }
 
@@ -1217,8 +1235,10 @@ fn checkpoint_tests(
 /// Smallest sample for which Marsaglia's finite-n p-value is accurate (their advice: n ≥ 7).
 const AD_MIN_SAMPLE: usize = 8;
 
+/// AD on each whitened component of the runs `states` (row-major, n per run) at `step`.
 fn normality_tests(
-    s: &NormalitySample,
+    step: usize,
+    states: &[f64],
     n: usize,
     mu: &[f64],
     w: &Whitening,
@@ -1226,7 +1246,7 @@ fn normality_tests(
     fam: &mut Family,
 ) {
     let name = format!("{prefix}normality_ad");
-    let runs = s.states.len() / n;
+    let runs = states.len() / n;
     if w.rank == 0 {
         return;
     }
@@ -1234,7 +1254,7 @@ fn normality_tests(
         fam.skip(
             &name,
             -1,
-            s.step,
+            step,
             &format!("needs at least {AD_MIN_SAMPLE} runs, got {runs}"),
         );
         return;
@@ -1243,7 +1263,7 @@ fn normality_tests(
     let mut comps = vec![Vec::with_capacity(runs); w.rank];
     let mut d = vec![0.0; n];
     for r in 0..runs {
-        let x = &s.states[r * n..(r + 1) * n];
+        let x = &states[r * n..(r + 1) * n];
         for i in 0..n {
             d[i] = x[i] - mu[i];
         }
@@ -1253,7 +1273,7 @@ fn normality_tests(
     }
     for (j, z) in comps.iter().enumerate() {
         if z.iter().any(|v| !v.is_finite()) {
-            fam.skip(&name, -1, s.step, "non-finite states in the sample");
+            fam.skip(&name, -1, step, "non-finite states in the sample");
             continue;
         }
         let a2 = normality::anderson_darling_statistic(z);
@@ -1261,7 +1281,7 @@ fn normality_tests(
             &name,
             -1,
             j as i64,
-            s.step,
+            step,
             Statistic {
                 statistic: a2,
                 dof: runs as f64,
