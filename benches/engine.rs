@@ -7,19 +7,20 @@
 //! (normals, w1, w2, general, matmul, memory).
 
 use std::hint::black_box;
-use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
 use faer::Mat;
 
 use truthsim::discrete::{DiscreteModel, DiscretizationReport, QdMethod, Step};
-use truthsim::ensemble::{EnsembleConfig, Execution, run_ensemble};
+use truthsim::engine::SimdPath;
+use truthsim::engine::kernel::dense_affine_for_bench;
+use truthsim::engine::normal::LaneNormals;
+use truthsim::engine::seed::{Purpose, StreamId, mix64};
+use truthsim::engine::{EnsembleSettings, Execution, run_ensemble};
+use truthsim::linalg::cholesky_semidefinite as psd_factor;
 use truthsim::model::{
     Evaluate, LinearModel, ModelParts, Profile, StateInfo, TimeGrid, VaryingEntry,
 };
-use truthsim::normal::{LaneNormals, SimdPath};
-use truthsim::seed::{Purpose, StreamId, mix64};
-use truthsim::sim::{dense_affine_for_bench, psd_factor};
 
 /// The allocator the `truthsim` binary uses, so the numbers are the product's.
 #[global_allocator]
@@ -242,17 +243,14 @@ fn ensemble_rate(
     threads: usize,
     reps: usize,
 ) -> (f64, f64) {
-    let mut cfg = EnsembleConfig::new(runs, 1);
+    let mut cfg = EnsembleSettings::new(runs, 1);
     cfg.execution = if threads == 1 {
         Execution::Serial
     } else {
         Execution::Parallel { threads }
     };
-    let stop = AtomicBool::new(false);
     let c0 = process_cpu_s();
-    let (t, res) = best_of(reps, || {
-        run_ensemble(dm, model, &cfg, &mut (), &stop).unwrap()
-    });
+    let (t, res) = best_of(reps, || run_ensemble(dm, model, &cfg, &mut ()).unwrap());
     let cpu = (process_cpu_s() - c0) / reps as f64;
     black_box(&res);
     let work = runs as f64 * dm.n_steps() as f64;
@@ -264,7 +262,11 @@ fn bench_normals() {
     for path in SimdPath::all_available() {
         let mut g = LaneNormals::new(1, 0, 256, 32, StreamId::of(Purpose::ProcessNoise));
         let mut buf = vec![0.0; 64 * 256];
-        let fills = if path == SimdPath::Portable { 50 } else { 2000 };
+        let fills = if path == SimdPath::portable() {
+            50
+        } else {
+            2000
+        };
         let mut best_cpu = f64::INFINITY;
         let (t, _) = best_of(3, || {
             let c0 = thread_cpu_s();
@@ -420,13 +422,13 @@ fn main() {
         // Peak RSS of W1 after 1e4, then 1e5, then 1e6 runs (run this group alone: VmHWM is
         // per process and only grows).
         let (model, dm) = w1();
-        let stop = AtomicBool::new(false);
+
         let mut peaks = Vec::new();
         for runs in [10_000u64, 100_000, 1_000_000] {
-            let mut cfg = EnsembleConfig::new(runs, 1);
+            let mut cfg = EnsembleSettings::new(runs, 1);
             cfg.execution = Execution::Parallel { threads: 2 };
             let t0 = Instant::now();
-            let r = run_ensemble(&dm, &model, &cfg, &mut (), &stop).unwrap();
+            let r = run_ensemble(&dm, &model, &cfg, &mut ()).unwrap();
             let t = t0.elapsed().as_secs_f64();
             black_box(&r);
             drop(r);

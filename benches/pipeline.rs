@@ -16,13 +16,12 @@
 
 use std::path::PathBuf;
 use std::process::Command;
-use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
 use truthsim::discrete::{DiscreteModel, QdMethod};
-use truthsim::ensemble::{Execution, run_ensemble};
+use truthsim::engine::{Execution, run_ensemble};
 use truthsim::log::{LogWriter, Status};
-use truthsim::pipeline::{Evidence, Prepared, acceptance_design, ensemble_config};
+use truthsim::pipeline::{Design, Evidence, Prepared, ensemble_settings};
 use truthsim::scenario::Scenario;
 
 /// The allocator the `truthsim` binary uses, so the numbers are the product's.
@@ -37,9 +36,8 @@ fn median(mut v: Vec<f64>) -> f64 {
 fn engine(s: &Scenario) -> f64 {
     let t = Instant::now();
     let dm = DiscreteModel::new(&s.model, &s.grid, QdMethod::Exact).expect("discretize");
-    let (checkpoints, _, _) = acceptance_design(s);
-    let p_cfg = ensemble_config(s, &checkpoints, Execution::default());
-    let r = run_ensemble(&dm, &s.model, &p_cfg, &mut (), &AtomicBool::new(false)).expect("run");
+    let p_cfg = ensemble_settings(s, &Design::of(s).checkpoints, Execution::default());
+    let r = run_ensemble(&dm, &s.model, &p_cfg, &mut ()).expect("run");
     std::hint::black_box(r.runs_completed);
     t.elapsed().as_secs_f64()
 }
@@ -47,36 +45,26 @@ fn engine(s: &Scenario) -> f64 {
 fn no_log(s: &Scenario, log_to: Option<&PathBuf>) -> f64 {
     let t = Instant::now();
     let p = Prepared::new(s.clone()).expect("prepare");
-    let (checkpoints, joint, normality) = acceptance_design(&p.scenario);
+    let design = Design::of(&p.scenario);
     let log = log_to.map(|path| {
-        let mut log = LogWriter::create(path, &p.run_config(&checkpoints, &joint)).expect("log");
+        let config = p.run_config(&design.checkpoints, &design.joint);
+        let mut log = LogWriter::create(path, &config).expect("log");
         log.attach("scenario.toml", p.scenario.source.text.as_bytes())
             .expect("attach");
         log
     });
-    let stop = AtomicBool::new(false);
     let ex = Execution::default();
     let rep = match log {
         Some(mut log) => {
-            let (r, rep) = p
-                .run_logged(
-                    &mut log,
-                    &checkpoints,
-                    &joint,
-                    &normality,
-                    ex,
-                    &mut (),
-                    &stop,
-                )
-                .expect("run");
+            let (r, rep) = p.run_logged(&mut log, &design, ex, &mut ()).expect("run");
             log.finish(Status::Complete, r.runs_completed)
                 .expect("finish");
             rep.expect("a complete run has its report")
         }
         None => {
-            let r = p.simulate(&checkpoints, ex, &mut (), &stop).expect("run");
-            let ev = Evidence::from_result(&r, p.dm.n());
-            let input = p.acceptance_input(&ev, &joint, &normality);
+            let r = p.simulate(&design.checkpoints, ex, &mut ()).expect("run");
+            let ev = Evidence::from_result(&r);
+            let input = p.acceptance_input(&ev, &design);
             truthsim::acceptance::evaluate(&input, p.scenario.acceptance.alpha)
         }
     };

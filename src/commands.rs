@@ -8,17 +8,19 @@ use serde_json::{Value, json};
 
 use truthsim::acceptance;
 use truthsim::discrete::{DiscreteModel, QdMethod};
-use truthsim::ensemble::{Execution, Observer, replay_run};
+use truthsim::engine::{Execution, Flow, Observer, replay_run};
 use truthsim::error::{Error, InputError, NumericalError};
 use truthsim::log::{LogWriter, RunLog, Status};
-use truthsim::pipeline::{self, Evidence, Overrides, Prepared};
+use truthsim::pipeline::{
+    self, Design, Evidence, Overrides, Prepared, check_kept_memory, check_step_memory,
+};
 use truthsim::propagate::propagate;
 use truthsim::scenario::{self, Scenario};
 use truthsim::timing;
 
 use crate::cli::{AnalyticArgs, CheckArgs, InspectArgs, PlotArgs, Progress, RunArgs};
 
-/// Raised by the Ctrl-C handler; the engine checks it between blocks.
+/// Raised by the Ctrl-C handler; the progress observer turns it into [`Flow::Stop`].
 static STOP: AtomicBool = AtomicBool::new(false);
 
 type Outcome = Result<i32, Error>;
@@ -219,9 +221,8 @@ fn analytic_table(s: &Scenario, dm: &DiscreteModel, an: &truthsim::propagate::An
     out.push_str(&fmt_mat(&dm.step(0).phi, "  "));
     out.push_str("Qd (first step):\n");
     out.push_str(&fmt_mat(&dm.step(0).qd, "  "));
-    let (checkpoints, _, _) = pipeline::acceptance_design(s);
     let mut epochs = vec![0];
-    epochs.extend(checkpoints);
+    epochs.extend(Design::of(s).checkpoints);
     epochs.dedup();
     out.push_str(&format!("\n{:>10} {:>12}", "step", "t [s]"));
     for st in m.states() {
@@ -248,12 +249,26 @@ fn analytic_table(s: &Scenario, dm: &DiscreteModel, an: &truthsim::propagate::An
     out
 }
 
-/// Progress hook of the engine.
+/// Progress hook of the engine: draws the bar and stops the run once Ctrl-C was pressed.
 struct Bar(Progress);
 
+/// Stop once Ctrl-C was pressed.
+fn flow() -> Flow {
+    if STOP.load(Ordering::Relaxed) {
+        Flow::Stop
+    } else {
+        Flow::Continue
+    }
+}
+
 impl Observer for Bar {
-    fn on_progress(&mut self, done: u64, _total: u64) {
+    fn on_start(&mut self, _total: u64) -> Flow {
+        flow()
+    }
+
+    fn on_progress(&mut self, done: u64, _total: u64) -> Flow {
         self.0.set(done);
+        flow()
     }
 }
 
@@ -285,18 +300,7 @@ pub fn run(args: RunArgs) -> Outcome {
         alpha: args.alpha,
     };
     let s = overrides.apply(&base)?;
-    let execution = match args.threads {
-        Some(0) => return Err(InputError::at("--threads", "must be >= 1, got 0").into()),
-        Some(t) if t > MAX_THREADS => {
-            return Err(InputError::at(
-                "--threads",
-                format!("{t} threads is not a sensible thread count (at most {MAX_THREADS})"),
-            )
-            .into());
-        }
-        Some(t) => Execution::Parallel { threads: t },
-        None => Execution::default(),
-    };
+    let execution = pipeline::execution(args.threads)?;
     if args.replay_run.is_none() {
         check_kept_memory(&s, args.keep_runs.is_some())?;
     }
@@ -311,9 +315,9 @@ pub fn run(args: RunArgs) -> Outcome {
         return replay(&prepared, run);
     }
     let s = &prepared.scenario;
-    let (checkpoints, joint_steps, normality_steps) = pipeline::acceptance_design(s);
+    let design = Design::of(s);
     let out = args.out.clone().unwrap_or_else(|| default_out(s));
-    let config = prepared.run_config(&checkpoints, &joint_steps);
+    let config = prepared.run_config(&design.checkpoints, &design.joint);
     let mut log = LogWriter::create(&out, &config)?;
     log.attach("scenario.toml", s.source.text.as_bytes())?;
     for (name, bytes) in &s.source.attachments {
@@ -323,15 +327,7 @@ pub fn run(args: RunArgs) -> Outcome {
     timing::mark("log created");
     let progress = Progress::new(s.ensemble.runs, args.quiet);
     let mut bar = Bar(progress);
-    let run = prepared.run_logged(
-        &mut log,
-        &checkpoints,
-        &joint_steps,
-        &normality_steps,
-        execution,
-        &mut bar,
-        &STOP,
-    );
+    let run = prepared.run_logged(&mut log, &design, execution, &mut bar);
     bar.0.finish();
     let (result, report) = run?;
 
@@ -371,83 +367,8 @@ pub fn run(args: RunArgs) -> Outcome {
     Ok(if report.accepted() { 0 } else { 1 })
 }
 
-/// The engine's own bound on `--threads` (it refuses more).
-const MAX_THREADS: usize = 4096;
-
-/// Kept trajectories live in memory until the log is written: refuse, as bad input, a request
-/// that could not fit instead of letting the process be killed for running out of memory.
-const MAX_KEPT_BYTES: u64 = 1 << 30;
-
-fn check_kept_memory(s: &Scenario, from_flag: bool) -> Result<(), Error> {
-    let keep = s.ensemble.keep_runs as u64;
-    let per_epoch = (s.model.n() + s.model.m()) as u64 * 8;
-    let bytes = keep
-        .saturating_mul(s.grid.steps() as u64 + 1)
-        .saturating_mul(per_epoch);
-    if bytes <= MAX_KEPT_BYTES {
-        return Ok(());
-    }
-    let reason = format!(
-        "keeping {keep} runs of {} epochs takes {:.1} GiB of memory (at most {} GiB); keep \
-         fewer runs or shorten the run",
-        s.grid.steps() + 1,
-        bytes as f64 / (1u64 << 30) as f64,
-        MAX_KEPT_BYTES >> 30
-    );
-    Err(if from_flag {
-        InputError::at("--keep-runs", reason)
-    } else {
-        InputError::at("ensemble.keep_runs", reason).in_file(&s.source.origin)
-    }
-    .into())
-}
-
 /// Significant digits text samples need for the one-step innovation tests.
 const MIN_INNOVATION_DIGITS: usize = 15;
-
-/// A time-varying model keeps matrices for every step (Φ_k, Qd_k and L_k, the kernel's packed
-/// copy, the analytic P_k): refuse, as bad input, a run whose per-step storage would not fit in
-/// this machine's memory even when idle (`MemTotal`, so that the verdict does not depend on the
-/// load of the moment), instead of being killed half-way through the discretization. No check
-/// where the memory size is unknown (no `/proc/meminfo`).
-fn check_step_memory(s: &Scenario, from_flag: bool) -> Result<(), Error> {
-    if !s.model.is_time_varying() {
-        return Ok(());
-    }
-    let Some(available) = total_memory() else {
-        return Ok(());
-    };
-    let n = s.model.n() as u64;
-    // Four n × n faer matrices (columns padded to 8 entries), the packed rows, μ_k, headers.
-    let per_step = (4 * n * n.div_ceil(8) * 8 + 3 * n * n + n) * 8 + 256;
-    let bytes = per_step.saturating_mul(s.grid.steps() as u64);
-    if bytes <= available {
-        return Ok(());
-    }
-    let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
-    let reason = format!(
-        "a time-varying model keeps its {n}-state matrices for each of the {} steps: about {:.1} GiB, \
-         more than the {:.1} GiB of memory of this machine; shorten the run or use a longer \
-         time.dt_s",
-        s.grid.steps(),
-        gib(bytes),
-        gib(available)
-    );
-    Err(if from_flag {
-        InputError::at("--duration", reason)
-    } else {
-        InputError::at("time.duration_s", reason).in_file(&s.source.origin)
-    }
-    .into())
-}
-
-/// `MemTotal` of `/proc/meminfo`, in bytes.
-fn total_memory() -> Option<u64> {
-    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let line = text.lines().find(|l| l.starts_with("MemTotal:"))?;
-    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kib * 1024)
-}
 
 fn interrupted_path(out: &Path) -> PathBuf {
     let stem = out
@@ -470,7 +391,7 @@ fn replay(p: &Prepared, run: u64) -> Outcome {
         )
         .into());
     }
-    let cfg = p.ensemble_config(&[], Execution::Serial);
+    let cfg = p.ensemble_settings(&[], Execution::Serial);
     let kept = replay_run(p.simulated(), &s.model, &cfg, run)?;
     let n = s.model.n();
     let meas = s.model.measurement_names();
@@ -524,17 +445,15 @@ pub fn plot(args: PlotArgs) -> Outcome {
 
 /// `truthsim check FILE.mcap [--against S]` or `truthsim check --samples FILE --against S`.
 pub fn check(args: CheckArgs) -> Outcome {
-    let alpha = match args.alpha {
-        Some(a) if !(a > 0.0 && a < 1.0) => {
-            return Err(InputError::at("--alpha", format!("must be in (0, 1), got {a}")).into());
-        }
-        a => a,
-    };
+    let alpha = args
+        .alpha
+        .map(|a| pipeline::check_alpha(a).map_err(|r| InputError::at("--alpha", r)))
+        .transpose()?;
     // Set when the log is a partial (interrupted) ensemble, to say so beside the verdict.
     let mut partial: Option<(u64, u64)> = None;
     // The significant digits of text samples (None: the states are doubles).
     let mut text_digits: Option<usize> = None;
-    let (prepared, ev, joint_steps, normality_steps) = match (&args.log, &args.samples) {
+    let (prepared, ev, design) = match (&args.log, &args.samples) {
         (Some(_), Some(_)) => {
             return Err(
                 InputError::at("--samples", "give either a log or --samples, not both").into(),
@@ -580,14 +499,17 @@ pub fn check(args: CheckArgs) -> Outcome {
                 .in_file(&shown)
                 .into());
             }
-            let (_, design_joint, design_norm) = pipeline::acceptance_design(&prepared.scenario);
-            let joint_steps = log
+            let mut design = Design::of(&prepared.scenario);
+            // The joint-in-time test runs on the steps the log says it ran on.
+            if let Some(joint) = log
                 .config
                 .extra
                 .get("joint_test_steps")
                 .and_then(|t| serde_json::from_str::<Vec<usize>>(t).ok())
-                .unwrap_or(design_joint);
-            (prepared, ev, joint_steps, design_norm)
+            {
+                design.joint = joint;
+            }
+            (prepared, ev, design)
         }
         (None, Some(samples)) => {
             let against = args.against.as_deref().ok_or_else(|| {
@@ -597,14 +519,14 @@ pub fn check(args: CheckArgs) -> Outcome {
                 )
             })?;
             let prepared = Prepared::new(Scenario::load(against)?)?;
-            let (checkpoints, joint, norm) = pipeline::acceptance_design(&prepared.scenario);
-            let read = truthsim::samples::read(samples, &prepared.scenario, &checkpoints)?;
+            let design = Design::of(&prepared.scenario);
+            let read = truthsim::samples::read(samples, &prepared.scenario, &design.checkpoints)?;
             text_digits = read.digits;
-            (prepared, read.evidence, joint, norm)
+            (prepared, read.evidence, design)
         }
     };
     let alpha = alpha.unwrap_or(prepared.scenario.acceptance.alpha);
-    let mut input = prepared.acceptance_input(&ev, &joint_steps, &normality_steps);
+    let mut input = prepared.acceptance_input(&ev, &design);
     // Samples written with fewer digits than a double carries: the exact-zero checks allow
     // their rounding, and the innovations x_{k+1} − Φ_k x_k — differences of nearly equal
     // numbers — are not compared with Qd below 15 digits.

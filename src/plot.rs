@@ -32,7 +32,8 @@ use std::path::Path;
 use statrs::distribution::{ChiSquared, ContinuousCDF, Normal};
 
 use crate::error::{Error, InputError, Result};
-use crate::log::{Moments, RunLog, Status};
+use crate::log::{RunConfig, RunLog, Status};
+use crate::moments::Moments;
 
 const WIDTH: f64 = 1200.0;
 const MARGIN_LEFT: f64 = 90.0;
@@ -86,8 +87,8 @@ pub fn report_svg(log: &RunLog) -> Result<String, InputError> {
         let bottom_row = i + 1 == n;
 
         // σ panel.
-        let a_sd = series(&log.analytic, |m| m.std[i]);
-        let s_sd = series(&log.ensemble, |m| m.std[i]);
+        let a_sd = series(cfg, &log.analytic, |m| m.std_of(i));
+        let s_sd = series(cfg, &log.ensemble, |m| m.std_of(i));
         let (lo, hi) = match &bands.sigma {
             Some((qlo, qhi)) => (scaled(&a_sd, *qlo), scaled(&a_sd, *qhi)),
             None => (Vec::new(), Vec::new()),
@@ -114,8 +115,8 @@ pub fn report_svg(log: &RunLog) -> Result<String, InputError> {
         );
 
         // Mean panel.
-        let a_mu = series(&log.analytic, |m| m.mean[i]);
-        let s_mu = series(&log.ensemble, |m| m.mean[i]);
+        let a_mu = series(cfg, &log.analytic, |m| m.mean[i]);
+        let s_mu = series(cfg, &log.ensemble, |m| m.mean[i]);
         let (lo, hi) = match bands.z {
             Some(z) if runs > 0 => {
                 let half = z / (runs as f64).sqrt();
@@ -225,8 +226,8 @@ impl Bands {
 }
 
 /// (t, value) pairs of one component of a moment topic.
-fn series(ms: &[Moments], f: impl Fn(&Moments) -> f64) -> Vec<(f64, f64)> {
-    ms.iter().map(|m| (m.t, f(m))).collect()
+fn series(cfg: &RunConfig, ms: &[Moments], f: impl Fn(&Moments) -> f64) -> Vec<(f64, f64)> {
+    ms.iter().map(|m| (cfg.time(m.step as u64), f(m))).collect()
 }
 
 fn scaled(s: &[(f64, f64)], k: f64) -> Vec<(f64, f64)> {

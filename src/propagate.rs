@@ -741,3 +741,66 @@ pub fn lyapunov(f: MatRef<'_, f64>, w: MatRef<'_, f64>) -> Result<Mat<f64>, Nume
     }
     Ok(p)
 }
+
+// ------------------------------------------------------------------------------------------------
+// Moments of derived quantities: the joint stack, the measurements
+// ------------------------------------------------------------------------------------------------
+
+/// The analytic moments of the stacked vector [x(k_1); …; x(k_C)] over `steps` (increasing):
+/// the mean (C·n) and the covariance ((C·n)², row-major, exactly symmetric) with diagonal
+/// blocks P_{k_i} and off-diagonal blocks Cov(x_{k_j}, x_{k_i}) = Φ(k_j, k_i) P_{k_i} for
+/// k_i ≤ k_j (`docs/statistics.md`, the joint-in-time test). `mean(k)`, `cov(k)` give μ_k, P_k.
+pub fn joint_moments<'p>(
+    dm: &DiscreteModel,
+    steps: &[usize],
+    mean: impl Fn(usize) -> &'p [f64],
+    cov: impl Fn(usize) -> MatRef<'p, f64>,
+) -> (Vec<f64>, Vec<f64>) {
+    let n = dm.n();
+    let d = steps.len() * n;
+    let mut a_mean = vec![0.0; d];
+    let mut a_cov = Dense::zeros(d, d);
+    // Every block Φ(k_b, k_a) P_{k_a}, a ≤ b, from one walk over the steps.
+    let cross = joint_cross_covariances(dm, steps, &cov);
+    for (bi, &ki) in steps.iter().enumerate() {
+        a_mean[bi * n..(bi + 1) * n].copy_from_slice(mean(ki));
+        for (bj, &kj) in steps.iter().enumerate() {
+            // Cov(x_ki, x_kj): Φ(ki, kj) P_kj when ki ≥ kj, else its transpose.
+            let (block, transposed) = if ki >= kj {
+                (cross.get(kj, ki), false)
+            } else {
+                (cross.get(ki, kj), true)
+            };
+            for i in 0..n {
+                for j in 0..n {
+                    a_cov[(bi * n + i, bj * n + j)] = if transposed {
+                        block[(j, i)]
+                    } else {
+                        block[(i, j)]
+                    };
+                }
+            }
+        }
+    }
+    // Exact symmetry of the analytic stack (the blocks come from two products).
+    a_cov.symmetrize();
+    (a_mean, a_cov.into_data())
+}
+
+/// The analytic moments of the measurement y = H x + v given μ, P of x: H μ (m) and
+/// H P Hᵀ + R (m·m, row-major, exactly symmetric).
+pub fn measurement_moments(
+    h: MatRef<'_, f64>,
+    r: MatRef<'_, f64>,
+    mean: &[f64],
+    cov: MatRef<'_, f64>,
+) -> (Vec<f64>, Vec<f64>) {
+    let (m, n) = (h.nrows(), h.ncols());
+    let y_mean = (0..m)
+        .map(|i| (0..n).map(|j| h[(i, j)] * mean[j]).sum())
+        .collect();
+    let mut y_cov = Dense::sandwich(&Dense::from_mat(h), &Dense::from_mat(cov));
+    y_cov.axpy(1.0, &Dense::from_mat(r));
+    y_cov.symmetrize();
+    (y_mean, y_cov.into_data())
+}

@@ -16,7 +16,7 @@ use crate::pipeline::Evidence;
 use crate::scenario::Scenario;
 
 /// Bound on the raw sample kept for the normality test (the engine's cap).
-const SAMPLE_CAP: usize = crate::ensemble::DEFAULT_SAMPLE_CAP;
+const SAMPLE_CAP: usize = crate::engine::DEFAULT_SAMPLE_CAP;
 
 /// Reads `path` (CSV, or MCAP by its magic bytes) into acceptance evidence at `checkpoints`.
 /// Another simulator's ensemble, reduced to what the acceptance tests read.

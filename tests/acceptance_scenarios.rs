@@ -1,15 +1,13 @@
-//! Every shipped scenario passes its own acceptance test at family-wise α = 1e-3 with its fixed seed and its own N, run in-process through the library (`Prepared`, `acceptance_design`, `Evidence`).
+//! Every shipped scenario passes its own acceptance test at family-wise α = 1e-3 with its fixed seed and its own N, run in-process through the library (`Prepared`, `Design`, `Evidence`).
 //!
 //! A failure here is a 0.1 % event for a correct engine (SPEC §2.3): investigate it (the
 //! discretization, the engine, the analytic side or a test's null law), never re-pick the seed.
 //! No scenario is shortened: every one runs at the N, seed and duration of its file (the
 //! whole module takes a few seconds in release).
 
-use std::sync::atomic::AtomicBool;
-
 use truthsim::acceptance::{self, AcceptanceConfig, AcceptanceReport};
-use truthsim::ensemble::{EnsembleResult, Execution, run_ensemble};
-use truthsim::pipeline::{self, Evidence, Overrides, Prepared};
+use truthsim::engine::{EnsembleResult, Execution, run_ensemble};
+use truthsim::pipeline::{Design, Evidence, Overrides, Prepared};
 use truthsim::scenario::{Scenario, builtin_names};
 
 /// The fixed-seed family-wise level of the project's own tests (SPEC §2.3).
@@ -49,16 +47,15 @@ pub fn evaluate_against_with(
     assert_eq!(s.grid.dt_ns(), r.grid.dt_ns(), "{}", s.name);
     assert_eq!(s.grid.steps(), r.grid.steps(), "{}", s.name);
     assert_eq!(s.ensemble.runs, r.ensemble.runs, "{}", s.name);
-    let (checkpoints, joint_steps, normality_steps) = pipeline::acceptance_design(r);
-    let mut cfg = sim.ensemble_config(&checkpoints, Execution::default());
+    let design = Design::of(r);
+    let mut cfg = sim.ensemble_settings(&design.checkpoints, Execution::default());
     cfg.seed = seed;
     cfg.record_every = s.grid.steps().max(1);
     cfg.keep_runs = 0;
-    let stop = AtomicBool::new(false);
-    let result = run_ensemble(sim.simulated(), &s.model, &cfg, &mut (), &stop)
+    let result = run_ensemble(sim.simulated(), &s.model, &cfg, &mut ())
         .unwrap_or_else(|e| panic!("{}: {e}", s.name));
-    let ev = Evidence::from_result(&result, reference.dm.n());
-    let input = reference.acceptance_input(&ev, &joint_steps, &normality_steps);
+    let ev = Evidence::from_result(&result);
+    let input = reference.acceptance_input(&ev, &design);
     let report = acceptance::evaluate_with(&input, alpha, config);
     (result, report)
 }
@@ -114,7 +111,9 @@ fn passes(name: &str) {
     );
     // The design the scenario promises is really in the family: a test per checkpoint, the
     // joint-in-time LRT, Anderson–Darling at the first step.
-    let (checkpoints, joint, _) = pipeline::acceptance_design(s);
+    let Design {
+        checkpoints, joint, ..
+    } = Design::of(s);
     assert_eq!(report.checkpoints.len(), checkpoints.len(), "{name}");
     assert!(
         report.tests.iter().any(|t| t.test == "joint_lrt"),
@@ -200,8 +199,8 @@ fn wrong_measurement_noise_is_rejected_by_the_measurement_tests() {
         },
     );
     let s = &reference.scenario;
-    let (checkpoints, joint_steps, normality_steps) = pipeline::acceptance_design(s);
-    let cfg = reference.ensemble_config(&checkpoints, Execution::default());
+    let design = Design::of(s);
+    let cfg = reference.ensemble_settings(&design.checkpoints, Execution::default());
     for scale in [1.5, 0.0] {
         let wrong = s
             .model
@@ -212,11 +211,10 @@ fn wrong_measurement_noise_is_rejected_by_the_measurement_tests() {
                 }));
             })
             .expect("a valid model");
-        let stop = AtomicBool::new(false);
-        let result = run_ensemble(reference.simulated(), &wrong, &cfg, &mut (), &stop)
-            .expect("the ensemble runs");
-        let ev = Evidence::from_result(&result, reference.dm.n());
-        let input = reference.acceptance_input(&ev, &joint_steps, &normality_steps);
+        let result =
+            run_ensemble(reference.simulated(), &wrong, &cfg, &mut ()).expect("the ensemble runs");
+        let ev = Evidence::from_result(&result);
+        let input = reference.acceptance_input(&ev, &design);
         assert!(!input.measurements.is_empty(), "no measurement moments");
         let report = acceptance::evaluate(&input, ALPHA_FIXED_SEED);
         assert!(
@@ -286,19 +284,12 @@ fn innovation_tests_see_qd_defects_the_checkpoints_cannot() {
         let mut s = reference.scenario.clone();
         s.mutation = Some(defect.clone());
         let sim = Prepared::new(s).expect("the mutated scenario prepares");
-        let (checkpoints, joint_steps, normality_steps) =
-            pipeline::acceptance_design(&reference.scenario);
-        let cfg = sim.ensemble_config(&checkpoints, Execution::default());
-        let result = run_ensemble(
-            sim.simulated(),
-            &sim.scenario.model,
-            &cfg,
-            &mut (),
-            &AtomicBool::new(false),
-        )
-        .expect("the ensemble runs");
-        let ev = Evidence::from_result(&result, reference.dm.n());
-        let mut input = reference.acceptance_input(&ev, &joint_steps, &normality_steps);
+        let design = Design::of(&reference.scenario);
+        let cfg = sim.ensemble_settings(&design.checkpoints, Execution::default());
+        let result = run_ensemble(sim.simulated(), &sim.scenario.model, &cfg, &mut ())
+            .expect("the ensemble runs");
+        let ev = Evidence::from_result(&result);
+        let mut input = reference.acceptance_input(&ev, &design);
         // The shipped checkpoints hold the pair (1, 2) and no other adjacent pair.
         let steps: Vec<usize> = input.innovations.iter().map(|w| w.step).collect();
         assert_eq!(steps, vec![1], "{name}: innovation steps");

@@ -21,8 +21,9 @@ use truthsim::acceptance::{
     AcceptanceConfig, AcceptanceReport, clopper_pearson, evaluate, ks_uniform,
 };
 use truthsim::discrete::QdMethod;
+use truthsim::engine::{Moments, StackedMoments};
 use truthsim::model::ModelParts;
-use truthsim::pipeline::{self, Evidence, Overrides, Prepared, row_major};
+use truthsim::pipeline::{Design, Evidence, Overrides, Prepared, row_major};
 use truthsim::propagate::{cross_covariance, propagate};
 use truthsim::scenario::builtin_names;
 use truthsim::scenario::{Mutation, NoiseDistribution, Scenario};
@@ -221,7 +222,7 @@ fn binomial_band(n: u64, p: f64) -> (u64, u64) {
 /// N = `reference`'s runs and no normality sample.
 fn expected_evidence(sim: &Prepared, reference: &Prepared) -> Evidence {
     let an = propagate(&sim.scenario.model, &sim.scenario.grid, sim.simulated());
-    let (checkpoints, _, _) = pipeline::acceptance_design(&reference.scenario);
+    let checkpoints = Design::of(&reference.scenario).checkpoints;
     let n = sim.dm.n();
     let c = checkpoints.len();
     let d = c * n;
@@ -240,13 +241,24 @@ fn expected_evidence(sim: &Prepared, reference: &Prepared) -> Evidence {
             }
         }
     }
+    let runs = reference.scenario.ensemble.runs;
     Evidence {
-        runs: reference.scenario.ensemble.runs,
+        runs,
         checkpoints: checkpoints
             .iter()
-            .map(|&k| (k, an.mean[k].clone(), row_major(&an.cov[k])))
+            .map(|&k| Moments {
+                step: k,
+                runs,
+                mean: an.mean[k].clone(),
+                cov: row_major(&an.cov[k]),
+            })
             .collect(),
-        joint: (c >= 2).then_some((checkpoints.clone(), mean, cov)),
+        joint: (c >= 2).then_some(StackedMoments {
+            steps: checkpoints.clone(),
+            runs,
+            mean,
+            cov,
+        }),
         samples: Vec::new(),
         measurements: Vec::new(),
     }
@@ -259,8 +271,7 @@ fn expected_evidence(sim: &Prepared, reference: &Prepared) -> Evidence {
 /// point (a little beyond it for χ² tests, whose mean also carries the null dof).
 fn expected_min_adjusted_p(sim: &Prepared, reference: &Prepared) -> f64 {
     let ev = expected_evidence(sim, reference);
-    let (_, joint_steps, normality_steps) = pipeline::acceptance_design(&reference.scenario);
-    let input = reference.acceptance_input(&ev, &joint_steps, &normality_steps);
+    let input = reference.acceptance_input(&ev, &Design::of(&reference.scenario));
     let report = evaluate(&input, 0.01);
     if report.structural_failures().next().is_some() {
         return 0.0;
@@ -598,8 +609,7 @@ fn calibration_smallest_detectable_noise_error() {
         let reference = prepare(&name, &Overrides::default());
         let (_, report) = {
             let ev = expected_evidence(&reference, &reference);
-            let (_, j, nrm) = pipeline::acceptance_design(&reference.scenario);
-            let input = reference.acceptance_input(&ev, &j, &nrm);
+            let input = reference.acceptance_input(&ev, &Design::of(&reference.scenario));
             ((), evaluate(&input, 0.01))
         };
         // The exact model at its expected moments is accepted with every p-value at 1.

@@ -1,22 +1,21 @@
 //! Engine: seed contract goldens, normal-generator accuracy and distribution, bit-reproducibility across threads/scheduling windows/SIMD paths, replay, and ensemble moments vs closed-form P.
 
-use std::sync::atomic::AtomicBool;
-
 use faer::Mat;
 use rand_core::{Rng, SeedableRng};
 use statrs::distribution::{ChiSquared, ContinuousCDF, Normal};
 
 use truthsim::discrete::{DiscreteModel, DiscretizationReport, QdMethod, Step};
-use truthsim::ensemble::{
-    EnsembleConfig, EnsembleResult, Execution, Observer, ProcessNoise, replay_run, run_ensemble,
+use truthsim::engine::SimdPath;
+use truthsim::engine::normal::{
+    LaneNormals, NormalStream, box_muller, ln_kernel, ln_slice, sincos_slice, sincos_turns,
 };
+use truthsim::engine::seed::{Purpose, StreamId, Xoshiro256pp, derive_state};
+use truthsim::engine::{
+    EnsembleResult, EnsembleSettings, Execution, Flow, NoiseDistribution, Observer, replay_run,
+    run_ensemble,
+};
+use truthsim::linalg::cholesky_semidefinite as psd_factor;
 use truthsim::model::{LinearModel, ModelParts, StateInfo};
-use truthsim::normal::{
-    LaneNormals, NormalStream, SimdPath, box_muller, ln_kernel, ln_slice, sincos_slice,
-    sincos_turns,
-};
-use truthsim::seed::{Purpose, StreamId, Xoshiro256pp, derive_state};
-use truthsim::sim::psd_factor;
 
 // ---------------------------------------------------------------------------------------------
 // helpers
@@ -152,15 +151,15 @@ fn analytic_p(dm: &DiscreteModel, p0: &Mat<f64>) -> Vec<Mat<f64>> {
     out
 }
 
-fn run(dm: &DiscreteModel, model: &LinearModel, cfg: &EnsembleConfig) -> EnsembleResult {
-    run_ensemble(dm, model, cfg, &mut (), &AtomicBool::new(false)).unwrap()
+fn run(dm: &DiscreteModel, model: &LinearModel, cfg: &EnsembleSettings) -> EnsembleResult {
+    run_ensemble(dm, model, cfg, &mut ()).unwrap()
 }
 
 /// Two-sided χ² band on every positive-variance diagonal element and a z-test on every mean at
 /// every checkpoint, Bonferroni-split family-wise α.
 fn check_against_analytic(res: &EnsembleResult, p: &[Mat<f64>], alpha: f64) -> Result<(), String> {
     let n = p[0].nrows();
-    let count = res.epochs[0].count as f64;
+    let count = res.epochs[0].runs as f64;
     let tests: usize = res
         .epochs
         .iter()
@@ -287,7 +286,7 @@ fn ln_kernel_within_one_ulp_of_std() {
     // The generator's inputs: (0, 1] on the 2^-52 grid, including the smallest and near 1.
     xs.extend(
         raw.iter()
-            .map(|&a| truthsim::normal::uniform_open_closed(a)),
+            .map(|&a| truthsim::engine::normal::uniform_open_closed(a)),
     );
     xs.extend((1..2000u64).map(|k| k as f64 * 2f64.powi(-52)));
     xs.extend((1..2000u64).map(|k| 1.0 - k as f64 * 2f64.powi(-53)));
@@ -424,7 +423,7 @@ fn sincos_kernel_within_one_ulp_of_reference() {
     );
     let n = bs.len();
     let (mut s0, mut c0) = (vec![0.0; n], vec![0.0; n]);
-    sincos_slice(SimdPath::Portable, &bs, &mut s0, &mut c0);
+    sincos_slice(SimdPath::portable(), &bs, &mut s0, &mut c0);
     for path in SimdPath::all_available() {
         let (mut s1, mut c1) = (vec![0.0; n], vec![0.0; n]);
         sincos_slice(path, &bs, &mut s1, &mut c1);
@@ -525,8 +524,8 @@ fn generator_power_check_detects_a_wrong_variance() {
 // ---------------------------------------------------------------------------------------------
 // reproducibility
 
-fn small_cfg(runs: u64) -> EnsembleConfig {
-    let mut cfg = EnsembleConfig::new(runs, 77);
+fn small_cfg(runs: u64) -> EnsembleSettings {
+    let mut cfg = EnsembleSettings::new(runs, 77);
     cfg.record_every = 7;
     cfg.checkpoints = vec![1, 2, 5, 30];
     cfg.keep_runs = 3;
@@ -577,7 +576,7 @@ fn replay_equals_the_ensemble_run() {
             p.x0_mean = vec![1.0, -2.0, 0.0, 0.5, 0.0];
         })
         .unwrap();
-    let mut cfg = EnsembleConfig::new(700, 3);
+    let mut cfg = EnsembleSettings::new(700, 3);
     cfg.keep_runs = 700;
     cfg.measurement_every = 4;
     cfg.record_every = 10;
@@ -609,7 +608,7 @@ fn purposes_are_independent_streams() {
             p.p0 = mat(&[&[25.0]]);
         })
         .unwrap();
-    let mut cfg = EnsembleConfig::new(300, 9);
+    let mut cfg = EnsembleSettings::new(300, 9);
     cfg.keep_runs = 300;
     let ra = run(&dm, &model_a, &cfg);
     let rb = run(&dm, &model_b, &cfg);
@@ -649,20 +648,21 @@ fn purposes_are_independent_streams() {
 #[test]
 fn interruption_returns_whole_block_prefix() {
     let (model, dm) = gauss_markov(0.1, 0.2, 1.0, 0.01, 2000);
-    struct StopAfter<'a>(&'a AtomicBool, u64);
-    impl Observer for StopAfter<'_> {
-        fn on_progress(&mut self, done: u64, _total: u64) {
-            if done >= self.1 {
-                self.0.store(true, std::sync::atomic::Ordering::Relaxed);
+    struct StopAfter(u64);
+    impl Observer for StopAfter {
+        fn on_progress(&mut self, done: u64, _total: u64) -> Flow {
+            if done >= self.0 {
+                Flow::Stop
+            } else {
+                Flow::Continue
             }
         }
     }
-    let stop = AtomicBool::new(false);
-    let mut cfg = EnsembleConfig::new(5000, 1);
+    let mut cfg = EnsembleSettings::new(5000, 1);
     cfg.execution = Execution::Serial;
     cfg.record_every = 500;
-    let mut obs = StopAfter(&stop, 512);
-    let r = run_ensemble(&dm, &model, &cfg, &mut obs, &stop).unwrap();
+    let mut obs = StopAfter(512);
+    let r = run_ensemble(&dm, &model, &cfg, &mut obs).unwrap();
     assert!(r.interrupted);
     assert_eq!(r.runs_completed, 512);
     let mut small = cfg.clone();
@@ -671,12 +671,11 @@ fn interruption_returns_whole_block_prefix() {
     assert_eq!(r.epochs, full.epochs);
     // In parallel, too: whatever finished after the stop is dropped, the result is the
     // whole-block prefix, bit-identical to the smaller ensemble.
-    let stop = AtomicBool::new(false);
     let mut pcfg = cfg.clone();
     pcfg.execution = Execution::Parallel { threads: 2 };
     pcfg.window_blocks = 3;
-    let mut obs = StopAfter(&stop, 1024);
-    let r = run_ensemble(&dm, &model, &pcfg, &mut obs, &stop).unwrap();
+    let mut obs = StopAfter(1024);
+    let r = run_ensemble(&dm, &model, &pcfg, &mut obs).unwrap();
     assert!(r.interrupted);
     assert!(
         r.runs_completed >= 1024 && r.runs_completed.is_multiple_of(256) && r.runs_completed < 5000
@@ -684,26 +683,30 @@ fn interruption_returns_whole_block_prefix() {
     let mut small = cfg.clone();
     small.runs = r.runs_completed;
     assert_eq!(r.epochs, run(&dm, &model, &small).epochs);
-    // A pre-raised flag gives an empty, interrupted result.
-    let stop = AtomicBool::new(true);
-    let r = run_ensemble(&dm, &model, &cfg, &mut (), &stop).unwrap();
+    // A stop before the first block gives an empty, interrupted result.
+    struct StopAtOnce;
+    impl Observer for StopAtOnce {
+        fn on_start(&mut self, _total: u64) -> Flow {
+            Flow::Stop
+        }
+    }
+    let r = run_ensemble(&dm, &model, &cfg, &mut StopAtOnce).unwrap();
     assert!(r.interrupted && r.runs_completed == 0 && r.epochs.is_empty());
 }
 
 #[test]
 fn bad_settings_are_input_errors() {
     let (model, dm) = gauss_markov(0.1, 0.2, 1.0, 0.01, 10);
-    let stop = AtomicBool::new(false);
-    let e = run_ensemble(&dm, &model, &EnsembleConfig::new(1, 0), &mut (), &stop).unwrap_err();
+    let e = run_ensemble(&dm, &model, &EnsembleSettings::new(1, 0), &mut ()).unwrap_err();
     assert_eq!(e.exit_code(), 2);
     assert!(e.to_string().contains("ensemble.runs"), "{e}");
-    let mut c = EnsembleConfig::new(10, 0);
+    let mut c = EnsembleSettings::new(10, 0);
     c.checkpoints = vec![3, 11];
-    let e = run_ensemble(&dm, &model, &c, &mut (), &stop).unwrap_err();
+    let e = run_ensemble(&dm, &model, &c, &mut ()).unwrap_err();
     assert!(e.to_string().contains("ensemble.checkpoints[1]"), "{e}");
-    let mut c = EnsembleConfig::new(10, 0);
+    let mut c = EnsembleSettings::new(10, 0);
     c.record_every = 0;
-    assert!(run_ensemble(&dm, &model, &c, &mut (), &stop).is_err());
+    assert!(run_ensemble(&dm, &model, &c, &mut ()).is_err());
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -714,7 +717,7 @@ fn gauss_markov_and_random_walk_match_closed_forms() {
     // Non-stationary first-order GM: P(t) = Q/2β + (P0 − Q/2β) e^{−2βt}.
     let (beta, q, p0, dt, k) = (0.5, 0.3, 2.0, 0.1, 100);
     let (model, dm) = gauss_markov(beta, q, p0, dt, k);
-    let mut cfg = EnsembleConfig::new(5000, 11);
+    let mut cfg = EnsembleSettings::new(5000, 11);
     cfg.record_every = 20;
     let res = run(&dm, &model, &cfg);
     let p: Vec<Mat<f64>> = (0..=k)
@@ -770,7 +773,7 @@ fn double_integrator_matches_closed_form() {
         None,
         report(),
     );
-    let mut cfg = EnsembleConfig::new(6000, 5);
+    let mut cfg = EnsembleSettings::new(6000, 5);
     cfg.record_every = 5;
     let res = run(&dm, &model, &cfg);
     let p = analytic_p(&dm, model.p0());
@@ -784,14 +787,14 @@ fn double_integrator_matches_closed_form() {
     let e = res.epochs.last().unwrap();
     let rho_s = e.cov[1] / (e.cov[0] * e.cov[3]).sqrt();
     let rho = p[k][(0, 1)] / (p[k][(0, 0)] * p[k][(1, 1)]).sqrt();
-    let z = (rho_s.atanh() - rho.atanh()) * (e.count as f64 - 3.0).sqrt();
+    let z = (rho_s.atanh() - rho.atanh()) * (e.runs as f64 - 3.0).sqrt();
     assert!(z.abs() < 3.29, "correlation z {z}");
 }
 
 #[test]
 fn time_varying_five_state_matches_recursion() {
     let (model, dm) = example_4_18(0.1, 200, |t| (0.5 * t).sin());
-    let mut cfg = EnsembleConfig::new(4096, 21);
+    let mut cfg = EnsembleSettings::new(4096, 21);
     cfg.record_every = 25;
     cfg.checkpoints = vec![1, 2, 5, 10];
     let res = run(&dm, &model, &cfg);
@@ -823,7 +826,7 @@ fn ensemble_moments_test_has_power() {
         None,
         report(),
     );
-    let cfg = EnsembleConfig::new(2000, 8);
+    let cfg = EnsembleSettings::new(2000, 8);
     let p: Vec<Mat<f64>> = (0..=k).map(|_| mat(&[&[q / (2.0 * beta)]])).collect();
     check_against_analytic(&run(&good, &model, &cfg), &p, 1e-3).unwrap();
     let r = check_against_analytic(&run(&bad, &model, &cfg), &p, 1e-3);
@@ -847,7 +850,7 @@ fn ensemble_on_exact_discretization_matches_closed_form() {
     .unwrap();
     let grid = TimeGrid::new(0.1, 10.0, Evaluate::Left, 1).unwrap();
     let dm = DiscreteModel::new(&model, &grid, QdMethod::Exact).unwrap();
-    let mut cfg = EnsembleConfig::new(5000, 31);
+    let mut cfg = EnsembleSettings::new(5000, 31);
     cfg.record_every = 25;
     let res = run(&dm, &model, &cfg);
     let pinf = q / (2.0 * beta);
@@ -874,7 +877,7 @@ fn ensemble_on_exact_discretization_matches_closed_form() {
         .unwrap();
     let grid = TimeGrid::new(0.1, 20.0, Evaluate::Left, 1).unwrap();
     let dm = DiscreteModel::new(&model, &grid, QdMethod::Exact).unwrap();
-    let mut cfg = EnsembleConfig::new(4096, 32);
+    let mut cfg = EnsembleSettings::new(4096, 32);
     cfg.record_every = 40;
     let res = run(&dm, &model, &cfg);
     check_against_analytic(&res, &analytic_p(&dm, model.p0()), 1e-3).unwrap();
@@ -908,7 +911,7 @@ fn dense_models_use_the_blocked_kernel_consistently() {
     ))
     .unwrap();
     let dm = DiscreteModel::from_parts(40, vec![step(phi, qd)], None, report());
-    let mut cfg = EnsembleConfig::new(3000, 4);
+    let mut cfg = EnsembleSettings::new(3000, 4);
     cfg.record_every = 8;
     cfg.checkpoints = vec![1, 3];
     cfg.keep_runs = 2;
@@ -944,7 +947,7 @@ fn known_input_moves_the_mean_only() {
     let st = || vec![step(mat(&[&[1.0]]), mat(&[&[sigma2 * dt]]))];
     let with = DiscreteModel::from_parts(k, st(), Some(u.clone()), report());
     let without = DiscreteModel::from_parts(k, st(), None, report());
-    let mut cfg = EnsembleConfig::new(4000, 12);
+    let mut cfg = EnsembleSettings::new(4000, 12);
     cfg.record_every = 10;
     cfg.keep_runs = 5;
     let a = run(&with, &model, &cfg);
@@ -958,7 +961,7 @@ fn known_input_moves_the_mean_only() {
     }
     for e in &a.epochs {
         let var = 0.5 + sigma2 * dt * e.step as f64;
-        let z = (e.mean[0] - means[e.step]) / (var / e.count as f64).sqrt();
+        let z = (e.mean[0] - means[e.step]) / (var / e.runs as f64).sqrt();
         assert!(z.abs() < zc, "step {}: mean z {z}", e.step);
     }
     for (ka, kb) in a.kept.iter().zip(&b.kept) {
@@ -978,12 +981,12 @@ fn uniform_process_noise_mutant_is_uniform_with_the_right_variance() {
     let (model, dm) = gauss_markov(1e-12, 1.0, 0.0, 0.01, 3);
     let qd = dm.step(0).qd[(0, 0)];
     let runs = 4000u64;
-    let mut cfg = EnsembleConfig::new(runs, 77);
+    let mut cfg = EnsembleSettings::new(runs, 77);
     cfg.keep_runs = runs as usize;
-    cfg.process_noise = ProcessNoise::Uniform;
+    cfg.process_noise = NoiseDistribution::Uniform;
     let res = run(&dm, &model, &cfg);
     let mut gauss = cfg.clone();
-    gauss.process_noise = ProcessNoise::Gaussian;
+    gauss.process_noise = NoiseDistribution::Normal;
     let g = run(&dm, &model, &gauss);
     let bound = 3f64.sqrt() * qd.sqrt();
     let mut u: Vec<f64> = Vec::new();

@@ -493,14 +493,15 @@ fn round_trip_through_runlog() {
     assert_eq!(log.runs_completed, N_RUNS as u64);
     assert_eq!(log.acceptance_summary.as_ref(), Some(&s.summary));
     assert_eq!(log.acceptance, s.acceptance);
-    let same = |got: &[truthsim::log::Moments], want: &[(u64, Vec<f64>, Vec<f64>)], runs: u64| {
+    let same = |got: &[truthsim::Moments], want: &[(u64, Vec<f64>, Vec<f64>)], runs: u64| {
         assert_eq!(got.len(), want.len());
         for (g, (k, m, c)) in got.iter().zip(want) {
-            assert_eq!((g.step, g.runs, &g.mean, &g.cov), (*k, runs, m, c));
-            assert_eq!(g.t, *k as f64 * DT_S);
+            assert_eq!((g.step as u64, g.runs, &g.mean, &g.cov), (*k, runs, m, c));
+            // The reader checks t = step · dt_s and std = √cov_ii on every message it reads.
+            assert_eq!(log.config.time(g.step as u64), *k as f64 * DT_S);
             let d = m.len();
             for i in 0..d {
-                assert_eq!(g.std[i], c[i * d + i].sqrt());
+                assert_eq!(g.std()[i], c[i * d + i].sqrt());
             }
         }
     };
@@ -522,7 +523,12 @@ fn round_trip_through_runlog() {
             &log.joint[0].mean,
             &log.joint[0].cov
         ),
-        (&s.joint.0, N_RUNS as u64, &s.joint.1, &s.joint.2)
+        (
+            &s.joint.0.iter().map(|&k| k as usize).collect::<Vec<_>>(),
+            N_RUNS as u64,
+            &s.joint.1,
+            &s.joint.2
+        )
     );
     assert_eq!(log.samples.len(), s.config.checkpoints.len());
     for sample in &log.samples {
@@ -1265,7 +1271,7 @@ fn a_log_larger_than_the_write_back_stride_reads_back_exactly() {
     let log = RunLog::open(&path).expect("the log reads back");
     assert_eq!(log.ensemble.len() as u64, steps + 1);
     for (k, m) in log.ensemble.iter().enumerate() {
-        assert_eq!(m.step, k as u64);
+        assert_eq!(m.step, k);
         for i in 0..n {
             assert_eq!(
                 m.mean[i].to_bits(),

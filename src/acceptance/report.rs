@@ -340,3 +340,10 @@ pub fn format_table(r: &AcceptanceReport) -> String {
     }
     out
 }
+
+/// The report as the terminal shows it ([`AcceptanceReport::table`]).
+impl std::fmt::Display for AcceptanceReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.table())
+    }
+}

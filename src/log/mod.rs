@@ -1,13 +1,13 @@
-//! The MCAP run log (SPEC §3.3): what a run writes, and how a log is read back.
+//! The MCAP run log (`docs/log-format.md`): what a run writes, and how a log is read back.
 //!
 //! Owns the log contract — topic names, JSON schemas, metadata keys, attachments, log_time rules
 //! and crash safety — behind two values: [`LogWriter`] (plain data in: slices of `f64`, strings,
 //! bytes) and [`RunLog`] (plain data out). The format is documented for users in
 //! `docs/log-format.md`; this module is its single implementation.
 //!
-//! It must not know about the engine's or the acceptance tests' types, compute statistics, pick
-//! exit codes or print anything: the caller hands it finished numbers and decides what to do with
-//! the errors.
+//! It knows the shared data vocabulary ([`crate::moments`]) and nothing of the engine's or the
+//! acceptance tests' types; it computes no statistics, picks no exit codes and prints nothing:
+//! the caller hands it finished numbers and decides what to do with the errors.
 //!
 //! Layout:
 //! - [`schema`]: topic names and the JSON schemas of every topic.
@@ -21,12 +21,10 @@ pub mod schema;
 pub mod writer;
 
 pub use metadata::{AcceptanceSummary, FORMAT, RunConfig, Status};
-pub use reader::{
-    AttachmentData, CheckpointSample, JointMoments, KeptRun, Moments, RunLog, RunState, TopicInfo,
-};
+pub use reader::{AttachmentData, LoggedRun, LoggedSample, RunLog, RunState, TopicInfo};
 pub use writer::{LogOptions, LogWriter, MomentsAt};
 
-/// One acceptance-test result, as logged on `/acceptance/results` (SPEC §3.3).
+/// One acceptance-test result, as logged on `/acceptance/results` (`docs/log-format.md`).
 ///
 /// `state` is the state index, or −1 for a joint test (all states, or several checkpoints);
 /// `step` is the checkpoint's step (for a joint-in-time test the last of its checkpoints); the

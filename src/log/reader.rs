@@ -19,19 +19,7 @@ use super::AcceptanceRecord;
 use super::metadata::{self, AcceptanceSummary, RunConfig, Status, f64_text};
 use super::schema::{self, MESSAGE_ENCODING};
 use crate::error::InputError;
-
-/// Mean and covariance at one epoch (the payload of the moment topics).
-#[derive(Debug, Clone, PartialEq)]
-pub struct Moments {
-    pub step: u64,
-    pub t: f64,
-    /// Runs in the sample; 0 for analytic moments.
-    pub runs: u64,
-    pub mean: Vec<f64>,
-    pub std: Vec<f64>,
-    /// Row-major, dim × dim.
-    pub cov: Vec<f64>,
-}
+use crate::moments::{Moments, StackedMoments};
 
 /// One epoch of a kept run.
 #[derive(Debug, Clone, PartialEq)]
@@ -43,27 +31,16 @@ pub struct RunState {
     pub y: Option<Vec<f64>>,
 }
 
-/// A kept run: its index and its epochs in step order.
+/// A kept run as the log holds it: its index and its epochs in step order.
 #[derive(Debug, Clone, PartialEq)]
-pub struct KeptRun {
+pub struct LoggedRun {
     pub run: u64,
     pub states: Vec<RunState>,
 }
 
-/// Stacked moments over a set of checkpoints (`/checkpoints/joint`).
-#[derive(Debug, Clone, PartialEq)]
-pub struct JointMoments {
-    pub steps: Vec<u64>,
-    pub runs: u64,
-    /// C·n entries: `mean[c*n + i]` is state i at `steps[c]`.
-    pub mean: Vec<f64>,
-    /// (C·n)², row-major.
-    pub cov: Vec<f64>,
-}
-
 /// The bounded raw sample at one checkpoint, reassembled from its blocks.
 #[derive(Debug, Clone, PartialEq)]
-pub struct CheckpointSample {
+pub struct LoggedSample {
     pub step: u64,
     pub t: f64,
     /// Runs 0..runs are present.
@@ -102,10 +79,10 @@ pub struct RunLog {
     pub ensemble: Vec<Moments>,
     pub measurements: Vec<Moments>,
     pub checkpoints: Vec<Moments>,
-    pub joint: Vec<JointMoments>,
-    pub samples: Vec<CheckpointSample>,
+    pub joint: Vec<StackedMoments>,
+    pub samples: Vec<LoggedSample>,
     /// Kept runs in run order.
-    pub runs: Vec<KeptRun>,
+    pub runs: Vec<LoggedRun>,
     /// In file order.
     pub acceptance: Vec<AcceptanceRecord>,
     pub attachments: Vec<AttachmentData>,
@@ -214,7 +191,7 @@ struct Collected {
     ensemble: Vec<Moments>,
     measurements: Vec<Moments>,
     checkpoints: Vec<Moments>,
-    joint: Vec<JointMoments>,
+    joint: Vec<StackedMoments>,
     sample_blocks: BTreeMap<u64, Vec<SamplesMsg>>,
     runs: BTreeMap<u64, Vec<RunState>>,
     acceptance: Vec<AcceptanceRecord>,
@@ -288,8 +265,8 @@ impl Collected {
                 let d = v.steps.len() * n;
                 at.len("mean", v.mean.len(), d)?;
                 at.len("cov", v.cov.len(), d * d)?;
-                self.joint.push(JointMoments {
-                    steps: v.steps,
+                self.joint.push(StackedMoments {
+                    steps: v.steps.iter().map(|&k| k as usize).collect(),
                     runs: v.runs,
                     mean: v.mean,
                     cov: v.cov,
@@ -385,14 +362,23 @@ fn moments(at: At, dim: usize, analytic: bool, m: MomentsMsg) -> Result<Moments,
             m.runs
         )));
     }
-    Ok(Moments {
-        step: m.step,
-        t: m.t,
+    let moments = Moments {
+        step: m.step as usize,
         runs: m.runs,
         mean: m.mean,
-        std: m.std,
         cov: m.cov,
-    })
+    };
+    // The writer derives std from cov; a std that disagrees is a damaged or foreign log.
+    if let Some(i) =
+        (0..dim).find(|&i| m.std[i].to_bits() != moments.cov[i * dim + i].sqrt().to_bits())
+    {
+        return Err(at.err(format!(
+            "std[{i}] = {} is not the square root of cov[{i}][{i}] = {}",
+            f64_text(m.std[i]),
+            f64_text(moments.cov[i * dim + i])
+        )));
+    }
+    Ok(moments)
 }
 
 /// Largest record or decompressed chunk the reader accepts: a corrupt length field must give an
@@ -586,7 +572,7 @@ impl RunLog {
                     config.sample_runs
                 )));
             }
-            samples.push(CheckpointSample {
+            samples.push(LoggedSample {
                 step,
                 t: config.time(step),
                 runs: next_run,
@@ -598,7 +584,7 @@ impl RunLog {
             .into_iter()
             .map(|(run, states)| {
                 let states = by_step(&schema::run_topic(run), states, |s| s.step)?;
-                Ok(KeptRun { run, states })
+                Ok(LoggedRun { run, states })
             })
             .collect::<Result<Vec<_>, InputError>>()?;
 
@@ -607,11 +593,13 @@ impl RunLog {
             status,
             runs_completed,
             acceptance_summary,
-            analytic: by_step(schema::TOPIC_ANALYTIC, got.analytic, |x| x.step)?,
-            ensemble: by_step(schema::TOPIC_ENSEMBLE, got.ensemble, |x| x.step)?,
-            measurements: by_step(schema::TOPIC_MEASUREMENTS, got.measurements, |x| x.step)?,
+            analytic: by_step(schema::TOPIC_ANALYTIC, got.analytic, |x| x.step as u64)?,
+            ensemble: by_step(schema::TOPIC_ENSEMBLE, got.ensemble, |x| x.step as u64)?,
+            measurements: by_step(schema::TOPIC_MEASUREMENTS, got.measurements, |x| {
+                x.step as u64
+            })?,
             checkpoints: by_step(schema::TOPIC_CHECKPOINT_MOMENTS, got.checkpoints, |x| {
-                x.step
+                x.step as u64
             })?,
             joint: got.joint,
             samples,

@@ -191,19 +191,7 @@ impl LogFile {
         if self.end - self.started < WRITEBACK_BYTES {
             return;
         }
-        #[cfg(target_os = "linux")]
-        {
-            use std::os::fd::AsRawFd;
-            // SAFETY: sync_file_range only reads its integer arguments; the descriptor is open.
-            unsafe {
-                libc::sync_file_range(
-                    self.file.as_raw_fd(),
-                    self.started as libc::off64_t,
-                    (self.end - self.started) as libc::off64_t,
-                    libc::SYNC_FILE_RANGE_WRITE,
-                );
-            }
-        }
+        crate::platform::start_writeback(&self.file, self.started, self.end - self.started);
         self.started = self.end;
     }
 }

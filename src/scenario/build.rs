@@ -13,7 +13,7 @@ use super::raw::{
     Index, Matrix, ProfileSpec, Quantity, RawAcceptance, RawBlock, RawChannel, RawMutation,
     RawProfile, RawScenario,
 };
-use super::{AcceptanceConfig, EnsembleConfig, Mutation, NoiseDistribution};
+use super::{AcceptanceSpec, EnsembleSpec, Mutation, NoiseDistribution};
 use crate::blocks::{
     self, Block, Coupling, Gain, GaussMarkov1, GaussMarkov2, Process, RandomConstant, RandomWalk,
     WhiteNoise,
@@ -56,8 +56,8 @@ pub(super) struct Built {
     pub grid: TimeGrid,
     pub record_every: Option<usize>,
     pub measurement_every: usize,
-    pub ensemble: EnsembleConfig,
-    pub acceptance: AcceptanceConfig,
+    pub ensemble: EnsembleSpec,
+    pub acceptance: AcceptanceSpec,
     pub mutation: Option<Mutation>,
     pub notes: Vec<String>,
     pub attachments: Vec<(String, Vec<u8>)>,
@@ -900,7 +900,7 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
             format!("must be <= runs ({}), got {keep_runs}", e.runs),
         ));
     }
-    let ensemble = EnsembleConfig {
+    let ensemble = EnsembleSpec {
         runs: e.runs,
         seed: e.seed,
         keep_runs,
@@ -1441,15 +1441,12 @@ fn epochs(key: &str, v: &[usize], steps: usize, min_len: usize) -> Result<Vec<us
     Ok(v.to_vec())
 }
 
-fn build_acceptance(
-    a: Option<&RawAcceptance>,
-    steps: usize,
-) -> Result<AcceptanceConfig, InputError> {
+fn build_acceptance(a: Option<&RawAcceptance>, steps: usize) -> Result<AcceptanceSpec, InputError> {
     let Some(a) = a else {
-        return Ok(AcceptanceConfig::default());
+        return Ok(AcceptanceSpec::default());
     };
     let alpha = match a.alpha {
-        None => AcceptanceConfig::default().alpha,
+        None => AcceptanceSpec::default().alpha,
         Some(x) => {
             if !(x.is_finite() && x > 0.0 && x < 1.0) {
                 return Err(err(
@@ -1494,7 +1491,7 @@ fn build_acceptance(
             Some(v)
         }
     };
-    Ok(AcceptanceConfig {
+    Ok(AcceptanceSpec {
         alpha,
         checkpoints,
         joint,

@@ -25,9 +25,9 @@ use serde::Deserialize;
 
 pub use build::{default_record_every, parse_csv};
 
-/// Ensemble settings (`[ensemble]`).
+/// The `[ensemble]` table: how many runs, under which seed, how many kept.
 #[derive(Debug, Clone, PartialEq)]
-pub struct EnsembleConfig {
+pub struct EnsembleSpec {
     /// Number of runs N (≥ 2).
     pub runs: u64,
     /// Master seed of every random stream.
@@ -36,9 +36,10 @@ pub struct EnsembleConfig {
     pub keep_runs: usize,
 }
 
-/// Acceptance-test settings (`[acceptance]`). Epochs are step indices k (t_k = k·dt).
+/// The `[acceptance]` table: α and the steps of the tests. Epochs are step indices k
+/// (t_k = k·dt).
 #[derive(Debug, Clone, PartialEq)]
-pub struct AcceptanceConfig {
+pub struct AcceptanceSpec {
     /// Family-wise false-alarm rate, 0 < α < 1 (default 0.01).
     pub alpha: f64,
     /// Checkpoint steps, strictly increasing, within 0..=steps; `None`: the acceptance module's
@@ -52,9 +53,9 @@ pub struct AcceptanceConfig {
     pub normality: Option<Vec<usize>>,
 }
 
-impl Default for AcceptanceConfig {
+impl Default for AcceptanceSpec {
     fn default() -> Self {
-        AcceptanceConfig {
+        AcceptanceSpec {
             alpha: 0.01,
             checkpoints: None,
             joint: None,
@@ -63,15 +64,8 @@ impl Default for AcceptanceConfig {
     }
 }
 
-/// Distribution of the simulated unit noise draws (a mutation may swap it).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum NoiseDistribution {
-    /// N(0, 1): the correct model.
-    Normal,
-    /// Uniform on [−√3, √3] (unit variance, not Gaussian): a must-fail variant for the normality
-    /// test.
-    Uniform,
-}
+/// Distribution of the simulated unit noise draws (a mutation may swap it): the engine's.
+pub use crate::engine::NoiseDistribution;
 
 /// `[mutation]`: deliberate errors applied to the *simulated* side only (the analytic side and
 /// the acceptance tests keep the scenario's correct model), for must-fail variants.
@@ -127,8 +121,8 @@ pub struct Scenario {
     pub record_every: usize,
     /// Steps between measurements (1 = every step).
     pub measurement_every: usize,
-    pub ensemble: EnsembleConfig,
-    pub acceptance: AcceptanceConfig,
+    pub ensemble: EnsembleSpec,
+    pub acceptance: AcceptanceSpec,
     pub mutation: Option<Mutation>,
     /// The value of one g used by unit conversions (m/s²).
     pub g_mps2: f64,
@@ -310,6 +304,46 @@ impl Scenario {
                 attachments: b.attachments,
             },
             record_every_explicit,
+        })
+    }
+
+    /// A scenario around a model built in Rust: `runs` runs under `seed` on `grid`, recorded at
+    /// the default cadence, measured every step, the default acceptance design and α, no kept
+    /// runs. It has no scenario text, so a log of it carries none (check it with `--against`).
+    ///
+    /// # Errors
+    /// Fewer than two runs.
+    pub fn from_model(
+        name: &str,
+        model: LinearModel,
+        grid: TimeGrid,
+        runs: u64,
+        seed: u64,
+    ) -> Result<Scenario, InputError> {
+        crate::engine::runner::check_runs(runs)
+            .map_err(|reason| InputError::at("ensemble.runs", reason))?;
+        Ok(Scenario {
+            name: name.to_string(),
+            description: String::new(),
+            record_every: default_record_every(grid.steps()),
+            model,
+            grid,
+            measurement_every: 1,
+            ensemble: EnsembleSpec {
+                runs,
+                seed,
+                keep_runs: 0,
+            },
+            acceptance: AcceptanceSpec::default(),
+            mutation: None,
+            g_mps2: crate::units::STANDARD_GRAVITY_MPS2,
+            notes: Vec::new(),
+            source: ScenarioSource {
+                text: String::new(),
+                origin: format!("rust:{name}"),
+                attachments: Vec::new(),
+            },
+            record_every_explicit: false,
         })
     }
 

@@ -23,14 +23,15 @@
 // Lane loops index several same-length arrays at once; an index is the clearest form.
 #![allow(clippy::needless_range_loop)]
 
-use crate::normal::SimdPath;
+use super::simd::{self, SimdPath};
+pub use crate::moments::{Moments, StackedMoments};
 
-/// Runs per reduction block: a constant of the statistics contract (SPEC §2.1), not a
+/// Runs per reduction block: a constant of the statistics contract (`docs/reproducibility.md`), not a
 /// scheduling knob. Changing it changes the bits of every statistic (not their meaning).
 pub const REDUCTION_BLOCK_RUNS: usize = 256;
 
 /// Lanes of the fixed-order lane sum (a multiple of the generator width).
-pub(crate) const SUM_LANES: usize = 32;
+pub(crate) const SUM_LANES: usize = simd::DOT_LANES;
 
 /// Index of (i, j), j ≤ i, in a packed lower triangle.
 #[inline(always)]
@@ -38,31 +39,10 @@ pub(crate) fn tri(i: usize, j: usize) -> usize {
     i * (i + 1) / 2 + j
 }
 
-/// Moments of one recorded epoch: `count` samples, their mean and the unbiased sample covariance
-/// about the sample mean (`cov`, n·n row-major).
-#[derive(Debug, Clone, PartialEq)]
-pub struct EpochMoments {
-    pub step: usize,
-    pub count: u64,
-    pub mean: Vec<f64>,
-    pub cov: Vec<f64>,
-}
-
-/// Moments of the stacked vector [x(k_1); …; x(k_C)] over the acceptance checkpoints.
-#[derive(Debug, Clone, PartialEq)]
-pub struct StackedMoments {
-    /// The checkpoint steps k_1 < … < k_C.
-    pub steps: Vec<usize>,
-    pub count: u64,
-    /// C·n.
-    pub mean: Vec<f64>,
-    /// (C·n) × (C·n) row-major, unbiased about the sample mean.
-    pub cov: Vec<f64>,
-}
-
 /// The first `runs` runs' states at the checkpoints.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CheckpointSample {
+    /// Runs in the sample (runs 0 … runs − 1).
     pub runs: usize,
     /// `[run][checkpoint][state]`, runs·C·n values.
     pub states: Vec<f64>,
@@ -70,7 +50,7 @@ pub struct CheckpointSample {
 
 /// A mergeable accumulator of count, mean and scatter of `dim`-vectors (Welford/Chan).
 #[derive(Debug, Clone, PartialEq)]
-pub struct Moments {
+pub struct MomentAccumulator {
     dim: usize,
     count: u64,
     mean: Vec<f64>,
@@ -78,9 +58,10 @@ pub struct Moments {
     m2: Vec<f64>,
 }
 
-impl Moments {
+impl MomentAccumulator {
+    /// An empty accumulator of `dim`-vectors.
     pub fn new(dim: usize) -> Self {
-        Moments {
+        MomentAccumulator {
             dim,
             count: 0,
             mean: vec![0.0; dim],
@@ -91,19 +72,22 @@ impl Moments {
     pub fn from_parts(count: u64, mean: Vec<f64>, m2_packed: Vec<f64>) -> Self {
         let dim = mean.len();
         assert_eq!(m2_packed.len(), dim * (dim + 1) / 2);
-        Moments {
+        MomentAccumulator {
             dim,
             count,
             mean,
             m2: m2_packed,
         }
     }
+    /// The dimension of the vectors.
     pub fn dim(&self) -> usize {
         self.dim
     }
+    /// The number of samples accumulated.
     pub fn count(&self) -> u64 {
         self.count
     }
+    /// The running mean.
     pub fn mean(&self) -> &[f64] {
         &self.mean
     }
@@ -131,7 +115,7 @@ impl Moments {
     }
 
     /// Chan's merge of `other` into `self` (`self` holds the earlier samples).
-    pub fn merge(&mut self, other: &Moments) {
+    pub fn merge(&mut self, other: &MomentAccumulator) {
         self.merge_parts(other.count, &other.mean, &other.m2);
     }
 
@@ -186,10 +170,11 @@ impl Moments {
         c
     }
 
-    pub fn to_epoch(&self, step: usize) -> EpochMoments {
-        EpochMoments {
+    /// The finished [`Moments`] at `step`: the mean and the unbiased covariance.
+    pub fn moments_at(&self, step: usize) -> Moments {
+        Moments {
             step,
-            count: self.count,
+            runs: self.count,
             mean: self.mean.clone(),
             cov: self.covariance(),
         }
@@ -212,79 +197,11 @@ pub(crate) fn tree32(a: &[f64; SUM_LANES]) -> f64 {
 
 /// Σ_l a[l]·b[l] over a row of `stride` lanes (a multiple of [`SUM_LANES`]), fixed order:
 /// lane l goes to accumulator l mod 32 (a fused multiply-add per chunk of 32 lanes, chunks in
-/// order), then [`tree32`]. Every path computes exactly these operations; the AVX copies exist
-/// because LLVM vectorizes this reduction only 2-wide on its own.
+/// order, [`simd::dot32`]), then [`tree32`]. Every path computes exactly these operations.
 #[inline(always)]
 pub(crate) fn dot_lanes(path: SimdPath, a: &[f64], b: &[f64]) -> f64 {
     assert!(a.len() == b.len() && a.len().is_multiple_of(SUM_LANES));
-    let acc = match path {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: a path is only ever chosen when the CPU has its features (SimdPath::available
-        // is asserted by every dispatcher that hands a path to the kernels).
-        SimdPath::Avx512 => unsafe { dot32_avx512(a, b) },
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: as above.
-        SimdPath::Avx2 => unsafe { dot32_avx2(a, b) },
-        _ => dot32_portable(a, b),
-    };
-    tree32(&acc)
-}
-
-#[inline(always)]
-fn dot32_portable(a: &[f64], b: &[f64]) -> [f64; SUM_LANES] {
-    let mut r = [0.0; SUM_LANES];
-    for (ac, bc) in a.chunks_exact(SUM_LANES).zip(b.chunks_exact(SUM_LANES)) {
-        for l in 0..SUM_LANES {
-            r[l] = ac[l].mul_add(bc[l], r[l]);
-        }
-    }
-    r
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-fn dot32_avx512(a: &[f64], b: &[f64]) -> [f64; SUM_LANES] {
-    use std::arch::x86_64::*;
-    let mut r = [_mm512_setzero_pd(); 4];
-    for (ac, bc) in a.chunks_exact(SUM_LANES).zip(b.chunks_exact(SUM_LANES)) {
-        for q in 0..4 {
-            // SAFETY: chunks of 32 f64 hold 4 unaligned 8-lane loads.
-            unsafe {
-                let x = _mm512_loadu_pd(ac.as_ptr().add(8 * q));
-                let y = _mm512_loadu_pd(bc.as_ptr().add(8 * q));
-                r[q] = _mm512_fmadd_pd(x, y, r[q]);
-            }
-        }
-    }
-    let mut out = [0.0; SUM_LANES];
-    for q in 0..4 {
-        // SAFETY: out has 32 slots.
-        unsafe { _mm512_storeu_pd(out.as_mut_ptr().add(8 * q), r[q]) };
-    }
-    out
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn dot32_avx2(a: &[f64], b: &[f64]) -> [f64; SUM_LANES] {
-    use std::arch::x86_64::*;
-    let mut r = [_mm256_setzero_pd(); 8];
-    for (ac, bc) in a.chunks_exact(SUM_LANES).zip(b.chunks_exact(SUM_LANES)) {
-        for q in 0..8 {
-            // SAFETY: chunks of 32 f64 hold 8 unaligned 4-lane loads.
-            unsafe {
-                let x = _mm256_loadu_pd(ac.as_ptr().add(4 * q));
-                let y = _mm256_loadu_pd(bc.as_ptr().add(4 * q));
-                r[q] = _mm256_fmadd_pd(x, y, r[q]);
-            }
-        }
-    }
-    let mut out = [0.0; SUM_LANES];
-    for q in 0..8 {
-        // SAFETY: out has 32 slots.
-        unsafe { _mm256_storeu_pd(out.as_mut_ptr().add(4 * q), r[q]) };
-    }
-    out
+    tree32(&simd::dot32(path, a, b))
 }
 
 /// Two-pass block moments of `rows` vectors laid out row-major over `stride` lanes
@@ -333,7 +250,7 @@ mod tests {
             .map(|_| {
                 (0..dim)
                     .map(|d| {
-                        s = crate::seed::mix64(s.wrapping_add(0x9E37_79B9_7F4A_7C15));
+                        s = crate::engine::seed::mix64(s.wrapping_add(0x9E37_79B9_7F4A_7C15));
                         (s >> 11) as f64 * 2f64.powi(-53) * (1.0 + d as f64) + 10.0 * d as f64
                     })
                     .collect()
@@ -368,7 +285,7 @@ mod tests {
     fn welford_and_merged_splits_equal_whole() {
         let xs = data(1000, 3);
         let (mean, cov) = naive(&xs);
-        let mut whole = Moments::new(3);
+        let mut whole = MomentAccumulator::new(3);
         for x in &xs {
             whole.push(x);
         }
@@ -382,14 +299,14 @@ mod tests {
             let mut parts = Vec::new();
             let mut start = 0;
             for &c in cuts.iter().chain(std::iter::once(&1000)) {
-                let mut m = Moments::new(3);
+                let mut m = MomentAccumulator::new(3);
                 for x in &xs[start..c] {
                     m.push(x);
                 }
                 parts.push(m);
                 start = c;
             }
-            let mut merged = Moments::new(3);
+            let mut merged = MomentAccumulator::new(3);
             for p in &parts {
                 merged.merge(p);
             }
@@ -397,7 +314,7 @@ mod tests {
             close(merged.mean(), &mean, 1e-13);
             close(&merged.covariance(), &cov, 1e-12);
             // Same order ⇒ same bits.
-            let mut again = Moments::new(3);
+            let mut again = MomentAccumulator::new(3);
             for p in &parts {
                 again.merge(p);
             }
@@ -436,13 +353,13 @@ mod tests {
         );
         let (nm, nc) = naive(&xs[..active]);
         close(&mean, &nm, 1e-13);
-        let m = Moments::from_parts(active as u64, mean, m2);
+        let m = MomentAccumulator::from_parts(active as u64, mean, m2);
         close(&m.covariance(), &nc, 1e-12);
     }
 
     #[test]
     fn covariance_of_fewer_than_two_is_zero() {
-        let mut m = Moments::new(2);
+        let mut m = MomentAccumulator::new(2);
         m.push(&[1.0, 2.0]);
         assert_eq!(m.covariance(), vec![0.0; 4]);
     }

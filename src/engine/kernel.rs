@@ -3,13 +3,13 @@
 //!
 //! Owns the per-run recursion and what a block hands back (block moments at recorded epochs,
 //! checkpoint states, kept trajectories). It must not know about threads, scheduling, merging
-//! across blocks or I/O (that is [`crate::ensemble`]); the arithmetic of one lane never depends
+//! across blocks or I/O (that is [`super::runner`]); the arithmetic of one lane never depends
 //! on the other lanes, on the block it sits in or on the instruction set, which is what makes
 //! a replayed run equal its ensemble twin bit for bit.
 //!
 //! # Algorithm
 //!
-//! Per run (Farrell 4.97 with sampled noise, SPEC §1.1–1.3):
+//! Per run (Farrell 4.97 with sampled noise; `docs/models.md` §1 and §7):
 //!
 //! ```text
 //! x_0     = μ0 + L0 z,                 z ~ N(0, I) from the InitialState stream, L0 L0ᵀ = P0
@@ -42,63 +42,40 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use faer::Mat;
 use statrs::function::erf::erf;
 
+use super::normal::{LANES, LaneNormals};
+use super::seed::{Purpose, StreamId};
+use super::simd::{SimdPath, multiversion};
+use super::stats::{SUM_LANES, block_moments};
 use crate::discrete::{DiscreteModel, Step};
-use crate::ensemble::ProcessNoise;
+use crate::linalg::cholesky_semidefinite;
 use crate::model::LinearModel;
-use crate::normal::{LANES, LaneNormals, SimdPath, multiversion};
 
 /// √3: the half-width of the unit-variance uniform distribution.
 const SQRT_3: f64 = 1.732_050_807_568_877_2;
-use crate::seed::{Purpose, StreamId};
-use crate::stats::{SUM_LANES, block_moments};
+
+/// Distribution of the unit process-noise draws u in w_k = L_k u (the initial state and the
+/// measurement noise are always Gaussian). Anything but the default simulates a deliberately
+/// wrong model (a `[mutation]` of the scenario).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum NoiseDistribution {
+    /// u ~ N(0, I): the model.
+    #[default]
+    Normal,
+    /// u_i = √3 erf(z_i/√2) with z the run's normals: uniform on [−√3, √3], unit variance, the
+    /// same streams and the same number of draws as [`Normal`](Self::Normal). A must-fail
+    /// mutant for the normality test (its covariance is exactly right).
+    Uniform,
+}
 
 /// One kept run: its whole trajectory and its measurements.
 #[derive(Debug, Clone, PartialEq)]
 pub struct KeptRun {
+    /// The run index i (its streams are those of run i).
     pub run: u64,
     /// x_0 … x_K, (K+1)·n values, epoch-major.
     pub x: Vec<f64>,
     /// (step, y_step) at every measurement epoch (empty without a measurement model).
     pub y: Vec<(usize, Vec<f64>)>,
-}
-
-/// A lower-triangular factor L with L Lᵀ = A for a symmetric positive semi-definite A.
-///
-/// # Algorithm
-///
-/// Cholesky–Banachiewicz that tolerates semi-definiteness: a pivot at or below
-/// 64·ε·A_jj (or an exactly zero A_jj) makes column j zero instead of failing, so structural
-/// zeros (an undriven state, a state with zero initial variance) give exactly zero rows and
-/// columns, and a diagonal A gives a diagonal L.
-///
-/// # Correctness
-///
-/// For a PSD A the discarded pivots are rounding residue: ‖L Lᵀ − A‖ is at the level of
-/// n·ε·max A_jj (tested). A validated `LinearModel` has PSD P0 and R.
-pub fn psd_factor(a: &Mat<f64>) -> Mat<f64> {
-    let n = a.nrows();
-    assert_eq!(n, a.ncols());
-    let mut l = Mat::<f64>::zeros(n, n);
-    for j in 0..n {
-        let mut d = a[(j, j)];
-        for k in 0..j {
-            d -= l[(j, k)] * l[(j, k)];
-        }
-        let ajj = a[(j, j)];
-        if ajj <= 0.0 || d <= 64.0 * f64::EPSILON * ajj {
-            continue; // column j stays zero
-        }
-        let ljj = d.sqrt();
-        l[(j, j)] = ljj;
-        for i in j + 1..n {
-            let mut s = a[(i, j)];
-            for k in 0..j {
-                s -= l[(i, k)] * l[(j, k)];
-            }
-            l[(i, j)] = s / ljj;
-        }
-    }
-    l
 }
 
 /// A matrix as sparse rows: row i holds entries `e` in `off[i]..off[i+1]`, column `col[e]`
@@ -202,6 +179,13 @@ pub(crate) struct PackedStep {
 }
 
 impl PackedStep {
+    /// Step `step` in kernel form.
+    pub(crate) fn of(step: &Step) -> Self {
+        let mut p = PackedStep::default();
+        p.fill_from(step);
+        p
+    }
+
     fn fill_from(&mut self, step: &Step) {
         let n = step.phi.nrows();
         self.phi.fill_from(n, n, |i, j| step.phi[(i, j)], None);
@@ -249,20 +233,21 @@ pub(crate) struct SimPlan<'a> {
     pub meas: Option<MeasPlan>,
     pub rec: Recording,
     pub seed: u64,
-    /// Process-noise draws turned uniform (a must-fail mutant), see [`ProcessNoise`].
+    /// Process-noise draws turned uniform (a must-fail mutant), see [`NoiseDistribution`].
     uniform_process: bool,
 }
 
 impl<'a> SimPlan<'a> {
-    /// The plan of an ensemble. With `parallel`, a time-varying model's steps are packed with
-    /// rayon on the ambient pool (the packing is per step, so the result does not depend on it).
+    /// The plan of an ensemble. A time-varying model's steps come packed in `varying` (one
+    /// [`PackedStep::of`] per step, in step order; the runner packs them on its pool); an LTI
+    /// model's single step is packed here and `varying` must be empty.
     pub(crate) fn new(
         dm: &'a DiscreteModel,
         model: &LinearModel,
         rec: Recording,
         seed: u64,
-        process_noise: ProcessNoise,
-        parallel: bool,
+        distribution: NoiseDistribution,
+        varying: Vec<PackedStep>,
     ) -> Self {
         let n = dm.n();
         assert_eq!(
@@ -270,24 +255,12 @@ impl<'a> SimPlan<'a> {
             model.n(),
             "discrete model and linear model have different state counts"
         );
-        let lti = dm.is_constant().then(|| {
-            let mut p = PackedStep::default();
-            p.fill_from(dm.step(0));
-            p
-        });
-        let pack = |k: usize| {
-            let mut p = PackedStep::default();
-            p.fill_from(dm.step(k));
-            p
-        };
-        let varying: Vec<PackedStep> = match (lti.is_some(), parallel) {
-            (true, _) => Vec::new(),
-            (false, true) => {
-                use rayon::prelude::*;
-                (0..dm.n_steps()).into_par_iter().map(pack).collect()
-            }
-            (false, false) => (0..dm.n_steps()).map(pack).collect(),
-        };
+        let lti = dm.is_constant().then(|| PackedStep::of(dm.step(0)));
+        assert_eq!(
+            varying.len(),
+            if lti.is_some() { 0 } else { dm.n_steps() },
+            "a time-varying plan needs every step packed, an LTI plan none"
+        );
         let meas = match (model.h(), model.r()) {
             (Some(h), Some(r)) => {
                 assert_eq!(h.ncols(), n);
@@ -295,7 +268,7 @@ impl<'a> SimPlan<'a> {
                 hs.fill_from(h.nrows(), n, |i, j| h[(i, j)], None);
                 Some(MeasPlan {
                     h: hs,
-                    r: Factor::of(&psd_factor(r)),
+                    r: Factor::of(&cholesky_semidefinite(r)),
                     m: h.nrows(),
                 })
             }
@@ -308,11 +281,11 @@ impl<'a> SimPlan<'a> {
             lti,
             varying,
             x0_mean: model.x0_mean().to_vec(),
-            p0: Factor::of(&psd_factor(model.p0())),
+            p0: Factor::of(&cholesky_semidefinite(model.p0())),
             meas,
             rec,
             seed,
-            uniform_process: process_noise == ProcessNoise::Uniform,
+            uniform_process: distribution == NoiseDistribution::Uniform,
         }
     }
 
@@ -666,7 +639,6 @@ fn simulate_block_generic(
     let n_ck = rec.checkpoints.len();
     let runs = req.runs;
     assert!(runs >= 1 && req.keep <= runs && req.sample <= runs);
-    assert!(path.available());
     let seed = plan.seed;
     let streams = |purpose| {
         LaneNormals::new(
@@ -826,32 +798,6 @@ pub(crate) fn simulate_block(
     reuse: Option<BlockOut>,
 ) -> Option<BlockOut> {
     simulate_block_on(path, path, plan, req, stop, reuse)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn psd_factor_handles_semidefinite_and_structural_zeros() {
-        let a = Mat::from_fn(3, 3, |i, j| {
-            [[4.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 9.0]][i][j]
-        });
-        let l = psd_factor(&a);
-        let back = &l * l.transpose();
-        for i in 0..3 {
-            for j in 0..3 {
-                assert!((back[(i, j)] - a[(i, j)]).abs() < 1e-14);
-            }
-        }
-        // Column 1 is dependent: exactly zero.
-        assert!((0..3).all(|i| l[(i, 1)] == 0.0));
-        let d = Mat::from_fn(2, 2, |i, j| if i == j { [0.0, 2.0][i] } else { 0.0 });
-        let ld = psd_factor(&d);
-        assert_eq!(ld[(0, 0)], 0.0);
-        assert_eq!(ld[(1, 1)], 2f64.sqrt());
-        assert_eq!(ld[(1, 0)], 0.0);
-    }
 }
 
 #[inline(always)]

@@ -1,11 +1,12 @@
 //! The ensemble runner: N seeded runs in reduction blocks, scheduled serially or on a local
 //! rayon pool, merged in block order into streaming statistics.
 //!
-//! Owns policy (SPEC §2.2, ARCHITECTURE habits 5–8): validation of the ensemble settings, the
-//! cut into blocks of [`REDUCTION_BLOCK_RUNS`] runs, a window of blocks on threads, the in-order
-//! merge, progress hooks, the stop flag and the replay of one run. The arithmetic lives in
-//! [`crate::sim`] (one block) and [`crate::stats`] (moments); this module never adds floats
-//! across blocks except through [`Moments::merge_parts`] in block order.
+//! Owns policy (`docs/architecture.md`): validation of the ensemble settings, the cut into
+//! reduction blocks of [`REDUCTION_BLOCK_RUNS`] runs, a window of blocks on threads, the
+//! in-order merge, the [`Observer`] (progress, and the only way to stop a run) and the replay of
+//! one run. It is the only code of the engine that knows threads. The arithmetic lives in
+//! [`super::kernel`] (one block) and [`super::stats`] (moments); this module never adds floats
+//! across blocks except through [`MomentAccumulator::merge_parts`] in block order.
 //!
 //! # Algorithm
 //!
@@ -15,9 +16,9 @@
 //! merges strictly in block order, spawning the next block each time one is merged (no wave
 //! barrier; memory bounded by the window). The window only trades memory for idle time: every
 //! statistic is the same left fold of block moments in block order whatever the thread count
-//! or window, hence bit-identical. On a raised stop flag, unfinished blocks are dropped and
-//! only the longest finished prefix of blocks is merged, so an interrupted result is exactly
-//! the result of a smaller ensemble of whole blocks.
+//! or window, hence bit-identical. When the observer answers [`Flow::Stop`], unfinished blocks
+//! are dropped and only the longest finished prefix of blocks is merged, so an interrupted
+//! result is exactly the result of a smaller ensemble of whole blocks.
 //!
 //! # Correctness
 //!
@@ -26,18 +27,24 @@
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
 
+use rayon::prelude::*;
+
+use super::kernel::{
+    BlockOut, BlockRequest, KeptRun, NO_SLOT, NoiseDistribution, PackedStep, Recording, SimPlan,
+    simulate_block,
+};
+use super::simd::SimdPath;
+use super::stats::{
+    CheckpointSample, MomentAccumulator, Moments, REDUCTION_BLOCK_RUNS, StackedMoments,
+};
 use crate::discrete::DiscreteModel;
 use crate::error::{Error, InputError};
 use crate::model::LinearModel;
-use crate::normal::SimdPath;
-pub use crate::sim::KeptRun;
-use crate::sim::{BlockOut, BlockRequest, NO_SLOT, Recording, SimPlan, simulate_block};
-pub use crate::stats::{
-    CheckpointSample, EpochMoments, Moments, REDUCTION_BLOCK_RUNS, StackedMoments,
-};
 
-/// Default bound on the checkpoint sample (SPEC §2.2: the first min(N, 10 000) runs).
+/// Default bound on the checkpoint sample: the first min(N, 10 000) runs
+/// (`docs/statistics.md`, the normality test).
 pub const DEFAULT_SAMPLE_CAP: usize = 10_000;
 
 /// Memory the runner lets the unmerged block results take before it shrinks the window.
@@ -59,7 +66,6 @@ impl Default for Execution {
 }
 
 impl Execution {
-    /// The number of threads this mode uses on this machine.
     /// A local rayon pool of [`threads`](Self::threads) threads named `{name}-{i}` (one thread
     /// for `Serial`).
     pub fn pool(&self, name: &'static str) -> Result<rayon::ThreadPool, Error> {
@@ -70,6 +76,7 @@ impl Execution {
             .map_err(|e| Error::io("building the thread pool", std::io::Error::other(e)))
     }
 
+    /// The number of threads this mode uses on this machine.
     pub fn threads(&self) -> usize {
         match *self {
             Execution::Serial => 1,
@@ -81,9 +88,9 @@ impl Execution {
     }
 }
 
-/// Settings of one ensemble.
+/// Settings of one ensemble run by [`run_ensemble`].
 #[derive(Debug, Clone, PartialEq)]
-pub struct EnsembleConfig {
+pub struct EnsembleSettings {
     /// Number of runs N (≥ 2).
     pub runs: u64,
     /// Master seed.
@@ -99,6 +106,7 @@ pub struct EnsembleConfig {
     pub keep_runs: usize,
     /// Bound on the checkpoint sample (runs 0 … min(N, cap) − 1).
     pub sample_cap: usize,
+    /// Where the blocks run.
     pub execution: Execution,
     /// Most blocks simulated but not yet merged (0 = automatic: 2 per thread, shrunk to bound
     /// memory; 2 per thread: with no barrier between blocks that keeps every thread busy).
@@ -107,28 +115,16 @@ pub struct EnsembleConfig {
     /// Instruction-set copy of the kernel (None = the fastest this CPU has). Results are the
     /// same for every path; this exists for equivalence tests and benches.
     pub simd: Option<SimdPath>,
-    /// Shape of the process-noise draws (the initial state and the measurement noise are
-    /// always Gaussian). Anything but the default simulates a deliberately wrong model.
-    pub process_noise: ProcessNoise,
+    /// Distribution of the process-noise draws (anything but the default simulates a
+    /// deliberately wrong model).
+    pub process_noise: NoiseDistribution,
 }
 
-/// Shape of the unit process-noise draws u in w_k = L_k u.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum ProcessNoise {
-    /// u ~ N(0, I): the model.
-    #[default]
-    Gaussian,
-    /// u_i = √3 erf(z_i/√2) with z the run's normals: uniform on [−√3, √3], unit variance, the
-    /// same streams and the same number of draws as [`Gaussian`](Self::Gaussian). A must-fail
-    /// mutant for the normality test (its covariance is exactly right).
-    Uniform,
-}
-
-impl EnsembleConfig {
+impl EnsembleSettings {
     /// `runs` runs under `seed`, recording every step, no checkpoints, measurements every step,
     /// nothing kept, the default sample cap, all cores.
     pub fn new(runs: u64, seed: u64) -> Self {
-        EnsembleConfig {
+        EnsembleSettings {
             runs,
             seed,
             record_every: 1,
@@ -139,20 +135,12 @@ impl EnsembleConfig {
             execution: Execution::default(),
             window_blocks: 0,
             simd: None,
-            process_noise: ProcessNoise::Gaussian,
+            process_noise: NoiseDistribution::Normal,
         }
     }
 
     fn validate(&self, steps: usize) -> Result<Vec<usize>, InputError> {
-        if self.runs < 2 {
-            return Err(InputError::at(
-                "ensemble.runs",
-                format!(
-                    "must be at least 2 (a sample covariance needs two runs), got {}",
-                    self.runs
-                ),
-            ));
-        }
+        check_runs(self.runs).map_err(|reason| InputError::at("ensemble.runs", reason))?;
         if self.record_every == 0 {
             return Err(InputError::at(
                 "ensemble.record_every",
@@ -174,13 +162,8 @@ impl EnsembleConfig {
                 ),
             ));
         }
-        if let Execution::Parallel { threads } = self.execution
-            && threads > 4096
-        {
-            return Err(InputError::at(
-                "ensemble.threads",
-                format!("{threads} threads is not a sensible thread count"),
-            ));
+        if let Execution::Parallel { threads } = self.execution {
+            check_threads(threads).map_err(|r| InputError::at("ensemble.threads", r))?;
         }
         for (i, &c) in self.checkpoints.iter().enumerate() {
             if c > steps {
@@ -230,28 +213,77 @@ impl EnsembleConfig {
     }
 }
 
-/// Hooks the runner calls on the calling thread; every method defaults to doing nothing.
-pub trait Observer {
-    /// Before the first block, with the number of runs requested.
-    fn on_start(&mut self, _runs_total: u64) {}
-    /// After blocks were merged, with the runs merged so far.
-    fn on_progress(&mut self, _runs_completed: u64, _runs_total: u64) {}
+/// The one check of the run count (an ensemble needs two runs for a sample covariance): the
+/// reason, for the caller to attach to its own key.
+pub fn check_runs(runs: u64) -> Result<(), String> {
+    if runs < 2 {
+        Err(format!(
+            "must be at least 2 (a sample covariance needs two runs), got {runs}"
+        ))
+    } else {
+        Ok(())
+    }
 }
 
+/// Most threads an ensemble may ask for.
+pub const MAX_THREADS: usize = 4096;
+
+/// The one check of a thread count (0 = every core): the reason, for the caller's key.
+pub fn check_threads(threads: usize) -> Result<(), String> {
+    if threads > MAX_THREADS {
+        Err(format!(
+            "{threads} threads is not a sensible thread count (at most {MAX_THREADS})"
+        ))
+    } else {
+        Ok(())
+    }
+}
+
+/// What an [`Observer`] wants next.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Flow {
+    /// Go on.
+    Continue,
+    /// Stop as soon as possible: the result holds the whole reduction blocks finished so far
+    /// and is marked interrupted.
+    Stop,
+}
+
+/// Hooks the runner calls on the calling thread; every method defaults to doing nothing and
+/// going on. Returning [`Flow::Stop`] is the only way to stop a run (a Ctrl-C handler raises a
+/// flag that its observer reads).
+pub trait Observer {
+    /// Before the first block, with the number of runs requested.
+    fn on_start(&mut self, _runs_total: u64) -> Flow {
+        Flow::Continue
+    }
+    /// After blocks were merged, and at least every [`POLL_INTERVAL`] while blocks run on a
+    /// pool, with the runs merged so far.
+    fn on_progress(&mut self, _runs_completed: u64, _runs_total: u64) -> Flow {
+        Flow::Continue
+    }
+}
+
+/// The no-op observer.
 impl Observer for () {}
+
+/// Longest time the runner waits for a block without asking the observer.
+pub const POLL_INTERVAL: Duration = Duration::from_millis(50);
 
 /// Everything an ensemble produced.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EnsembleResult {
+    /// Runs asked for.
     pub runs_requested: u64,
     /// Runs merged (a multiple of the block size unless the last block is included).
     pub runs_completed: u64,
-    /// True when the stop flag ended the ensemble early.
+    /// True when the observer stopped the ensemble early.
     pub interrupted: bool,
+    /// The master seed.
     pub seed: u64,
     /// Moments at the recorded epochs 0, r, 2r, …, K and every checkpoint (sorted, unique);
     /// empty when no block finished.
-    pub epochs: Vec<EpochMoments>,
+    pub epochs: Vec<Moments>,
     /// The acceptance checkpoints (sorted, unique).
     pub checkpoint_steps: Vec<usize>,
     /// Moments of [x(k_1); …; x(k_C)] over the checkpoints.
@@ -259,7 +291,7 @@ pub struct EnsembleResult {
     /// States of the first min(N, cap) runs at the checkpoints.
     pub sample: CheckpointSample,
     /// Moments of y at the recorded epochs that are measurement epochs (empty without H).
-    pub measurement_epochs: Vec<EpochMoments>,
+    pub measurement_epochs: Vec<Moments>,
     /// Runs 0 … keep − 1, in run order.
     pub kept: Vec<KeptRun>,
     /// The kernel copy that ran (does not change any bit).
@@ -270,9 +302,9 @@ pub struct EnsembleResult {
 struct Merger {
     n: usize,
     m: usize,
-    epochs: Vec<Moments>,
-    meas: Vec<Moments>,
-    joint: Moments,
+    epochs: Vec<MomentAccumulator>,
+    meas: Vec<MomentAccumulator>,
+    joint: MomentAccumulator,
     sample: Vec<f64>,
     sample_runs: usize,
     kept: Vec<KeptRun>,
@@ -286,12 +318,12 @@ impl Merger {
             n,
             m,
             epochs: (0..plan.rec.epochs.len())
-                .map(|_| Moments::new(n))
+                .map(|_| MomentAccumulator::new(n))
                 .collect(),
             meas: (0..plan.rec.meas_epochs.len())
-                .map(|_| Moments::new(m))
+                .map(|_| MomentAccumulator::new(m))
                 .collect(),
-            joint: Moments::new(plan.rec.checkpoints.len() * n),
+            joint: MomentAccumulator::new(plan.rec.checkpoints.len() * n),
             sample: Vec::new(),
             sample_runs: 0,
             kept: Vec::new(),
@@ -328,7 +360,7 @@ impl Merger {
     }
 }
 
-fn block_request(b: usize, cfg: &EnsembleConfig) -> BlockRequest {
+fn block_request(b: usize, cfg: &EnsembleSettings) -> BlockRequest {
     let first = (b * REDUCTION_BLOCK_RUNS) as u64;
     let runs = (cfg.runs - first).min(REDUCTION_BLOCK_RUNS as u64) as usize;
     let lanes_below = |limit: u64| limit.saturating_sub(first).min(runs as u64) as usize;
@@ -341,28 +373,36 @@ fn block_request(b: usize, cfg: &EnsembleConfig) -> BlockRequest {
     }
 }
 
-fn chosen_path(cfg: &EnsembleConfig) -> SimdPath {
-    let path = cfg.simd.unwrap_or_else(SimdPath::detect);
-    assert!(
-        path.available(),
-        "SIMD path {} is not available on this CPU",
-        path.as_str()
-    );
-    path
+/// The packed steps of a time-varying model, in step order (empty for an LTI model), on `pool`
+/// when there is one: each step is packed on its own, so the result does not depend on it.
+fn pack_steps(dm: &DiscreteModel, pool: Option<&rayon::ThreadPool>) -> Vec<PackedStep> {
+    if dm.is_constant() {
+        return Vec::new();
+    }
+    let pack = |k: usize| PackedStep::of(dm.step(k));
+    match pool {
+        Some(pool) => pool.install(|| (0..dm.n_steps()).into_par_iter().map(pack).collect()),
+        None => (0..dm.n_steps()).map(pack).collect(),
+    }
 }
 
 /// Runs the ensemble of `cfg` on the discrete model `dm` (the model that is *simulated*: pass a
 /// mutated one to simulate something other than the analytic side), with x(0) ~ N(μ0, P0) and
 /// the measurement model (H, R) of `model`.
 ///
-/// Checks `stop` between blocks (and every 256 steps inside one); when it is raised the result
-/// holds the finished whole-block prefix and `interrupted` is true.
+/// The `observer` hears of the progress on the calling thread and may stop the run: the result
+/// then holds the finished whole-block prefix and `interrupted` is true. With
+/// [`Execution::Serial`] the observer is asked between blocks; on a pool at least every
+/// [`POLL_INTERVAL`], and a running block notices a stop within 256 of its steps.
+///
+/// # Errors
+/// Invalid settings ([`InputError`] naming the `ensemble.*` key), or a thread pool that cannot
+/// be built.
 pub fn run_ensemble(
     dm: &DiscreteModel,
     model: &LinearModel,
-    cfg: &EnsembleConfig,
+    cfg: &EnsembleSettings,
     observer: &mut dyn Observer,
-    stop: &AtomicBool,
 ) -> Result<EnsembleResult, Error> {
     let checkpoints = cfg.validate(dm.n_steps())?;
     let rec = cfg.recording(dm.n_steps(), checkpoints, model.h().is_some());
@@ -371,31 +411,34 @@ pub fn run_ensemble(
         Execution::Serial => None,
         Execution::Parallel { .. } => Some(cfg.execution.pool("truthsim")?),
     };
-    let plan = match &pool {
-        Some(pool) => {
-            pool.install(|| SimPlan::new(dm, model, rec, cfg.seed, cfg.process_noise, true))
-        }
-        None => SimPlan::new(dm, model, rec, cfg.seed, cfg.process_noise, false),
-    };
+    let varying = pack_steps(dm, pool.as_ref());
+    let plan = SimPlan::new(dm, model, rec, cfg.seed, cfg.process_noise, varying);
     crate::timing::mark("engine: steps packed");
-    let path = chosen_path(cfg);
+    let path = cfg.simd.unwrap_or_else(SimdPath::detect);
     let n_blocks = (cfg.runs as usize).div_ceil(REDUCTION_BLOCK_RUNS);
     let mut merger = Merger::new(&plan);
+    // Raised once the observer said stop; running blocks poll it.
+    let stop = AtomicBool::new(false);
     let mut interrupted = false;
-    observer.on_start(cfg.runs);
+    let ask = |flow: Flow| {
+        if flow == Flow::Stop {
+            stop.store(true, Ordering::Relaxed);
+        }
+    };
+    ask(observer.on_start(cfg.runs));
 
     // Block results are recycled (their buffers reused by later blocks), so a long ensemble
     // does not churn the allocator: memory stays flat in N.
     let mut recycled: Option<BlockOut> = None;
-    match cfg.execution {
-        Execution::Serial => {
+    match &pool {
+        None => {
             for b in 0..n_blocks {
                 if stop.load(Ordering::Relaxed) {
                     interrupted = true;
                     break;
                 }
                 let req = block_request(b, cfg);
-                match simulate_block(path, &plan, req, Some(stop), recycled.take()) {
+                match simulate_block(path, &plan, req, Some(&stop), recycled.take()) {
                     Some(mut out) => {
                         merger.merge(&mut out, req.sample);
                         recycled = Some(out);
@@ -405,11 +448,10 @@ pub fn run_ensemble(
                         break;
                     }
                 }
-                observer.on_progress(merger.runs, cfg.runs);
+                ask(observer.on_progress(merger.runs, cfg.runs));
             }
         }
-        Execution::Parallel { .. } => {
-            let pool = pool.as_ref().expect("a parallel execution has its pool");
+        Some(pool) => {
             let window = if cfg.window_blocks > 0 {
                 cfg.window_blocks
             } else {
@@ -419,6 +461,7 @@ pub fn run_ensemble(
                     .max(threads)
             };
             let plan = &plan;
+            let stop = &stop;
             let pool_of_outs: std::sync::Mutex<Vec<BlockOut>> = std::sync::Mutex::new(Vec::new());
             let pool_of_outs = &pool_of_outs;
             let (tx, rx) = std::sync::mpsc::channel::<(usize, Option<BlockOut>)>();
@@ -446,7 +489,16 @@ pub fn run_ensemble(
                 let mut pending: BTreeMap<usize, Option<BlockOut>> = BTreeMap::new();
                 let mut next_merge = 0;
                 while next_merge < n_blocks && !interrupted {
-                    let (b, out) = rx.recv().expect("a spawned block always reports");
+                    let (b, out) = match rx.recv_timeout(POLL_INTERVAL) {
+                        Ok(done) => done,
+                        Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                            ask(observer.on_progress(merger.runs, cfg.runs));
+                            continue;
+                        }
+                        Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                            unreachable!("the runner holds a sender until the scope ends")
+                        }
+                    };
                     pending.insert(b, out);
                     while let Some(out) = pending.remove(&next_merge) {
                         match out {
@@ -456,7 +508,7 @@ pub fn run_ensemble(
                                     v.push(out);
                                 }
                                 next_merge += 1;
-                                observer.on_progress(merger.runs, cfg.runs);
+                                ask(observer.on_progress(merger.runs, cfg.runs));
                                 if next_spawn < n_blocks {
                                     spawn(next_spawn);
                                     next_spawn += 1;
@@ -478,8 +530,7 @@ pub fn run_ensemble(
     let done = merger.runs > 0;
     // Covariances and σ of every recorded epoch, each epoch on its own (so the pool cannot
     // change a bit); on W2's 10 001 epochs this was a serial 3–5 ms after the last block.
-    let to_epochs = |steps: &[usize], moments: &[Moments]| -> Vec<EpochMoments> {
-        use rayon::prelude::*;
+    let to_epochs = |steps: &[usize], acc: &[MomentAccumulator]| -> Vec<Moments> {
         if !done {
             return Vec::new();
         }
@@ -487,15 +538,15 @@ pub fn run_ensemble(
             Some(pool) => pool.install(|| {
                 steps
                     .par_iter()
-                    .zip(moments.par_iter())
+                    .zip(acc.par_iter())
                     .with_min_len(256)
-                    .map(|(&k, m)| m.to_epoch(k))
+                    .map(|(&k, a)| a.moments_at(k))
                     .collect()
             }),
             None => steps
                 .iter()
-                .zip(moments)
-                .map(|(&k, m)| m.to_epoch(k))
+                .zip(acc)
+                .map(|(&k, a)| a.moments_at(k))
                 .collect(),
         }
     };
@@ -504,7 +555,7 @@ pub fn run_ensemble(
     let cn = plan.rec.checkpoints.len() * n;
     let joint = StackedMoments {
         steps: plan.rec.checkpoints.clone(),
-        count: merger.joint.count(),
+        runs: merger.joint.count(),
         mean: if done {
             merger.joint.mean().to_vec()
         } else {
@@ -537,17 +588,27 @@ pub fn run_ensemble(
 /// Replays run `run` alone with the ensemble's kernel: the same trajectory and measurements,
 /// bit for bit, as run `run` inside [`run_ensemble`] with the same `dm`, `model`, seed and
 /// measurement cadence (the other settings of `cfg` do not matter).
+///
+/// # Errors
+/// A measurement cadence of 0.
 pub fn replay_run(
     dm: &DiscreteModel,
     model: &LinearModel,
-    cfg: &EnsembleConfig,
+    cfg: &EnsembleSettings,
     run: u64,
 ) -> Result<KeptRun, Error> {
     if cfg.measurement_every == 0 {
         return Err(InputError::at("ensemble.measurement_every", "must be >= 1, got 0").into());
     }
     let rec = cfg.recording(dm.n_steps(), Vec::new(), model.h().is_some());
-    let plan = SimPlan::new(dm, model, rec, cfg.seed, cfg.process_noise, false);
+    let plan = SimPlan::new(
+        dm,
+        model,
+        rec,
+        cfg.seed,
+        cfg.process_noise,
+        pack_steps(dm, None),
+    );
     let req = BlockRequest {
         first_run: run,
         runs: 1,
@@ -555,7 +616,13 @@ pub fn replay_run(
         sample: 0,
         stats: false,
     };
-    let out = simulate_block(chosen_path(cfg), &plan, req, None, None)
-        .expect("a block without a stop flag always finishes");
+    let out = simulate_block(
+        cfg.simd.unwrap_or_else(SimdPath::detect),
+        &plan,
+        req,
+        None,
+        None,
+    )
+    .expect("a block without a stop flag always finishes");
     Ok(out.kept.into_iter().next().expect("one kept run"))
 }

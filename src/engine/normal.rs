@@ -1,8 +1,8 @@
-//! The standard-normal generator: raw xoshiro256++ integers ([`crate::seed`]) → N(0,1) doubles.
+//! The standard-normal generator: raw xoshiro256++ integers ([`super::seed`]) → N(0,1) doubles.
 //!
 //! Owns the transformation (Box–Muller with full-precision polynomial `ln`, `sin`, `cos`
-//! kernels), the lane-parallel stream state of a group of runs ([`LaneNormals`]), and the
-//! run-time choice of instruction set ([`SimdPath`]). It must not depend on anything but the
+//! kernels) and the lane-parallel stream state of a group of runs ([`LaneNormals`]); the
+//! instruction-set copies it runs in come from [`super::simd`]. It must not depend on anything but the
 //! stream: the normals of run i are the same whichever block, lane, thread or instruction set
 //! computes them. It does no statistics and no model arithmetic.
 //!
@@ -45,10 +45,11 @@
 // Lane loops index several same-length arrays at once; an index is the clearest form.
 #![allow(clippy::needless_range_loop)]
 
-use crate::seed::{StreamId, Xoshiro256pp, derive_state, xoshiro_next};
+use super::seed::{StreamId, Xoshiro256pp, derive_state, xoshiro_next};
+use super::simd::{self, SimdPath, multiversion};
 
 /// Lanes of one vector step of the generator (8 doubles = one AVX-512 register).
-pub const LANES: usize = 8;
+pub const LANES: usize = simd::XOSHIRO_LANES;
 
 // ln2 split: LN2_HI has 32 significant bits, so k·LN2_HI is exact for |k| < 2²¹.
 const LN2_HI: f64 = f64::from_bits(0x3FE6_2E42_FEE0_0000); // 6.93147180369123816490e-01
@@ -223,99 +224,6 @@ impl NormalStream {
     }
 }
 
-/// Instruction-set copy of the generic kernels to run. All give identical bits.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum SimdPath {
-    /// x86-64 with AVX-512 F/DQ/VL/BW (+ AVX2, FMA).
-    Avx512,
-    /// x86-64 with AVX2 and FMA.
-    Avx2,
-    /// Whatever the compilation target gives (on x86-64 without FMA, `mul_add` is a library
-    /// call: correct and slow).
-    Portable,
-}
-
-impl SimdPath {
-    /// Whether this CPU can run the path.
-    pub fn available(self) -> bool {
-        match self {
-            SimdPath::Portable => true,
-            #[cfg(target_arch = "x86_64")]
-            SimdPath::Avx512 => {
-                std::arch::is_x86_feature_detected!("avx512f")
-                    && std::arch::is_x86_feature_detected!("avx512dq")
-                    && std::arch::is_x86_feature_detected!("avx512vl")
-                    && std::arch::is_x86_feature_detected!("avx512bw")
-                    && std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("fma")
-            }
-            #[cfg(target_arch = "x86_64")]
-            SimdPath::Avx2 => {
-                std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("fma")
-            }
-            #[cfg(not(target_arch = "x86_64"))]
-            _ => false,
-        }
-    }
-    /// The fastest available path.
-    pub fn detect() -> Self {
-        [SimdPath::Avx512, SimdPath::Avx2]
-            .into_iter()
-            .find(|p| p.available())
-            .unwrap_or(SimdPath::Portable)
-    }
-    /// Every path this CPU can run (for equivalence tests and benches).
-    pub fn all_available() -> Vec<Self> {
-        [SimdPath::Avx512, SimdPath::Avx2, SimdPath::Portable]
-            .into_iter()
-            .filter(|p| p.available())
-            .collect()
-    }
-    pub fn as_str(self) -> &'static str {
-        match self {
-            SimdPath::Avx512 => "avx512",
-            SimdPath::Avx2 => "avx2",
-            SimdPath::Portable => "portable",
-        }
-    }
-}
-
-/// Defines `$name(path, args…)` that runs the `#[inline(always)]` generic `$body` compiled for
-/// the requested [`SimdPath`]. The copies differ only in the instructions LLVM may use.
-macro_rules! multiversion {
-    ($(#[$m:meta])* $vis:vis fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $(-> $ret:ty)? => $body:path) => {
-        $(#[$m])*
-        #[allow(clippy::too_many_arguments)]
-        $vis fn $name(path: $crate::normal::SimdPath, $($arg: $ty),*) $(-> $ret)? {
-            #[cfg(target_arch = "x86_64")]
-            #[target_feature(enable = "avx512f,avx512dq,avx512vl,avx512bw,avx2,fma,bmi1,bmi2,popcnt")]
-            #[allow(clippy::too_many_arguments)]
-            fn avx512($($arg: $ty),*) $(-> $ret)? { $body($($arg),*) }
-            #[cfg(target_arch = "x86_64")]
-            #[target_feature(enable = "avx2,fma,bmi1,bmi2,popcnt")]
-            #[allow(clippy::too_many_arguments)]
-            fn avx2($($arg: $ty),*) $(-> $ret)? { $body($($arg),*) }
-            match path {
-                #[cfg(target_arch = "x86_64")]
-                $crate::normal::SimdPath::Avx512 => {
-                    assert!(path.available(), "AVX-512 path requested on a CPU without it");
-                    // SAFETY: the CPU supports every feature the copy was compiled for.
-                    unsafe { avx512($($arg),*) }
-                }
-                #[cfg(target_arch = "x86_64")]
-                $crate::normal::SimdPath::Avx2 => {
-                    assert!(path.available(), "AVX2 path requested on a CPU without it");
-                    // SAFETY: as above.
-                    unsafe { avx2($($arg),*) }
-                }
-                _ => $body($($arg),*),
-            }
-        }
-    };
-}
-pub(crate) use multiversion;
-
 /// The normal streams of a group of runs, one per lane, structure of arrays.
 ///
 /// Lane l is run `first_run + l` (lanes past the caller's last run are padding: real streams of
@@ -441,7 +349,7 @@ impl LaneNormals {
     }
 }
 
-type LaneState = [[u64; LANES]; 4];
+type LaneState = simd::XoshiroLanes;
 
 #[inline(always)]
 fn load_state(st: &LaneNormals, g: usize) -> LaneState {
@@ -464,17 +372,15 @@ fn store_state(st: &mut LaneNormals, g: usize, s: &LaneState) {
 /// One xoshiro256++ output per lane.
 #[inline(always)]
 fn raw_lanes(path: SimdPath, s: &mut LaneState) -> [u64; LANES] {
-    #[cfg(target_arch = "x86_64")]
-    if path == SimdPath::Avx2 {
-        // SAFETY: the AVX2 path is only handed out when the CPU has AVX2.
-        return unsafe { raw_lanes_avx2(s) };
+    if path.is_avx2() {
+        return simd::xoshiro_lanes_avx2(path, s);
     }
-    let _ = path;
     raw_lanes_portable(s)
 }
 
 /// The portable lane loop; LLVM vectorizes it with AVX-512 (native 64-bit rotates) but keeps
-/// it scalar for AVX2, hence [`raw_lanes_avx2`], which performs the same integer operations.
+/// it scalar for AVX2, hence [`simd::xoshiro_lanes_avx2`], which performs the same integer
+/// operations.
 #[inline(always)]
 fn raw_lanes_portable(s: &mut LaneState) -> [u64; LANES] {
     let mut out = [0u64; LANES];
@@ -502,38 +408,6 @@ fn pair_lanes(path: SimdPath, s: &mut LaneState) -> ([f64; LANES], [f64; LANES])
         z1[l] = sn;
     }
     (z0, z1)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn raw_lanes_avx2(s: &mut LaneState) -> [u64; LANES] {
-    use std::arch::x86_64::*;
-    let mut out = [0u64; LANES];
-    for h in 0..LANES / 4 {
-        // SAFETY: each state row holds 8 u64 = two unaligned 4-lane loads/stores.
-        unsafe {
-            let ld = |r: &[u64; LANES]| _mm256_loadu_si256(r.as_ptr().add(4 * h).cast());
-            let (mut s0, mut s1, mut s2, mut s3) = (ld(&s[0]), ld(&s[1]), ld(&s[2]), ld(&s[3]));
-            let sum = _mm256_add_epi64(s0, s3);
-            let rot = _mm256_or_si256(_mm256_slli_epi64::<23>(sum), _mm256_srli_epi64::<41>(sum));
-            let res = _mm256_add_epi64(rot, s0);
-            let t = _mm256_slli_epi64::<17>(s1);
-            s2 = _mm256_xor_si256(s2, s0);
-            s3 = _mm256_xor_si256(s3, s1);
-            s1 = _mm256_xor_si256(s1, s2);
-            s0 = _mm256_xor_si256(s0, s3);
-            s2 = _mm256_xor_si256(s2, t);
-            s3 = _mm256_or_si256(_mm256_slli_epi64::<45>(s3), _mm256_srli_epi64::<19>(s3));
-            let st =
-                |r: &mut [u64; LANES], v| _mm256_storeu_si256(r.as_mut_ptr().add(4 * h).cast(), v);
-            st(&mut s[0], s0);
-            st(&mut s[1], s1);
-            st(&mut s[2], s2);
-            st(&mut s[3], s3);
-            _mm256_storeu_si256(out.as_mut_ptr().add(4 * h).cast(), res);
-        }
-    }
-    out
 }
 
 #[inline(always)]
@@ -575,7 +449,7 @@ multiversion!(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::seed::Purpose;
+    use crate::engine::seed::Purpose;
 
     fn ulp_diff(a: f64, b: f64) -> u64 {
         let (ia, ib) = (a.to_bits() as i64, b.to_bits() as i64);

@@ -1,0 +1,241 @@
+//! The mapping between a run and its log, both ways.
+//!
+//! Owns what of a [`Prepared`] run goes into the log's metadata ([`RunConfig`]) and records
+//! (analytic and ensemble moments, checkpoints, the joint stack, the bounded sample, the kept
+//! runs, the acceptance results), and the way back: a scenario made to match a log's effective
+//! run ([`scenario_for_log`]). The byte format is `log`'s; the numbers are the engine's and the
+//! tests'. Nothing is computed here.
+
+use super::{Evidence, Prepared};
+use crate::acceptance::AcceptanceReport;
+use crate::engine::EnsembleResult;
+use crate::error::{Error, InputError};
+use crate::log::{AcceptanceRecord, AcceptanceSummary, LogWriter, MomentsAt, RunConfig, RunLog};
+use crate::scenario::Scenario;
+
+/// How the note of [`scenario_for_log`] begins when it drops the measurement tests.
+pub const MEASUREMENTS_SKIPPED: &str = "measurement tests skipped";
+
+/// A scenario made to match a log's effective run: the same duration (steps·dt) as the log.
+/// Errors when the states or the time step differ (the log cannot be checked against it).
+pub fn scenario_for_log(
+    scenario: &Scenario,
+    log: &RunLog,
+    what: &str,
+) -> Result<Scenario, InputError> {
+    let cfg = &log.config;
+    let names = scenario.model.state_names();
+    if names != cfg.states {
+        return Err(InputError::at(
+            what,
+            format!(
+                "the scenario's states {:?} differ from the log's {:?}",
+                names, cfg.states
+            ),
+        ));
+    }
+    if scenario.grid.dt_ns() != cfg.dt_ns {
+        return Err(InputError::at(
+            what,
+            format!(
+                "the scenario's dt_s = {} differs from the log's {}",
+                scenario.grid.dt_s(),
+                cfg.dt_s
+            ),
+        ));
+    }
+    let mut s = if scenario.grid.steps() as u64 != cfg.steps {
+        scenario.with_duration(cfg.steps as f64 * cfg.dt_s)?
+    } else {
+        scenario.clone()
+    };
+    s.ensemble.runs = cfg.runs;
+    s.ensemble.seed = cfg.seed;
+    // The measurement tests compare the log's y moments with this scenario's H and R: only
+    // meaningful for the same measurement vector. Otherwise the states are still checked.
+    let y_names = s.model.measurement_names();
+    if y_names != cfg.measurements.as_slice()
+        && !(y_names.is_empty() && cfg.measurements.is_empty())
+    {
+        let note = format!(
+            "{MEASUREMENTS_SKIPPED}: the scenario's measurements {:?} differ from the log's {:?}",
+            y_names, cfg.measurements
+        );
+        s.model = s
+            .model
+            .with_parts(|p| {
+                p.h = None;
+                p.r = None;
+                p.measurement_names.clear();
+            })
+            .map_err(|e| InputError::at(what, e.reason))?;
+        s.notes.push(note);
+    }
+    Ok(s)
+}
+
+impl Prepared {
+    /// Writes the analytic moments at the recorded epochs (`/analytic/moments`).
+    pub fn write_analytic(&self, log: &mut LogWriter) -> Result<(), Error> {
+        let mut cov = Vec::new();
+        for k in self.recorded_steps() {
+            let p = &self.analytic.cov[k];
+            cov.clear();
+            cov.extend((0..p.nrows()).flat_map(|i| (0..p.ncols()).map(move |j| p[(i, j)])));
+            log.write_analytic(k as u64, &self.analytic.mean[k], &cov)?;
+        }
+        Ok(())
+    }
+
+    /// The effective run configuration recorded in the log (`truthsim.run_config`).
+    pub fn run_config(&self, checkpoints: &[usize], joint: &[usize]) -> RunConfig {
+        let p = self;
+        let s = &p.scenario;
+        let m = &s.model;
+        let mut extra = std::collections::BTreeMap::new();
+        extra.insert("scenario_origin".to_string(), s.source.origin.clone());
+        if let Some(mu) = &s.mutation {
+            extra.insert("mutation".to_string(), mu.description.clone());
+        }
+        extra.insert(
+            "joint_test_steps".to_string(),
+            serde_json::to_string(joint).unwrap_or_default(),
+        );
+        extra.insert(
+            "alpha".to_string(),
+            serde_json::to_string(&s.acceptance.alpha).unwrap_or_default(),
+        );
+        RunConfig {
+            scenario: s.name.clone(),
+            seed: s.ensemble.seed,
+            runs: s.ensemble.runs,
+            dt_s: s.grid.dt_s(),
+            dt_ns: s.grid.dt_ns(),
+            steps: s.grid.steps() as u64,
+            states: m.state_names(),
+            units: m.states().iter().map(|st| st.unit.clone()).collect(),
+            measurements: m.measurement_names().to_vec(),
+            measurement_every: if m.h().is_some() {
+                s.measurement_every as u64
+            } else {
+                0
+            },
+            qd_method: p.simulated_description(),
+            rng: crate::engine::seed::RNG_DESCRIPTION.to_string(),
+            record_every: s.record_every as u64,
+            checkpoints: checkpoints.iter().map(|&k| k as u64).collect(),
+            // The log carries the moments stacked over every checkpoint; the joint-in-time test
+            // uses the subset `joint_test_steps` of them.
+            // (none when there are fewer than two checkpoints: a run of one step).
+            joint_checkpoints: if checkpoints.len() >= 2 {
+                vec![checkpoints.iter().map(|&k| k as u64).collect()]
+            } else {
+                Vec::new()
+            },
+            keep_runs: s.ensemble.keep_runs as u64,
+            sample_runs: (s.ensemble.runs as usize).min(crate::engine::DEFAULT_SAMPLE_CAP) as u64,
+            extra,
+            ..RunConfig::default()
+        }
+    }
+}
+
+/// Writes the engine's output to the log: ensemble and measurement moments, checkpoints, the
+/// joint stack, the bounded sample, and the kept runs at the record cadence (plus every
+/// measurement epoch).
+pub fn write_ensemble(
+    log: &mut LogWriter,
+    r: &EnsembleResult,
+    record_every: usize,
+) -> Result<(), Error> {
+    let record_every = record_every.max(1);
+    let last = r.epochs.last().map_or(0, |e| e.step);
+    let epochs: Vec<MomentsAt<'_>> = r
+        .epochs
+        .iter()
+        .map(|e| MomentsAt {
+            step: e.step as u64,
+            runs: e.runs,
+            mean: &e.mean,
+            cov: &e.cov,
+        })
+        .collect();
+    log.write_ensemble_all(&epochs)?;
+    for e in &r.measurement_epochs {
+        log.write_measurement_moments(e.step as u64, e.runs, &e.mean, &e.cov)?;
+    }
+    let ev_n = r.epochs.first().map_or(0, |e| e.mean.len());
+    for &k in &r.checkpoint_steps {
+        if let Some(e) = r.epochs.iter().find(|e| e.step == k) {
+            log.write_checkpoint(k as u64, e.runs, &e.mean, &e.cov)?;
+        }
+    }
+    if r.joint.runs >= 2 && r.joint.steps.len() >= 2 {
+        let steps: Vec<u64> = r.joint.steps.iter().map(|&k| k as u64).collect();
+        log.write_joint(&steps, r.joint.runs, &r.joint.mean, &r.joint.cov)?;
+    }
+    if ev_n > 0 {
+        for s in &Evidence::from_result(r).samples {
+            if !s.states.is_empty() {
+                log.write_samples(s.step as u64, 0, &s.states)?;
+            }
+        }
+    }
+    for kept in &r.kept {
+        let n = ev_n.max(1);
+        let mut y_iter = kept.y.iter().peekable();
+        for (k, x) in kept.x.chunks(n).enumerate() {
+            let y = match y_iter.peek() {
+                Some((ks, y)) if *ks == k => {
+                    let y = y.as_slice();
+                    y_iter.next();
+                    Some(y)
+                }
+                _ => None,
+            };
+            // Kept runs follow the moment topics' cadence, plus every measurement epoch.
+            if k % record_every == 0 || k == last || y.is_some() {
+                log.write_run_state(kept.run, k as u64, x, y)?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The acceptance results as log records.
+pub fn records(report: &AcceptanceReport) -> Vec<AcceptanceRecord> {
+    report
+        .tests
+        .iter()
+        .map(|t| AcceptanceRecord {
+            test: t.test.clone(),
+            state: t.state,
+            step: t.step as u64,
+            statistic: t.statistic,
+            dof: t.dof,
+            p_value: t.p_value,
+            p_adjusted: t.p_adjusted,
+            passed: t.passed,
+        })
+        .collect()
+}
+
+/// Writes `/acceptance/results` and `truthsim.acceptance`.
+pub fn write_acceptance(log: &mut LogWriter, report: &AcceptanceReport) -> Result<(), Error> {
+    let recs = records(report);
+    let mut extra = std::collections::BTreeMap::new();
+    extra.insert("multiple_testing".to_string(), "holm".to_string());
+    extra.insert(
+        "structural_failures".to_string(),
+        report.structural_failures().count().to_string(),
+    );
+    let summary = AcceptanceSummary {
+        verdict: report.verdict.as_str().to_string(),
+        alpha: report.alpha,
+        tests: recs.len() as u64,
+        rejected: recs.iter().filter(|r| !r.passed).count() as u64,
+        extra,
+    };
+    log.write_acceptance(&recs, &summary)?;
+    Ok(())
+}
