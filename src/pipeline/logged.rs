@@ -64,8 +64,11 @@ impl Prepared {
                 (!result.interrupted).then(|| {
                     let ev = Evidence::from_result(&result);
                     let input = self.acceptance_input(&ev, design);
-                    let report =
-                        crate::acceptance::evaluate(&input, self.scenario.acceptance.alpha);
+                    let report = crate::acceptance::try_evaluate_with(
+                        &input,
+                        self.scenario.acceptance.alpha,
+                        &crate::acceptance::AcceptanceConfig::default(),
+                    );
                     timing::mark("acceptance evaluated");
                     report
                 })
