@@ -75,6 +75,7 @@ impl Prepared {
             },
         );
         written?;
+        let report = report.transpose()?;
         if let Some(report) = &report {
             write_acceptance(log, report)?;
         }
