@@ -10,7 +10,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bin=${1:-target/release/truthsim}
-cargo build --release --quiet --example log_messages
+cargo build --release --quiet --example log_messages 2>/dev/null || cargo build --release --example log_messages
 dump=target/release/examples/log_messages
 tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT

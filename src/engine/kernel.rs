@@ -46,7 +46,7 @@ use super::normal::{LANES, LaneNormals};
 use super::seed::{Purpose, StreamId};
 use super::simd::{SimdPath, multiversion};
 use super::stats::{SUM_LANES, block_moments};
-use crate::discrete::{DiscreteModel, Step};
+use crate::discrete::{Segment, StepRef};
 use crate::linalg::cholesky_semidefinite;
 use crate::model::LinearModel;
 
@@ -171,44 +171,119 @@ impl Factor {
     }
 }
 
-/// Φ_k and L_k of one step in kernel form (Γ_k u_k is read from the model as it is).
+/// Φ_k and L_k of one step in kernel form (Γ_k u_k is read as it is).
 #[derive(Debug, Clone, Default)]
-pub(crate) struct PackedStep {
+pub struct PackedStep {
     phi: SparseRows,
     factor: Factor,
 }
 
 impl PackedStep {
-    /// Step `step` in kernel form.
-    pub(crate) fn of(step: &Step) -> Self {
+    /// Step `step` of an n-state model in kernel form.
+    pub fn of(step: StepRef<'_>, n: usize) -> Self {
         let mut p = PackedStep::default();
-        p.fill_from(step);
+        p.phi.fill_from(n, n, |i, j| step.phi[i * n + j], None);
+        p.factor.fill_from(n, |i, j| step.factor[i * n + j]);
         p
     }
 
-    fn fill_from(&mut self, step: &Step) {
-        let n = step.phi.nrows();
-        self.phi.fill_from(n, n, |i, j| step.phi[(i, j)], None);
-        self.factor.fill_from(n, |i, j| step.factor[(i, j)]);
+    fn bytes(&self) -> usize {
+        let rows = |r: &SparseRows| 8 * (r.off.len() + r.col.len() + r.val.len() + r.dense.len());
+        rows(&self.phi) + rows(&self.factor.rows) + 8 * self.factor.map.len()
     }
 }
 
-/// Marker for "not recorded" in the slot tables.
-pub(crate) const NO_SLOT: u32 = u32::MAX;
-
-/// What to record at which epoch, for a whole ensemble.
+/// Which epochs an ensemble records, as a rule (no per-step table, so a run of any length costs
+/// the same): every `every`-th epoch, the last one, the checkpoints; measurement moments at the
+/// recorded epochs that are measurement epochs (k ≡ 0 mod `meas_every`).
 #[derive(Debug, Clone)]
 pub(crate) struct Recording {
-    /// Per epoch 0..=K: index into the recorded epochs, or NO_SLOT.
-    pub epoch_slot: Vec<u32>,
-    /// Per epoch: index of the checkpoint, or NO_SLOT.
-    pub checkpoint_slot: Vec<u32>,
-    /// Per epoch: index into the recorded measurement epochs, or NO_SLOT.
-    pub meas_slot: Vec<u32>,
-    pub epochs: Vec<usize>,
+    /// The last epoch K.
+    pub steps: usize,
+    /// Moments every this many epochs (≥ 1).
+    pub every: usize,
+    /// The acceptance checkpoints (sorted, unique, ≤ K).
     pub checkpoints: Vec<usize>,
-    pub meas_epochs: Vec<usize>,
+    /// Measurements every this many epochs (≥ 1), k = 0 included.
     pub meas_every: usize,
+    /// Whether the model has a measurement model.
+    pub has_h: bool,
+}
+
+impl Recording {
+    /// Whether epoch k is recorded.
+    pub(crate) fn is_epoch(&self, k: usize) -> bool {
+        k.is_multiple_of(self.every)
+            || k == self.steps
+            || self.checkpoints.binary_search(&k).is_ok()
+    }
+
+    /// Whether epoch k carries recorded measurement moments.
+    pub(crate) fn is_meas_epoch(&self, k: usize) -> bool {
+        self.has_h && k.is_multiple_of(self.meas_every) && self.is_epoch(k)
+    }
+
+    /// The recorded epochs among `ks`, in order.
+    pub(crate) fn epochs(&self, ks: std::ops::RangeInclusive<usize>) -> Vec<usize> {
+        ks.filter(|&k| self.is_epoch(k)).collect()
+    }
+
+    /// The recorded measurement epochs among `ks`, in order.
+    pub(crate) fn meas_epochs(&self, ks: std::ops::RangeInclusive<usize>) -> Vec<usize> {
+        ks.filter(|&k| self.is_meas_epoch(k)).collect()
+    }
+}
+
+/// The epochs one segment observes: epoch 0 in the first segment, then the epoch after each of
+/// its steps; with the slot of each in the segment's outputs.
+#[derive(Debug, Clone)]
+pub(crate) struct SegmentRecording {
+    /// The first epoch observed (0 for the first segment, else k0 + 1).
+    first: usize,
+    /// Per observed epoch: index among the segment's recorded epochs, or NO_SLOT.
+    epoch_slot: Vec<u32>,
+    /// Per observed epoch: index among the segment's recorded measurement epochs, or NO_SLOT.
+    meas_slot: Vec<u32>,
+    /// Per observed epoch: index of the checkpoint, or NO_SLOT.
+    checkpoint_slot: Vec<u32>,
+    /// The recorded epochs and measurement epochs of the segment, in order.
+    pub epochs: Vec<usize>,
+    pub meas_epochs: Vec<usize>,
+}
+
+/// Marker for "not recorded" in the slot tables.
+const NO_SLOT: u32 = u32::MAX;
+
+impl SegmentRecording {
+    /// What the steps k0 … k1 − 1 observe under `rec`.
+    pub(crate) fn new(rec: &Recording, k0: usize, k1: usize) -> Self {
+        let first = if k0 == 0 { 0 } else { k0 + 1 };
+        let span = first..=k1;
+        let epochs = rec.epochs(span.clone());
+        let meas_epochs = rec.meas_epochs(span.clone());
+        let len = (k1 + 1).saturating_sub(first);
+        let slots = |list: &[usize]| {
+            let mut v = vec![NO_SLOT; len];
+            for (i, &k) in list.iter().enumerate() {
+                v[k - first] = i as u32;
+            }
+            v
+        };
+        let mut checkpoint_slot = vec![NO_SLOT; len];
+        for (c, &k) in rec.checkpoints.iter().enumerate() {
+            if span.contains(&k) {
+                checkpoint_slot[k - first] = c as u32;
+            }
+        }
+        SegmentRecording {
+            first,
+            epoch_slot: slots(&epochs),
+            meas_slot: slots(&meas_epochs),
+            checkpoint_slot,
+            epochs,
+            meas_epochs,
+        }
+    }
 }
 
 /// The measurement model in kernel form.
@@ -219,48 +294,29 @@ pub(crate) struct MeasPlan {
     m: usize,
 }
 
-/// Everything a block needs, built once per ensemble (read-only, shared by all threads).
-#[derive(Debug)]
-pub(crate) struct SimPlan<'a> {
-    dm: &'a DiscreteModel,
+/// What every block of an ensemble shares from the model (read-only).
+#[derive(Debug, Clone)]
+pub(crate) struct ModelPlan {
     pub n: usize,
-    pub steps: usize,
-    lti: Option<PackedStep>,
-    /// Time-varying models: every step packed once, shared by all blocks (empty when LTI).
-    varying: Vec<PackedStep>,
     x0_mean: Vec<f64>,
     p0: Factor,
     pub meas: Option<MeasPlan>,
-    pub rec: Recording,
     pub seed: u64,
     /// Process-noise draws turned uniform (a must-fail mutant), see [`NoiseDistribution`].
     uniform_process: bool,
+    /// Measurements every this many epochs.
+    meas_every: usize,
 }
 
-impl<'a> SimPlan<'a> {
-    /// The plan of an ensemble. A time-varying model's steps come packed in `varying` (one
-    /// [`PackedStep::of`] per step, in step order; the runner packs them on its pool); an LTI
-    /// model's single step is packed here and `varying` must be empty.
+impl ModelPlan {
+    /// The plan of `model`'s initial state and measurements under `seed`.
     pub(crate) fn new(
-        dm: &'a DiscreteModel,
         model: &LinearModel,
-        rec: Recording,
         seed: u64,
         distribution: NoiseDistribution,
-        varying: Vec<PackedStep>,
+        meas_every: usize,
     ) -> Self {
-        let n = dm.n();
-        assert_eq!(
-            n,
-            model.n(),
-            "discrete model and linear model have different state counts"
-        );
-        let lti = dm.is_constant().then(|| PackedStep::of(dm.step(0)));
-        assert_eq!(
-            varying.len(),
-            if lti.is_some() { 0 } else { dm.n_steps() },
-            "a time-varying plan needs every step packed, an LTI plan none"
-        );
+        let n = model.n();
         let meas = match (model.h(), model.r()) {
             (Some(h), Some(r)) => {
                 assert_eq!(h.ncols(), n);
@@ -274,24 +330,94 @@ impl<'a> SimPlan<'a> {
             }
             _ => None,
         };
-        SimPlan {
-            dm,
+        ModelPlan {
             n,
-            steps: dm.n_steps(),
-            lti,
-            varying,
             x0_mean: model.x0_mean().to_vec(),
             p0: Factor::of(&cholesky_semidefinite(model.p0())),
             meas,
-            rec,
             seed,
             uniform_process: distribution == NoiseDistribution::Uniform,
+            meas_every,
         }
     }
 
     /// Measurement dimension m (0 without a measurement model).
     pub(crate) fn m(&self) -> usize {
         self.meas.as_ref().map_or(0, |p| p.m)
+    }
+}
+
+/// The steps k0 … k1 − 1 in kernel form: Φ_k and L_k packed, Γ_k u_k as it is.
+#[derive(Debug, Clone)]
+pub struct PackedSegment {
+    k0: usize,
+    k1: usize,
+    n: usize,
+    lti: Option<std::sync::Arc<PackedStep>>,
+    steps: Vec<PackedStep>,
+    input: Option<Vec<f64>>,
+}
+
+impl PackedSegment {
+    /// `seg` in kernel form; an LTI segment reuses `lti` (the one step, packed once) when given.
+    pub fn of(seg: &Segment, lti: Option<&std::sync::Arc<PackedStep>>) -> PackedSegment {
+        let n = seg.n();
+        let (lti, steps) = if seg.is_constant() {
+            let packed = match lti {
+                Some(p) => p.clone(),
+                None => std::sync::Arc::new(PackedStep::of(
+                    seg.lti_step().expect("an LTI segment has its step"),
+                    n,
+                )),
+            };
+            (Some(packed), Vec::new())
+        } else {
+            (
+                None,
+                (seg.k0()..seg.k1())
+                    .map(|k| PackedStep::of(seg.step(k), n))
+                    .collect(),
+            )
+        };
+        let input = seg.inputs().map(<[f64]>::to_vec);
+        PackedSegment {
+            k0: seg.k0(),
+            k1: seg.k1(),
+            n,
+            lti,
+            steps,
+            input,
+        }
+    }
+
+    /// The first step.
+    pub fn k0(&self) -> usize {
+        self.k0
+    }
+    /// One past the last step.
+    pub fn k1(&self) -> usize {
+        self.k1
+    }
+    /// Bytes the packed steps take.
+    pub fn bytes(&self) -> usize {
+        self.steps.iter().map(PackedStep::bytes).sum::<usize>()
+            + 8 * self.input.as_ref().map_or(0, Vec::len)
+    }
+
+    #[inline(always)]
+    fn step(&self, k: usize) -> &PackedStep {
+        match &self.lti {
+            Some(p) => p,
+            None => &self.steps[k - self.k0],
+        }
+    }
+
+    #[inline(always)]
+    fn input(&self, k: usize) -> Option<&[f64]> {
+        let n = self.n;
+        self.input
+            .as_ref()
+            .map(|g| &g[(k - self.k0) * n..(k - self.k0 + 1) * n])
     }
 }
 
@@ -308,70 +434,441 @@ pub(crate) struct BlockRequest {
     pub stats: bool,
 }
 
-/// What one block hands back.
-#[derive(Debug, Clone)]
-pub(crate) struct BlockOut {
+/// A kept run's state at one epoch: lane, step, x (n) and y (m) at measurement epochs.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct KeptState {
+    pub lane: usize,
+    pub step: usize,
+    pub x: Vec<f64>,
+    pub y: Option<Vec<f64>>,
+}
+
+/// What one block hands back for one segment: its moments at the segment's recorded epochs and
+/// the kept runs' states.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct SegmentOut {
     pub runs: usize,
     /// Recorded epochs × n means, and × n(n+1)/2 packed scatters.
     pub epoch_mean: Vec<f64>,
     pub epoch_m2: Vec<f64>,
     pub meas_mean: Vec<f64>,
     pub meas_m2: Vec<f64>,
+    /// Kept lanes' states, lane-major then in step order.
+    pub kept: Vec<KeptState>,
+}
+
+impl SegmentOut {
+    fn sized(&mut self, runs: usize, rec: &SegmentRecording, n: usize, m: usize, stats: bool) {
+        let zeroed = |v: &mut Vec<f64>, len: usize| {
+            v.clear();
+            v.resize(len, 0.0);
+        };
+        let (ne, nm) = if stats {
+            (rec.epochs.len(), rec.meas_epochs.len())
+        } else {
+            (0, 0)
+        };
+        self.runs = runs;
+        zeroed(&mut self.epoch_mean, ne * n);
+        zeroed(&mut self.epoch_m2, ne * n * (n + 1) / 2);
+        zeroed(&mut self.meas_mean, nm * m);
+        zeroed(&mut self.meas_m2, nm * m * (m + 1) / 2);
+        self.kept.clear();
+    }
+
+    /// Bytes of a segment output with `epochs` recorded epochs (the runner sizes its window
+    /// with it).
+    pub(crate) fn bytes_for(epochs: usize, n: usize, m: usize) -> usize {
+        8 * epochs * (n + n * (n + 1) / 2 + m + m * (m + 1) / 2)
+    }
+}
+
+/// What a finished block hands back: the moments of its stacked checkpoint states and the
+/// sampled lanes' states at the checkpoints.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct BlockFinal {
+    pub runs: usize,
     pub joint_mean: Vec<f64>,
     pub joint_m2: Vec<f64>,
     /// `[lane][checkpoint][state]` for lanes 0..sample.
     pub sample: Vec<f64>,
-    pub kept: Vec<KeptRun>,
 }
 
-impl BlockOut {
-    /// A zeroed result of the given sizes, reusing `reuse`'s buffers when given.
-    fn sized(
-        reuse: Option<BlockOut>,
-        runs: usize,
-        epoch_mean: usize,
-        epoch_m2: usize,
-        meas_mean: usize,
-        meas_m2: usize,
-    ) -> BlockOut {
-        let zeroed = |mut v: Vec<f64>, len: usize| {
-            v.clear();
-            v.resize(len, 0.0);
-            v
-        };
-        let b = reuse.unwrap_or(BlockOut {
+/// The state a block carries from one segment to the next: its runs' states, its generators
+/// and the states at the checkpoints passed so far.
+#[derive(Debug, Clone)]
+pub(crate) struct BlockState {
+    req: BlockRequest,
+    stride: usize,
+    mask: Vec<f64>,
+    /// The epoch `x` is at.
+    k: usize,
+    x: Vec<f64>,
+    /// Checkpoint c's states in rows c·n … (c + 1)·n − 1 (empty without statistics).
+    ck: Vec<f64>,
+    proc: LaneNormals,
+    meas: Option<LaneNormals>,
+    /// Whether epoch 0 has been observed.
+    started: bool,
+}
+
+impl BlockState {
+    /// Bytes the state holds (the runner sizes its waves with it).
+    pub(crate) fn bytes(plan: &ModelPlan, checkpoints: usize, runs: usize) -> usize {
+        let stride = runs.div_ceil(BLOCK_QUANTUM) * BLOCK_QUANTUM;
+        let streams = if plan.meas.is_some() { 2 } else { 1 };
+        8 * stride * (1 + plan.n + checkpoints * plan.n + streams * 5)
+    }
+}
+
+/// Buffers a block needs only while it advances (one set per task).
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Scratch {
+    xn: Vec<f64>,
+    dev: Vec<f64>,
+    y: Vec<f64>,
+    v: Vec<f64>,
+    z: Vec<f64>,
+    offsets: Vec<usize>,
+}
+
+/// Steps served per generator request for n states (each step draws at most n normals).
+fn batch_steps(n: usize) -> usize {
+    (BATCH_NORMALS / n.max(1)).clamp(1, BATCH_STEPS)
+}
+
+/// The block's draws and state at epoch 0: x_0 = μ0 + L0 z from the InitialState stream.
+#[inline(always)]
+fn start_block_generic(
+    path: SimdPath,
+    plan: &ModelPlan,
+    req: BlockRequest,
+    checkpoints: usize,
+) -> BlockState {
+    let n = plan.n;
+    let runs = req.runs;
+    assert!(runs >= 1 && req.keep <= runs && req.sample <= runs);
+    let streams = |purpose| {
+        LaneNormals::new(
+            plan.seed,
+            req.first_run,
             runs,
-            epoch_mean: Vec::new(),
-            epoch_m2: Vec::new(),
-            meas_mean: Vec::new(),
-            meas_m2: Vec::new(),
-            joint_mean: Vec::new(),
-            joint_m2: Vec::new(),
-            sample: Vec::new(),
-            kept: Vec::new(),
-        });
-        BlockOut {
-            runs,
-            epoch_mean: zeroed(b.epoch_mean, epoch_mean),
-            epoch_m2: zeroed(b.epoch_m2, epoch_m2),
-            meas_mean: zeroed(b.meas_mean, meas_mean),
-            meas_m2: zeroed(b.meas_m2, meas_m2),
-            joint_mean: zeroed(b.joint_mean, 0),
-            joint_m2: zeroed(b.joint_m2, 0),
-            sample: zeroed(b.sample, 0),
-            kept: Vec::new(),
+            BLOCK_QUANTUM,
+            StreamId::of(purpose),
+        )
+    };
+    let mut init = streams(Purpose::InitialState);
+    let stride = init.stride();
+    let mut x = vec![0.0; n * stride];
+    let mut z = vec![0.0; plan.p0.dim.max(1) * stride];
+    init.fill_inline(path, plan.p0.dim, &mut z);
+    let empty = SparseRows::empty(n);
+    affine(
+        &mut x,
+        n,
+        stride,
+        &plan.p0.rows,
+        &z,
+        &empty,
+        &z,
+        Some(&plan.x0_mean),
+    );
+    BlockState {
+        req,
+        stride,
+        mask: (0..stride)
+            .map(|l| if l < runs { 1.0 } else { 0.0 })
+            .collect(),
+        k: 0,
+        x,
+        ck: vec![
+            0.0;
+            if req.stats {
+                checkpoints * n * stride
+            } else {
+                0
+            }
+        ],
+        proc: streams(Purpose::ProcessNoise),
+        meas: plan
+            .meas
+            .as_ref()
+            .map(|_| streams(Purpose::MeasurementNoise)),
+        started: false,
+    }
+}
+
+/// Records epoch k of the block's current state into `out` (slots of `rec`).
+#[inline(always)]
+fn observe(
+    path: SimdPath,
+    plan: &ModelPlan,
+    rec: &SegmentRecording,
+    st: &mut BlockState,
+    sc: &mut Scratch,
+    out: &mut SegmentOut,
+    k: usize,
+) {
+    let (n, m, stride, runs) = (plan.n, plan.m(), st.stride, st.req.runs);
+    let (np, mp) = (n * (n + 1) / 2, m * (m + 1) / 2);
+    let i = k - rec.first;
+    if st.req.stats {
+        let s = rec.epoch_slot[i];
+        if s != NO_SLOT {
+            let s = s as usize;
+            block_moments(
+                &st.x,
+                n,
+                stride,
+                &st.mask,
+                runs,
+                &mut out.epoch_mean[s * n..(s + 1) * n],
+                &mut out.epoch_m2[s * np..(s + 1) * np],
+                &mut sc.dev,
+                path,
+            );
+        }
+        let c = rec.checkpoint_slot[i];
+        if c != NO_SLOT {
+            let c = c as usize;
+            st.ck[c * n * stride..(c + 1) * n * stride].copy_from_slice(&st.x);
         }
     }
-
-    /// Bytes a block's statistics take (the runner sizes its window with it).
-    pub(crate) fn stats_bytes(plan: &SimPlan) -> usize {
-        let (n, m) = (plan.n, plan.m());
-        let cn = plan.rec.checkpoints.len() * n;
-        8 * (plan.rec.epochs.len() * (n + n * (n + 1) / 2)
-            + plan.rec.meas_epochs.len() * (m + m * (m + 1) / 2)
-            + cn
-            + cn * (cn + 1) / 2)
+    let keep = st.req.keep;
+    let first_kept = out.kept.len();
+    for l in 0..keep {
+        out.kept.push(KeptState {
+            lane: l,
+            step: k,
+            x: (0..n).map(|r| st.x[r * stride + l]).collect(),
+            y: None,
+        });
     }
+    if let (Some(mp_plan), Some(mr)) = (plan.meas.as_ref(), st.meas.as_mut())
+        && k.is_multiple_of(plan.meas_every)
+    {
+        let slot = if st.req.stats {
+            rec.meas_slot[i]
+        } else {
+            NO_SLOT
+        };
+        if keep > 0 || slot != NO_SLOT {
+            mr.fill_inline(path, mp_plan.r.dim, &mut sc.v);
+            affine(
+                &mut sc.y,
+                m,
+                stride,
+                &mp_plan.h,
+                &st.x,
+                &mp_plan.r.rows,
+                &sc.v,
+                None,
+            );
+            if slot != NO_SLOT {
+                let s = slot as usize;
+                block_moments(
+                    &sc.y,
+                    m,
+                    stride,
+                    &st.mask,
+                    runs,
+                    &mut out.meas_mean[s * m..(s + 1) * m],
+                    &mut out.meas_m2[s * mp..(s + 1) * mp],
+                    &mut sc.dev,
+                    path,
+                );
+            }
+            for (l, ks) in out.kept[first_kept..].iter_mut().enumerate() {
+                ks.y = Some((0..m).map(|r| sc.y[r * stride + l]).collect());
+            }
+        } else {
+            mr.skip_inline(path, mp_plan.r.dim);
+        }
+    }
+}
+
+/// Advances the block through the steps of `seg` (from its epoch to `seg.k1()`), recording into
+/// `out`; false when `stop` was raised first (the state is then unusable).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn advance_block_generic(
+    path: SimdPath,
+    plan: &ModelPlan,
+    seg: &PackedSegment,
+    rec: &SegmentRecording,
+    st: &mut BlockState,
+    sc: &mut Scratch,
+    out: &mut SegmentOut,
+    stop: Option<&AtomicBool>,
+) -> bool {
+    let n = plan.n;
+    let m = plan.m();
+    let stride = st.stride;
+    let n_ck = if st.req.stats {
+        st.ck.len() / (n * stride).max(1)
+    } else {
+        0
+    };
+    let dev_rows = if st.req.stats {
+        n.max(m).max(n_ck * n)
+    } else {
+        0
+    };
+    let batch = batch_steps(n);
+    // Exact lengths: `xn` is swapped with the state, and the last block may be narrower.
+    let fit = |v: &mut Vec<f64>, len: usize| v.resize(len, 0.0);
+    fit(&mut sc.xn, n * stride);
+    fit(&mut sc.dev, dev_rows * stride);
+    fit(&mut sc.y, m * stride);
+    fit(&mut sc.v, m * stride);
+    fit(&mut sc.z, batch * n.max(1) * stride);
+    sc.offsets.resize(batch, 0);
+    out.sized(st.req.runs, rec, n, m, st.req.stats);
+    if !st.started {
+        debug_assert_eq!((st.k, rec.first), (0, 0));
+        observe(path, plan, rec, st, sc, out, 0);
+        st.started = true;
+    }
+    assert_eq!(
+        st.k, seg.k0,
+        "the block is at epoch {} but the segment starts at {}",
+        st.k, seg.k0
+    );
+    let k_end = seg.k1;
+    let mut k = st.k;
+    let mut next_poll = k;
+    while k < k_end {
+        if k >= next_poll {
+            if let Some(flag) = stop
+                && flag.load(Ordering::Relaxed)
+            {
+                return false;
+            }
+            next_poll = k + STOP_POLL_STEPS;
+        }
+        let count = batch.min(k_end - k);
+        let mut total = 0;
+        for s in 0..count {
+            sc.offsets[s] = total;
+            total += seg.step(k + s).factor.dim;
+        }
+        st.proc.fill_inline(path, total, &mut sc.z);
+        if plan.uniform_process {
+            // Probability integral transform of each normal: exactly uniform, unit variance.
+            for v in &mut sc.z[..total * stride] {
+                *v = SQRT_3 * erf(*v * std::f64::consts::FRAC_1_SQRT_2);
+            }
+        }
+        for s in 0..count {
+            let step = seg.step(k);
+            let zs = &sc.z[sc.offsets[s] * stride..];
+            affine(
+                &mut sc.xn,
+                n,
+                stride,
+                &step.phi,
+                &st.x,
+                &step.factor.rows,
+                zs,
+                seg.input(k),
+            );
+            std::mem::swap(&mut st.x, &mut sc.xn);
+            k += 1;
+            st.k = k;
+            observe(path, plan, rec, st, sc, out, k);
+        }
+    }
+    true
+}
+
+/// The block's joint moments over its first `reached` checkpoints and its sampled lanes.
+#[inline(always)]
+fn finish_block_generic(
+    path: SimdPath,
+    plan: &ModelPlan,
+    st: &BlockState,
+    reached: usize,
+    out: &mut BlockFinal,
+) {
+    let n = plan.n;
+    let stride = st.stride;
+    let cn = reached * n;
+    out.runs = st.req.runs;
+    out.joint_mean.clear();
+    out.joint_m2.clear();
+    out.sample.clear();
+    if !st.req.stats || cn == 0 {
+        return;
+    }
+    out.joint_mean.resize(cn, 0.0);
+    out.joint_m2.resize(cn * (cn + 1) / 2, 0.0);
+    let mut dev = vec![0.0; cn * stride];
+    block_moments(
+        &st.ck[..cn * stride],
+        cn,
+        stride,
+        &st.mask,
+        st.req.runs,
+        &mut out.joint_mean,
+        &mut out.joint_m2,
+        &mut dev,
+        path,
+    );
+    out.sample.reserve(st.req.sample * cn);
+    for l in 0..st.req.sample {
+        for r in 0..cn {
+            out.sample.push(st.ck[r * stride + l]);
+        }
+    }
+}
+
+multiversion!(
+    /// [`start_block_generic`] compiled for `path`.
+    fn start_block_on(path_again: SimdPath, plan: &ModelPlan, req: BlockRequest, checkpoints: usize) -> BlockState => start_block_generic
+);
+multiversion!(
+    /// [`advance_block_generic`] compiled for `path`.
+    fn advance_block_on(path_again: SimdPath, plan: &ModelPlan, seg: &PackedSegment, rec: &SegmentRecording, st: &mut BlockState, sc: &mut Scratch, out: &mut SegmentOut, stop: Option<&AtomicBool>) -> bool => advance_block_generic
+);
+multiversion!(
+    /// [`finish_block_generic`] compiled for `path`.
+    fn finish_block_on(path_again: SimdPath, plan: &ModelPlan, st: &BlockState, reached: usize, out: &mut BlockFinal) => finish_block_generic
+);
+
+/// A block at epoch 0 (its initial states drawn; nothing observed yet).
+pub(crate) fn start_block(
+    path: SimdPath,
+    plan: &ModelPlan,
+    req: BlockRequest,
+    checkpoints: usize,
+) -> BlockState {
+    start_block_on(path, path, plan, req, checkpoints)
+}
+
+/// Advances `st` through `seg`, observing into `out`; false when `stop` was raised first.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn advance_block(
+    path: SimdPath,
+    plan: &ModelPlan,
+    seg: &PackedSegment,
+    rec: &SegmentRecording,
+    st: &mut BlockState,
+    sc: &mut Scratch,
+    out: &mut SegmentOut,
+    stop: Option<&AtomicBool>,
+) -> bool {
+    advance_block_on(path, path, plan, seg, rec, st, sc, out, stop)
+}
+
+/// The joint moments and sample of a block that passed its first `reached` checkpoints.
+pub(crate) fn finish_block(
+    path: SimdPath,
+    plan: &ModelPlan,
+    st: &BlockState,
+    reached: usize,
+    out: &mut BlockFinal,
+) {
+    finish_block_on(path, path, plan, st, reached, out)
 }
 
 /// `out_i = c_i + Σ_j a_ij xa_j + Σ_j b_ij xb_j` for every lane, rows × stride, in the fixed
@@ -527,278 +1024,6 @@ const STOP_POLL_STEPS: usize = 256;
 const BATCH_NORMALS: usize = 64;
 /// Most steps served by one request.
 const BATCH_STEPS: usize = 16;
-
-/// The buffers of one block and what it has recorded so far.
-struct Work<'p, 'a> {
-    plan: &'p SimPlan<'a>,
-    req: BlockRequest,
-    path: SimdPath,
-    stride: usize,
-    mask: Vec<f64>,
-    x: Vec<f64>,
-    dev: Vec<f64>,
-    y: Vec<f64>,
-    v: Vec<f64>,
-    ck: Vec<f64>,
-    meas_rng: Option<LaneNormals>,
-    out: BlockOut,
-}
-
-impl Work<'_, '_> {
-    /// Records epoch k of the current state `x`.
-    #[inline(always)]
-    fn observe(&mut self, k: usize) {
-        let plan = self.plan;
-        let rec = &plan.rec;
-        let (n, m, stride, runs) = (plan.n, plan.m(), self.stride, self.req.runs);
-        let (np, mp) = (n * (n + 1) / 2, m * (m + 1) / 2);
-        if self.req.stats {
-            let s = rec.epoch_slot[k];
-            if s != NO_SLOT {
-                let s = s as usize;
-                block_moments(
-                    &self.x,
-                    n,
-                    stride,
-                    &self.mask,
-                    runs,
-                    &mut self.out.epoch_mean[s * n..(s + 1) * n],
-                    &mut self.out.epoch_m2[s * np..(s + 1) * np],
-                    &mut self.dev,
-                    self.path,
-                );
-            }
-            let c = rec.checkpoint_slot[k];
-            if c != NO_SLOT {
-                let c = c as usize;
-                self.ck[c * n * stride..(c + 1) * n * stride].copy_from_slice(&self.x);
-            }
-        }
-        for (l, kr) in self.out.kept.iter_mut().enumerate() {
-            for i in 0..n {
-                kr.x[k * n + i] = self.x[i * stride + l];
-            }
-        }
-        if let (Some(mp_plan), Some(mr)) = (plan.meas.as_ref(), self.meas_rng.as_mut())
-            && k.is_multiple_of(rec.meas_every)
-        {
-            let slot = if self.req.stats {
-                rec.meas_slot[k]
-            } else {
-                NO_SLOT
-            };
-            if self.req.keep > 0 || slot != NO_SLOT {
-                mr.fill_inline(self.path, mp_plan.r.dim, &mut self.v);
-                affine(
-                    &mut self.y,
-                    m,
-                    stride,
-                    &mp_plan.h,
-                    &self.x,
-                    &mp_plan.r.rows,
-                    &self.v,
-                    None,
-                );
-                if slot != NO_SLOT {
-                    let s = slot as usize;
-                    block_moments(
-                        &self.y,
-                        m,
-                        stride,
-                        &self.mask,
-                        runs,
-                        &mut self.out.meas_mean[s * m..(s + 1) * m],
-                        &mut self.out.meas_m2[s * mp..(s + 1) * mp],
-                        &mut self.dev,
-                        self.path,
-                    );
-                }
-                for (l, kr) in self.out.kept.iter_mut().enumerate() {
-                    kr.y.push((k, (0..m).map(|i| self.y[i * stride + l]).collect()));
-                }
-            } else {
-                mr.skip_inline(self.path, mp_plan.r.dim);
-            }
-        }
-    }
-}
-
-#[inline(always)]
-fn simulate_block_generic(
-    path: SimdPath,
-    plan: &SimPlan,
-    req: BlockRequest,
-    stop: Option<&AtomicBool>,
-    reuse: Option<BlockOut>,
-) -> Option<BlockOut> {
-    let n = plan.n;
-    let np = n * (n + 1) / 2;
-    let m = plan.m();
-    let mp = m * (m + 1) / 2;
-    let rec = &plan.rec;
-    let n_ck = rec.checkpoints.len();
-    let runs = req.runs;
-    assert!(runs >= 1 && req.keep <= runs && req.sample <= runs);
-    let seed = plan.seed;
-    let streams = |purpose| {
-        LaneNormals::new(
-            seed,
-            req.first_run,
-            runs,
-            BLOCK_QUANTUM,
-            StreamId::of(purpose),
-        )
-    };
-    let mut init = streams(Purpose::InitialState);
-    let stride = init.stride();
-    let mut proc = streams(Purpose::ProcessNoise);
-    let n_ep = if req.stats { rec.epochs.len() } else { 0 };
-    let n_mep = if req.stats { rec.meas_epochs.len() } else { 0 };
-    let dev_rows = if req.stats { n.max(m).max(n_ck * n) } else { 0 };
-    let mut w = Work {
-        plan,
-        req,
-        path,
-        stride,
-        mask: (0..stride)
-            .map(|l| if l < runs { 1.0 } else { 0.0 })
-            .collect(),
-        x: vec![0.0; n * stride],
-        dev: vec![0.0; dev_rows * stride],
-        y: vec![0.0; m * stride],
-        v: vec![0.0; m * stride],
-        ck: vec![0.0; if req.stats { n_ck * n * stride } else { 0 }],
-        meas_rng: plan
-            .meas
-            .as_ref()
-            .map(|_| streams(Purpose::MeasurementNoise)),
-        out: BlockOut::sized(reuse, runs, n_ep * n, n_ep * np, n_mep * m, n_mep * mp),
-    };
-    w.out.kept = (0..req.keep)
-        .map(|l| KeptRun {
-            run: req.first_run + l as u64,
-            x: vec![0.0; (plan.steps + 1) * n],
-            y: Vec::new(),
-        })
-        .collect();
-    let mut xn = vec![0.0; n * stride];
-    // Steps served per generator request; each step draws at most n normals.
-    let batch = (BATCH_NORMALS / n.max(1)).clamp(1, BATCH_STEPS);
-    let mut z = vec![0.0; batch * n.max(1) * stride];
-
-    // x_0 = μ0 + L0 z.
-    init.fill_inline(path, plan.p0.dim, &mut z);
-    let empty = SparseRows::empty(n);
-    affine(
-        &mut w.x,
-        n,
-        stride,
-        &plan.p0.rows,
-        &z,
-        &empty,
-        &z,
-        Some(&plan.x0_mean),
-    );
-    w.observe(0);
-
-    let mut offsets = vec![0usize; batch];
-    let k_end = plan.steps;
-    let mut k = 0usize;
-    let mut next_poll = 0usize;
-    while k < k_end {
-        if k >= next_poll {
-            if let Some(flag) = stop
-                && flag.load(Ordering::Relaxed)
-            {
-                return None;
-            }
-            next_poll = k + STOP_POLL_STEPS;
-        }
-        let count = batch.min(k_end - k);
-        let mut total = 0;
-        for s in 0..count {
-            let dim = match &plan.lti {
-                Some(p) => p.factor.dim,
-                None => plan.varying[k + s].factor.dim,
-            };
-            offsets[s] = total;
-            total += dim;
-        }
-        proc.fill_inline(path, total, &mut z);
-        if plan.uniform_process {
-            // Probability integral transform of each normal: exactly uniform, unit variance.
-            for v in &mut z[..total * stride] {
-                *v = SQRT_3 * erf(*v * std::f64::consts::FRAC_1_SQRT_2);
-            }
-        }
-        for s in 0..count {
-            let step = match &plan.lti {
-                Some(p) => p,
-                None => &plan.varying[k],
-            };
-            let zs = &z[offsets[s] * stride..];
-            affine(
-                &mut xn,
-                n,
-                stride,
-                &step.phi,
-                &w.x,
-                &step.factor.rows,
-                zs,
-                plan.dm.input(k),
-            );
-            std::mem::swap(&mut w.x, &mut xn);
-            k += 1;
-            w.observe(k);
-        }
-    }
-
-    let mut out = w.out;
-    if req.stats && n_ck > 0 {
-        let cn = n_ck * n;
-        out.joint_mean.resize(cn, 0.0);
-        out.joint_m2.resize(cn * (cn + 1) / 2, 0.0);
-        block_moments(
-            &w.ck,
-            cn,
-            stride,
-            &w.mask,
-            runs,
-            &mut out.joint_mean,
-            &mut out.joint_m2,
-            &mut w.dev,
-            path,
-        );
-        out.sample.reserve(req.sample * cn);
-        for l in 0..req.sample {
-            for r in 0..cn {
-                out.sample.push(w.ck[r * stride + l]);
-            }
-        }
-    }
-    Some(out)
-}
-
-multiversion!(
-    /// The multiversioned kernel; the second path argument is threaded to the reductions.
-
-
-    pub(crate) fn simulate_block_on(path_again: SimdPath, plan: &SimPlan, req: BlockRequest, stop: Option<&AtomicBool>, reuse: Option<BlockOut>) -> Option<BlockOut> => simulate_block_generic
-);
-
-/// Simulates one block of runs with the kernel compiled for `path`; None when `stop` was
-/// raised before the block finished (its partial results are discarded).
-///
-/// `reuse` is an earlier block's result whose buffers are recycled (its contents are ignored).
-pub(crate) fn simulate_block(
-    path: SimdPath,
-    plan: &SimPlan,
-    req: BlockRequest,
-    stop: Option<&AtomicBool>,
-    reuse: Option<BlockOut>,
-) -> Option<BlockOut> {
-    simulate_block_on(path, path, plan, req, stop, reuse)
-}
 
 #[inline(always)]
 fn dense_affine_generic(

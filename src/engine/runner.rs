@@ -1,39 +1,54 @@
-//! The ensemble runner: N seeded runs in reduction blocks, scheduled serially or on a local
-//! rayon pool, merged in block order into streaming statistics.
+//! The ensemble runner: N seeded runs in reduction blocks, streamed through time in segments,
+//! scheduled serially or on a local rayon pool, merged in block order into streaming statistics.
 //!
 //! Owns policy (`docs/architecture.md`): validation of the ensemble settings, the cut into
-//! reduction blocks of [`REDUCTION_BLOCK_RUNS`] runs, a window of blocks on threads, the
-//! in-order merge, the [`Observer`] (progress, and the only way to stop a run) and the replay of
-//! one run. It is the only code of the engine that knows threads. The arithmetic lives in
-//! [`super::kernel`] (one block) and [`super::stats`] (moments); this module never adds floats
+//! reduction blocks of [`REDUCTION_BLOCK_RUNS`] runs and into waves of blocks, the time segments,
+//! a window of blocks on threads, the in-order merge, the [`Observer`] (progress, and the only
+//! way to stop a run), what an interrupted ensemble keeps, and the replay of one run. It is the
+//! only code of the engine that knows threads. The arithmetic lives in [`super::kernel`] (one
+//! block through one segment) and [`super::stats`] (moments); this module never adds floats
 //! across blocks except through [`MomentAccumulator::merge_parts`] in block order.
 //!
 //! # Algorithm
 //!
-//! Block b holds runs 256·b … min(256·b + 255, N − 1). Blocks are spawned in order on a local
-//! rayon pool, at most a *window* of them simulated but not yet merged; the calling thread
-//! receives finished blocks in whatever order they finish, holds them in a reorder buffer and
-//! merges strictly in block order, spawning the next block each time one is merged (no wave
-//! barrier; memory bounded by the window). The window only trades memory for idle time: every
-//! statistic is the same left fold of block moments in block order whatever the thread count
-//! or window, hence bit-identical. When the observer answers [`Flow::Stop`], unfinished blocks
-//! are dropped and only the longest finished prefix of blocks is merged, so an interrupted
-//! result is exactly the result of a smaller ensemble of whole blocks.
+//! Block b holds runs 256·b … min(256·b + 255, N − 1). The blocks are cut into *waves* of at
+//! most a memory budget's worth of block states (one wave unless N is very large), and time
+//! into *segments* of steps k0 … k1 − 1 that a [`SegmentSource`] supplies (discretized,
+//! packed) one at a time. For each wave, for each segment: the wave's blocks advance through the
+//! segment on the pool, at most a *window* of them unmerged; the calling thread merges their
+//! segment moments strictly in block order into the accumulators of the segment's recorded
+//! epochs; meanwhile the next segment is fetched from the source on the pool. With one wave,
+//! a segment's epoch moments are final when it is done and go to the [`EnsembleSink`] at once,
+//! so memory is flat in the number of steps; with several waves every recorded epoch keeps an
+//! accumulator until the last wave. After a wave's last segment each block's stacked
+//! checkpoint states give the joint moments and the bounded sample, merged in block order.
+//!
+//! Every statistic is therefore the same left fold of block moments in block order, whatever
+//! the thread count, window, segment length or wave size: bit-identical.
+//!
+//! # Interruption
+//!
+//! When the observer answers [`Flow::Stop`], the running segment is abandoned. The result is a
+//! smaller valid ensemble: if a wave had completed, every completed wave (whole reduction blocks
+//! over every step; the accumulators are restored to the end of the last complete wave);
+//! otherwise the first wave's runs over the steps up to the end of the last completed segment
+//! (`steps_completed`), with the checkpoints reached so far.
 //!
 //! # Correctness
 //!
-//! `tests/engine.rs`: identical bits at 1, 2 and 4 threads and several windows, serial ==
-//! parallel, replay == ensemble run, interrupted results are whole-block prefixes.
+//! `tests/engine.rs`: identical bits at 1, 2 and 4 threads, several windows, segment lengths
+//! and wave sizes, serial == parallel, replay == ensemble run, interrupted results are smaller
+//! valid ensembles.
 
 use std::collections::BTreeMap;
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use rayon::prelude::*;
-
 use super::kernel::{
-    BlockOut, BlockRequest, KeptRun, NO_SLOT, NoiseDistribution, PackedStep, Recording, SimPlan,
-    simulate_block,
+    BlockFinal, BlockRequest, BlockState, KeptRun, KeptState, ModelPlan, NoiseDistribution,
+    PackedSegment, PackedStep, Recording, Scratch, SegmentOut, SegmentRecording, advance_block,
+    finish_block, start_block,
 };
 use super::simd::SimdPath;
 use super::stats::{
@@ -47,8 +62,18 @@ use crate::model::LinearModel;
 /// (`docs/statistics.md`, the normality test).
 pub const DEFAULT_SAMPLE_CAP: usize = 10_000;
 
-/// Memory the runner lets the unmerged block results take before it shrinks the window.
-const WAVE_MEMORY_BYTES: usize = 256 << 20;
+/// Memory the unmerged segment outputs may take before the window shrinks.
+const WINDOW_BYTES: usize = 128 << 20;
+
+/// Memory the block states of one wave may take.
+const WAVE_BYTES: usize = 96 << 20;
+
+/// Memory one segment's per-step matrices (and their packed copy) may take.
+const SEGMENT_BYTES: usize = 12 << 20;
+
+/// Bounds of the automatic segment length.
+const MIN_SEGMENT_STEPS: usize = 64;
+const MAX_SEGMENT_STEPS: usize = 16_384;
 
 /// How the blocks are scheduled. Never changes a result.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -88,7 +113,7 @@ impl Execution {
     }
 }
 
-/// Settings of one ensemble run by [`run_ensemble`].
+/// Settings of one ensemble run by [`run_ensemble`] or [`run_streamed`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct EnsembleSettings {
     /// Number of runs N (≥ 2).
@@ -102,16 +127,21 @@ pub struct EnsembleSettings {
     /// Measurements are simulated at epochs k ≡ 0 (mod this), k = 0 included, when the model
     /// has H (≥ 1).
     pub measurement_every: usize,
-    /// Trajectories of runs 0 … keep_runs − 1 are returned.
+    /// Trajectories of runs 0 … keep_runs − 1 are returned (or streamed to the sink).
     pub keep_runs: usize,
     /// Bound on the checkpoint sample (runs 0 … min(N, cap) − 1).
     pub sample_cap: usize,
     /// Where the blocks run.
     pub execution: Execution,
-    /// Most blocks simulated but not yet merged (0 = automatic: 2 per thread, shrunk to bound
-    /// memory; 2 per thread: with no barrier between blocks that keeps every thread busy).
-    /// Scheduling only: never changes a result.
+    /// Most blocks simulated but not yet merged within a segment (0 = automatic: 4 per thread,
+    /// shrunk to bound memory). Scheduling only: never changes a result.
     pub window_blocks: usize,
+    /// Steps per time segment (0 = automatic, from the memory a step takes). Never changes a
+    /// result.
+    pub segment_steps: usize,
+    /// Reduction blocks per wave (0 = automatic: all of them unless their states exceed the
+    /// memory budget). Never changes a result.
+    pub wave_blocks: usize,
     /// Instruction-set copy of the kernel (None = the fastest this CPU has). Results are the
     /// same for every path; this exists for equivalence tests and benches.
     pub simd: Option<SimdPath>,
@@ -122,7 +152,7 @@ pub struct EnsembleSettings {
 
 impl EnsembleSettings {
     /// `runs` runs under `seed`, recording every step, no checkpoints, measurements every step,
-    /// nothing kept, the default sample cap, all cores.
+    /// nothing kept, the default sample cap, all cores, automatic segments and waves.
     pub fn new(runs: u64, seed: u64) -> Self {
         EnsembleSettings {
             runs,
@@ -134,6 +164,8 @@ impl EnsembleSettings {
             sample_cap: DEFAULT_SAMPLE_CAP,
             execution: Execution::default(),
             window_blocks: 0,
+            segment_steps: 0,
+            wave_blocks: 0,
             simd: None,
             process_noise: NoiseDistribution::Normal,
         }
@@ -180,35 +212,12 @@ impl EnsembleSettings {
     }
 
     fn recording(&self, steps: usize, checkpoints: Vec<usize>, has_h: bool) -> Recording {
-        let mut epochs: Vec<usize> = (0..=steps).step_by(self.record_every).collect();
-        epochs.push(steps);
-        epochs.extend_from_slice(&checkpoints);
-        epochs.sort_unstable();
-        epochs.dedup();
-        let meas_epochs: Vec<usize> = if has_h {
-            epochs
-                .iter()
-                .copied()
-                .filter(|k| k % self.measurement_every == 0)
-                .collect()
-        } else {
-            Vec::new()
-        };
-        let slots = |list: &[usize]| {
-            let mut v = vec![NO_SLOT; steps + 1];
-            for (i, &k) in list.iter().enumerate() {
-                v[k] = i as u32;
-            }
-            v
-        };
         Recording {
-            epoch_slot: slots(&epochs),
-            checkpoint_slot: slots(&checkpoints),
-            meas_slot: slots(&meas_epochs),
-            epochs,
+            steps,
+            every: self.record_every,
             checkpoints,
-            meas_epochs,
             meas_every: self.measurement_every,
+            has_h,
         }
     }
 }
@@ -277,86 +286,221 @@ pub struct EnsembleResult {
     pub runs_requested: u64,
     /// Runs merged (a multiple of the block size unless the last block is included).
     pub runs_completed: u64,
+    /// The last epoch the result covers: K, or less when a stopped first wave kept only the
+    /// steps it had completed.
+    pub steps_completed: usize,
     /// True when the observer stopped the ensemble early.
     pub interrupted: bool,
     /// The master seed.
     pub seed: u64,
     /// Moments at the recorded epochs 0, r, 2r, …, K and every checkpoint (sorted, unique);
-    /// empty when no block finished.
+    /// empty when no block finished. [`run_streamed`] hands them to its sink instead.
     pub epochs: Vec<Moments>,
-    /// The acceptance checkpoints (sorted, unique).
+    /// The acceptance checkpoints the result covers (sorted, unique).
     pub checkpoint_steps: Vec<usize>,
-    /// Moments of [x(k_1); …; x(k_C)] over the checkpoints.
+    /// Moments of [x(k_1); …; x(k_C)] over those checkpoints.
     pub joint: StackedMoments,
-    /// States of the first min(N, cap) runs at the checkpoints.
+    /// States of the first min(N, cap) runs at those checkpoints.
     pub sample: CheckpointSample,
     /// Moments of y at the recorded epochs that are measurement epochs (empty without H).
+    /// [`run_streamed`] hands them to its sink instead.
     pub measurement_epochs: Vec<Moments>,
-    /// Runs 0 … keep − 1, in run order.
+    /// Runs 0 … keep − 1, in run order. [`run_streamed`] hands their states to its sink
+    /// instead.
     pub kept: Vec<KeptRun>,
     /// The kernel copy that ran (does not change any bit).
     pub simd: SimdPath,
 }
 
-/// In-order accumulation of block results.
-struct Merger {
-    n: usize,
-    m: usize,
-    epochs: Vec<MomentAccumulator>,
-    meas: Vec<MomentAccumulator>,
-    joint: MomentAccumulator,
-    sample: Vec<f64>,
-    sample_runs: usize,
-    kept: Vec<KeptRun>,
-    runs: u64,
+/// The simulated steps of an ensemble, supplied one segment at a time.
+pub trait SegmentSource: Send {
+    /// The number of steps K.
+    fn n_steps(&self) -> usize;
+
+    /// The memory one step takes in a segment (its matrices and packed copy; 0 for an LTI
+    /// model), which sizes the automatic segments.
+    fn step_bytes(&self) -> usize;
+
+    /// The steps k0 … k1 − 1 in kernel form, for wave `wave` (0-based; a source may compute
+    /// them again for a later wave or keep them).
+    ///
+    /// # Errors
+    /// A numerical failure of the discretization, or any error of the source's own side work.
+    fn segment(&mut self, k0: usize, k1: usize, wave: usize) -> Result<Arc<PackedSegment>, Error>;
 }
 
-impl Merger {
-    fn new(plan: &SimPlan) -> Self {
-        let (n, m) = (plan.n, plan.m());
-        Merger {
-            n,
-            m,
-            epochs: (0..plan.rec.epochs.len())
-                .map(|_| MomentAccumulator::new(n))
-                .collect(),
-            meas: (0..plan.rec.meas_epochs.len())
-                .map(|_| MomentAccumulator::new(m))
-                .collect(),
-            joint: MomentAccumulator::new(plan.rec.checkpoints.len() * n),
-            sample: Vec::new(),
-            sample_runs: 0,
-            kept: Vec::new(),
-            runs: 0,
+/// Where a streamed ensemble's results go, in a fixed order: per segment of the last wave
+/// (all of them with one wave) first [`segment_done`](Self::segment_done), then the epoch
+/// moments, then the measurement moments, then the kept runs' states (run by run, in step
+/// order). Every method defaults to doing nothing.
+pub trait EnsembleSink {
+    /// The steps k0 … k1 − 1 are done for every run of wave `wave`.
+    ///
+    /// # Errors
+    /// The sink's own (I/O) errors, which end the run.
+    fn segment_done(&mut self, _k0: usize, _k1: usize, _wave: usize) -> Result<(), Error> {
+        Ok(())
+    }
+    /// The ensemble moments at a recorded epoch, final.
+    ///
+    /// # Errors
+    /// As [`segment_done`](Self::segment_done).
+    fn epoch(&mut self, _moments: &Moments) -> Result<(), Error> {
+        Ok(())
+    }
+    /// The measurement moments at a recorded measurement epoch, final.
+    ///
+    /// # Errors
+    /// As [`segment_done`](Self::segment_done).
+    fn measurement(&mut self, _moments: &Moments) -> Result<(), Error> {
+        Ok(())
+    }
+    /// Kept run `run` at epoch `step`: its state and, at measurement epochs, its measurement.
+    ///
+    /// # Errors
+    /// As [`segment_done`](Self::segment_done).
+    fn kept(
+        &mut self,
+        _run: u64,
+        _step: usize,
+        _x: &[f64],
+        _y: Option<&[f64]>,
+    ) -> Result<(), Error> {
+        Ok(())
+    }
+}
+
+/// The no-op sink.
+impl EnsembleSink for () {}
+
+/// A sink that keeps everything in memory (what [`run_ensemble`] returns).
+#[derive(Debug, Default)]
+struct Collect {
+    n: usize,
+    steps: usize,
+    epochs: Vec<Moments>,
+    meas: Vec<Moments>,
+    kept: BTreeMap<u64, KeptRun>,
+}
+
+impl EnsembleSink for Collect {
+    fn epoch(&mut self, m: &Moments) -> Result<(), Error> {
+        self.epochs.push(m.clone());
+        Ok(())
+    }
+    fn measurement(&mut self, m: &Moments) -> Result<(), Error> {
+        self.meas.push(m.clone());
+        Ok(())
+    }
+    fn kept(&mut self, run: u64, step: usize, x: &[f64], y: Option<&[f64]>) -> Result<(), Error> {
+        let (n, steps) = (self.n, self.steps);
+        let r = self.kept.entry(run).or_insert_with(|| KeptRun {
+            run,
+            x: vec![0.0; (steps + 1) * n],
+            y: Vec::new(),
+        });
+        r.x[step * n..(step + 1) * n].copy_from_slice(x);
+        if let Some(y) = y {
+            r.y.push((step, y.to_vec()));
+        }
+        Ok(())
+    }
+}
+
+/// The segments of a discrete model held in memory.
+struct ModelSource<'a> {
+    dm: &'a DiscreteModel,
+    lti: Option<Arc<PackedStep>>,
+}
+
+impl<'a> ModelSource<'a> {
+    fn new(dm: &'a DiscreteModel) -> Self {
+        let lti = dm.is_constant().then(|| {
+            let seg = dm.segment(0, 0);
+            Arc::new(PackedStep::of(seg_step0(&seg), dm.n()))
+        });
+        ModelSource { dm, lti }
+    }
+}
+
+/// Step 0's matrices of an LTI segment (valid for an empty one too).
+fn seg_step0(seg: &crate::discrete::Segment) -> crate::discrete::StepRef<'_> {
+    seg.lti_step().expect("an LTI segment")
+}
+
+impl SegmentSource for ModelSource<'_> {
+    fn n_steps(&self) -> usize {
+        self.dm.n_steps()
+    }
+    fn step_bytes(&self) -> usize {
+        if self.dm.is_constant() {
+            0
+        } else {
+            step_bytes_estimate(self.dm.n())
         }
     }
+    fn segment(&mut self, k0: usize, k1: usize, _wave: usize) -> Result<Arc<PackedSegment>, Error> {
+        Ok(Arc::new(PackedSegment::of(
+            &self.dm.segment(k0, k1),
+            self.lti.as_ref(),
+        )))
+    }
+}
 
-    /// Merges block `b` (its kept runs and sample move out; its buffers can be reused).
-    fn merge(&mut self, b: &mut BlockOut, sample_lanes: usize) {
-        let c = b.runs as u64;
-        let (n, m) = (self.n, self.m);
-        let (np, mp) = (n * (n + 1) / 2, m * (m + 1) / 2);
-        for (e, acc) in self.epochs.iter_mut().enumerate() {
-            acc.merge_parts(
-                c,
-                &b.epoch_mean[e * n..(e + 1) * n],
-                &b.epoch_m2[e * np..(e + 1) * np],
-            );
-        }
-        for (e, acc) in self.meas.iter_mut().enumerate() {
-            acc.merge_parts(
-                c,
-                &b.meas_mean[e * m..(e + 1) * m],
-                &b.meas_m2[e * mp..(e + 1) * mp],
-            );
-        }
-        if self.joint.dim() > 0 {
-            self.joint.merge_parts(c, &b.joint_mean, &b.joint_m2);
-        }
-        self.sample.extend_from_slice(&b.sample);
-        self.sample_runs += sample_lanes;
-        self.kept.append(&mut b.kept);
-        self.runs += c;
+/// The memory of one time-varying step of an n-state model in a segment and its packed copy.
+pub fn step_bytes_estimate(n: usize) -> usize {
+    8 * (3 * n * n + 2 * (n * n + n * n + n + 1)) + 64
+}
+
+/// How the runs are cut in time and in blocks (scheduling only: never changes a result).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Sizes {
+    segment_steps: usize,
+    wave_blocks: usize,
+    window: usize,
+}
+
+fn sizes(
+    cfg: &EnsembleSettings,
+    plan: &ModelPlan,
+    rec: &Recording,
+    step_bytes: usize,
+    n_blocks: usize,
+    threads: usize,
+) -> Sizes {
+    let window = if cfg.window_blocks > 0 {
+        cfg.window_blocks
+    } else {
+        4 * threads
+    }
+    .max(1);
+    let segment_steps = if cfg.segment_steps > 0 {
+        cfg.segment_steps
+    } else {
+        // A segment's matrices within their budget, and the window's unmerged segment outputs
+        // within theirs.
+        let by_steps = SEGMENT_BYTES.checked_div(step_bytes).unwrap_or(usize::MAX);
+        let per_output = WINDOW_BYTES / window;
+        let epochs = per_output / SegmentOut::bytes_for(1, plan.n, plan.m()).max(1);
+        let by_outputs = epochs
+            .saturating_sub(rec.checkpoints.len() + 2)
+            .saturating_mul(rec.every);
+        by_steps
+            .min(by_outputs)
+            .clamp(MIN_SEGMENT_STEPS, MAX_SEGMENT_STEPS.max(rec.steps))
+            .min(rec.steps.max(1))
+    };
+    let state = BlockState::bytes(plan, rec.checkpoints.len(), REDUCTION_BLOCK_RUNS).max(1);
+    let wave_blocks = if cfg.wave_blocks > 0 {
+        cfg.wave_blocks
+    } else {
+        (WAVE_BYTES / state).max(window)
+    }
+    .clamp(1, n_blocks.max(1));
+    Sizes {
+        segment_steps,
+        wave_blocks,
+        window,
     }
 }
 
@@ -373,216 +517,606 @@ fn block_request(b: usize, cfg: &EnsembleSettings) -> BlockRequest {
     }
 }
 
-/// The packed steps of a time-varying model, in step order (empty for an LTI model), on `pool`
-/// when there is one: each step is packed on its own, so the result does not depend on it.
-fn pack_steps(dm: &DiscreteModel, pool: Option<&rayon::ThreadPool>) -> Vec<PackedStep> {
-    if dm.is_constant() {
-        return Vec::new();
+/// Accumulators of a set of recorded epochs (a segment's, or all of them), in step order.
+#[derive(Debug, Clone)]
+struct Accumulators {
+    epochs: Vec<usize>,
+    acc: Vec<MomentAccumulator>,
+}
+
+impl Accumulators {
+    fn new(epochs: Vec<usize>, dim: usize) -> Self {
+        let acc = (0..epochs.len())
+            .map(|_| MomentAccumulator::new(dim))
+            .collect();
+        Accumulators { epochs, acc }
     }
-    let pack = |k: usize| PackedStep::of(dm.step(k));
-    match pool {
-        Some(pool) => pool.install(|| (0..dm.n_steps()).into_par_iter().map(pack).collect()),
-        None => (0..dm.n_steps()).map(pack).collect(),
+
+    /// Merges one block's moments at the epochs `epochs[offset..]` (as many as `mean` holds).
+    fn merge(&mut self, offset: usize, dim: usize, runs: u64, mean: &[f64], m2: &[f64]) {
+        let dp = dim * (dim + 1) / 2;
+        for (e, acc) in self.acc[offset..]
+            .iter_mut()
+            .enumerate()
+            .take(mean.len() / dim.max(1))
+        {
+            acc.merge_parts(
+                runs,
+                &mean[e * dim..(e + 1) * dim],
+                &m2[e * dp..(e + 1) * dp],
+            );
+        }
+    }
+
+    /// Hands every epoch's moments at or before `through` to `emit`, in step order.
+    fn emit(
+        &self,
+        through: usize,
+        emit: &mut dyn FnMut(&Moments) -> Result<(), Error>,
+    ) -> Result<(), Error> {
+        for (&k, a) in self.epochs.iter().zip(&self.acc) {
+            if k <= through && a.count() > 0 {
+                emit(&a.moments_at(k))?;
+            }
+        }
+        Ok(())
     }
 }
 
-/// Runs the ensemble of `cfg` on the discrete model `dm` (the model that is *simulated*: pass a
-/// mutated one to simulate something other than the analytic side), with x(0) ~ N(μ0, P0) and
-/// the measurement model (H, R) of `model`.
+/// The merged state of a run.
+#[derive(Debug, Clone)]
+struct Merged {
+    /// Every recorded epoch (several waves only): ensemble, measurements.
+    all: Option<(Accumulators, Accumulators)>,
+    joint: MomentAccumulator,
+    sample: Vec<f64>,
+    sample_runs: usize,
+    runs: u64,
+}
+
+/// What an interrupted ensemble keeps (see the module doc).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Kept {
+    /// Every run over every step.
+    All,
+    /// The completed waves, over every step.
+    Waves,
+    /// The first `blocks` blocks over every step (a stop in the only segment of a one-wave run).
+    Blocks(usize),
+    /// The first wave's runs over the steps up to `steps`.
+    Steps(usize),
+}
+
+/// Everything one wave-segment pass needs.
+struct Pass<'a> {
+    path: SimdPath,
+    plan: &'a ModelPlan,
+    cfg: &'a EnsembleSettings,
+    seg: &'a PackedSegment,
+    srec: &'a SegmentRecording,
+    /// The wave's blocks, in order.
+    blocks: &'a [usize],
+    window: usize,
+    checkpoints: usize,
+    stop: &'a AtomicBool,
+}
+
+/// Buffers recycled between the blocks of a pass.
+#[derive(Default)]
+struct Recycle {
+    scratch: Vec<Scratch>,
+    outs: Vec<SegmentOut>,
+}
+
+/// One block through one segment (started first if it is at epoch 0). Returns its state, its
+/// output and whether it finished the segment.
+fn run_block(
+    p: &Pass<'_>,
+    b: usize,
+    st: Option<BlockState>,
+    recycle: &std::sync::Mutex<Recycle>,
+) -> (BlockState, SegmentOut, bool) {
+    let mut st =
+        st.unwrap_or_else(|| start_block(p.path, p.plan, block_request(b, p.cfg), p.checkpoints));
+    let (mut sc, mut out) = {
+        let mut r = recycle
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        (
+            r.scratch.pop().unwrap_or_default(),
+            r.outs.pop().unwrap_or_default(),
+        )
+    };
+    let ok = !p.stop.load(Ordering::Relaxed)
+        && advance_block(
+            p.path,
+            p.plan,
+            p.seg,
+            p.srec,
+            &mut st,
+            &mut sc,
+            &mut out,
+            Some(p.stop),
+        );
+    recycle
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+        .scratch
+        .push(sc);
+    (st, out, ok)
+}
+
+/// Advances the blocks of a wave through one segment, merging their outputs in block order with
+/// `merge`; fetches the next segment from `source` meanwhile. Returns how many blocks (a prefix)
+/// were merged — all of them unless a stop came first — and the next segment.
+#[allow(clippy::too_many_arguments)]
+fn pass(
+    p: &Pass<'_>,
+    pool: Option<&rayon::ThreadPool>,
+    states: &mut [Option<BlockState>],
+    merge: &mut dyn FnMut(usize, &SegmentOut),
+    progress: &mut dyn FnMut(usize),
+    source: &mut dyn SegmentSource,
+    fetch: Option<(usize, usize, usize)>,
+) -> Result<(usize, Option<Arc<PackedSegment>>), Error> {
+    let recycle = std::sync::Mutex::new(Recycle::default());
+    let nb = p.blocks.len();
+    let Some(pool) = pool else {
+        let mut merged = 0;
+        for (i, &b) in p.blocks.iter().enumerate() {
+            let (st, out, ok) = run_block(p, b, states[i].take(), &recycle);
+            states[i] = Some(st);
+            if !ok {
+                break;
+            }
+            merge(b, &out);
+            recycle
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .outs
+                .push(out);
+            merged += 1;
+            progress(merged);
+        }
+        let next = match fetch {
+            Some((k0, k1, w)) if merged == nb => Some(source.segment(k0, k1, w)?),
+            _ => None,
+        };
+        return Ok((merged, next));
+    };
+    let fetched: std::sync::Mutex<Option<Result<Arc<PackedSegment>, Error>>> =
+        std::sync::Mutex::new(None);
+    let (tx, rx) = std::sync::mpsc::channel::<(usize, BlockState, SegmentOut, bool)>();
+    let mut merged = 0;
+    let mut taken: Vec<Option<BlockState>> = states.iter_mut().map(Option::take).collect();
+    pool.in_place_scope_fifo(|scope| {
+        if let Some((k0, k1, w)) = fetch {
+            let fetched = &fetched;
+            scope.spawn_fifo(move |_| {
+                let r = source.segment(k0, k1, w);
+                *fetched.lock().unwrap_or_else(|e| e.into_inner()) = Some(r);
+            });
+        }
+        let recycle = &recycle;
+        let spawn = |i: usize, st: Option<BlockState>| {
+            let tx = tx.clone();
+            let b = p.blocks[i];
+            scope.spawn_fifo(move |_| {
+                let (st, out, ok) = run_block(p, b, st, recycle);
+                // The receiver lives until the scope ends.
+                let _ = tx.send((i, st, out, ok));
+            });
+        };
+        let mut next_spawn = 0;
+        while next_spawn < nb.min(p.window) {
+            spawn(next_spawn, taken[next_spawn].take());
+            next_spawn += 1;
+        }
+        // Merge strictly in block order, whatever order the blocks finish in; keep at most
+        // `window` blocks simulated but unmerged (bounded memory).
+        let mut pending: BTreeMap<usize, (SegmentOut, bool)> = BTreeMap::new();
+        let mut stopped = false;
+        while merged < nb && !stopped {
+            let (i, st, out, ok) = match rx.recv_timeout(POLL_INTERVAL) {
+                Ok(done) => done,
+                Err(_) => {
+                    progress(merged);
+                    continue;
+                }
+            };
+            taken[i] = Some(st);
+            pending.insert(i, (out, ok));
+            while let Some((out, ok)) = pending.remove(&merged) {
+                if !ok {
+                    stopped = true;
+                    break;
+                }
+                merge(p.blocks[merged], &out);
+                recycle
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .outs
+                    .push(out);
+                merged += 1;
+                progress(merged);
+                if next_spawn < nb && !p.stop.load(Ordering::Relaxed) {
+                    spawn(next_spawn, taken[next_spawn].take());
+                    next_spawn += 1;
+                }
+            }
+        }
+    });
+    // Every task has ended with the scope: take back the states still in the channel.
+    for (i, st, _, _) in rx.try_iter() {
+        taken[i] = Some(st);
+    }
+    for (slot, st) in states.iter_mut().zip(taken) {
+        *slot = st;
+    }
+    let next = fetched
+        .into_inner()
+        .unwrap_or_else(|e| e.into_inner())
+        .transpose()?;
+    Ok((merged, if merged == nb { next } else { None }))
+}
+
+/// The joint moments and samples of the first `blocks` blocks of a wave over their first
+/// `reached` checkpoints, merged in block order.
+fn finish_blocks(
+    path: SimdPath,
+    plan: &ModelPlan,
+    merged: &mut Merged,
+    blocks: &[usize],
+    states: &[Option<BlockState>],
+    reached: usize,
+    cfg: &EnsembleSettings,
+) {
+    let mut fin = BlockFinal::default();
+    for (&b, st) in blocks.iter().zip(states) {
+        let Some(st) = st else {
+            continue;
+        };
+        finish_block(path, plan, st, reached, &mut fin);
+        let c = fin.runs as u64;
+        if merged.joint.dim() > 0 && !fin.joint_mean.is_empty() {
+            merged.joint.merge_parts(c, &fin.joint_mean, &fin.joint_m2);
+        }
+        merged.sample.extend_from_slice(&fin.sample);
+        merged.sample_runs += block_request(b, cfg).sample;
+        merged.runs += c;
+    }
+}
+
+/// Runs the ensemble of `cfg` on the simulated steps of `source`, with x(0) ~ N(μ0, P0) and the
+/// measurement model (H, R) of `model`, streaming the finished moments and kept states to
+/// `sink` (see [`EnsembleSink`] for the order). The returned result carries the checkpoints,
+/// the joint stack, the sample and the counts; its `epochs`, `measurement_epochs` and `kept`
+/// are empty (they went to the sink).
 ///
-/// The `observer` hears of the progress on the calling thread and may stop the run: the result
-/// then holds the finished whole-block prefix and `interrupted` is true. With
-/// [`Execution::Serial`] the observer is asked between blocks; on a pool at least every
+/// The `observer` hears of the progress on the calling thread, in run equivalents of the work
+/// done, and may stop the run (see the module doc for what an interrupted ensemble keeps). With
+/// [`Execution::Serial`] it is asked between blocks; on a pool at least every
 /// [`POLL_INTERVAL`], and a running block notices a stop within 256 of its steps.
 ///
 /// # Errors
-/// Invalid settings ([`InputError`] naming the `ensemble.*` key), or a thread pool that cannot
-/// be built.
-pub fn run_ensemble(
-    dm: &DiscreteModel,
+/// Invalid settings ([`InputError`] naming the `ensemble.*` key), a thread pool that cannot be
+/// built, the source's and the sink's errors.
+pub fn run_streamed(
     model: &LinearModel,
+    source: &mut dyn SegmentSource,
     cfg: &EnsembleSettings,
+    sink: &mut dyn EnsembleSink,
     observer: &mut dyn Observer,
 ) -> Result<EnsembleResult, Error> {
-    let checkpoints = cfg.validate(dm.n_steps())?;
-    let rec = cfg.recording(dm.n_steps(), checkpoints, model.h().is_some());
+    let steps = source.n_steps();
+    let checkpoints = cfg.validate(steps)?;
+    let rec = cfg.recording(steps, checkpoints, model.h().is_some());
+    let plan = ModelPlan::new(model, cfg.seed, cfg.process_noise, cfg.measurement_every);
     let threads = cfg.execution.threads();
     let pool = match cfg.execution {
         Execution::Serial => None,
         Execution::Parallel { .. } => Some(cfg.execution.pool("truthsim")?),
     };
-    let varying = pack_steps(dm, pool.as_ref());
-    let plan = SimPlan::new(dm, model, rec, cfg.seed, cfg.process_noise, varying);
-    crate::timing::mark("engine: steps packed");
     let path = cfg.simd.unwrap_or_else(SimdPath::detect);
     let n_blocks = (cfg.runs as usize).div_ceil(REDUCTION_BLOCK_RUNS);
-    let mut merger = Merger::new(&plan);
+    let sz = sizes(cfg, &plan, &rec, source.step_bytes(), n_blocks, threads);
+    let n_waves = n_blocks.div_ceil(sz.wave_blocks);
+    let segments: Vec<(usize, usize)> = (0..steps.div_ceil(sz.segment_steps).max(1))
+        .map(|s| {
+            (
+                s * sz.segment_steps,
+                ((s + 1) * sz.segment_steps).min(steps),
+            )
+        })
+        .collect();
+    let (n, m) = (plan.n, plan.m());
+    let mut merged = Merged {
+        all: (n_waves > 1).then(|| {
+            (
+                Accumulators::new(rec.epochs(0..=steps), n),
+                Accumulators::new(rec.meas_epochs(0..=steps), m),
+            )
+        }),
+        joint: MomentAccumulator::new(rec.checkpoints.len() * n),
+        sample: Vec::new(),
+        sample_runs: 0,
+        runs: 0,
+    };
     // Raised once the observer said stop; running blocks poll it.
     let stop = AtomicBool::new(false);
-    let mut interrupted = false;
     let ask = |flow: Flow| {
         if flow == Flow::Stop {
             stop.store(true, Ordering::Relaxed);
         }
     };
     ask(observer.on_start(cfg.runs));
+    crate::timing::mark("engine: planned");
+    // Progress in run equivalents of the (wave, segment, block) work done.
+    let units = (n_waves * segments.len()).max(1) as f64;
+    let equivalent = |wave: usize, seg: usize, blocks: usize, wave_len: usize| -> u64 {
+        let done = (wave * segments.len() + seg) as f64 + blocks as f64 / wave_len.max(1) as f64;
+        (cfg.runs as f64 * done / units) as u64
+    };
 
-    // Block results are recycled (their buffers reused by later blocks), so a long ensemble
-    // does not churn the allocator: memory stays flat in N.
-    let mut recycled: Option<BlockOut> = None;
-    match &pool {
-        None => {
-            for b in 0..n_blocks {
-                if stop.load(Ordering::Relaxed) {
-                    interrupted = true;
-                    break;
-                }
-                let req = block_request(b, cfg);
-                match simulate_block(path, &plan, req, Some(&stop), recycled.take()) {
-                    Some(mut out) => {
-                        merger.merge(&mut out, req.sample);
-                        recycled = Some(out);
+    let mut kept_what = Kept::All;
+    let mut snapshot: Option<Merged> = None;
+    let mut fetched = if stop.load(Ordering::Relaxed) {
+        None
+    } else {
+        Some(source.segment(segments[0].0, segments[0].1, 0)?)
+    };
+    'waves: for wave in 0..n_waves {
+        if stop.load(Ordering::Relaxed) {
+            kept_what = if wave == 0 {
+                Kept::Steps(0)
+            } else {
+                Kept::Waves
+            };
+            break;
+        }
+        let blocks: Vec<usize> =
+            (wave * sz.wave_blocks..((wave + 1) * sz.wave_blocks).min(n_blocks)).collect();
+        if n_waves > 1 {
+            snapshot = Some(merged.clone());
+        }
+        let mut states: Vec<Option<BlockState>> = blocks.iter().map(|_| None).collect();
+        let mut reached = 0;
+        for (si, &(k0, k1)) in segments.iter().enumerate() {
+            let seg = match fetched.take() {
+                Some(s) => s,
+                None => source.segment(k0, k1, wave)?,
+            };
+            let fetch = match segments.get(si + 1) {
+                Some(&(a, b)) => Some((a, b, wave)),
+                None if wave + 1 < n_waves => Some((segments[0].0, segments[0].1, wave + 1)),
+                None => None,
+            };
+            let srec = SegmentRecording::new(&rec, k0, k1);
+            let mut seg_acc = (
+                Accumulators::new(srec.epochs.clone(), n),
+                Accumulators::new(srec.meas_epochs.clone(), m),
+            );
+            let mut kept: Vec<(u64, KeptState)> = Vec::new();
+            let epoch_offset = merged.all.as_ref().map(|(a, _)| {
+                a.epochs
+                    .partition_point(|&k| k < srec.epochs.first().copied().unwrap_or(usize::MAX))
+            });
+            let meas_offset = merged.all.as_ref().map(|(_, a)| {
+                a.epochs.partition_point(|&k| {
+                    k < srec.meas_epochs.first().copied().unwrap_or(usize::MAX)
+                })
+            });
+            let p = Pass {
+                path,
+                plan: &plan,
+                cfg,
+                seg: &seg,
+                srec: &srec,
+                blocks: &blocks,
+                window: sz.window,
+                checkpoints: rec.checkpoints.len(),
+                stop: &stop,
+            };
+            let wave_len = blocks.len();
+            let mut merge = |b: usize, out: &SegmentOut| {
+                let runs = out.runs as u64;
+                match &mut merged.all {
+                    Some((all, meas)) => {
+                        all.merge(
+                            epoch_offset.unwrap_or(0),
+                            n,
+                            runs,
+                            &out.epoch_mean,
+                            &out.epoch_m2,
+                        );
+                        meas.merge(
+                            meas_offset.unwrap_or(0),
+                            m,
+                            runs,
+                            &out.meas_mean,
+                            &out.meas_m2,
+                        );
                     }
                     None => {
-                        interrupted = true;
-                        break;
+                        seg_acc.0.merge(0, n, runs, &out.epoch_mean, &out.epoch_m2);
+                        seg_acc.1.merge(0, m, runs, &out.meas_mean, &out.meas_m2);
                     }
                 }
-                ask(observer.on_progress(merger.runs, cfg.runs));
+                let first = (b * REDUCTION_BLOCK_RUNS) as u64;
+                kept.extend(
+                    out.kept
+                        .iter()
+                        .map(|ks| (first + ks.lane as u64, ks.clone())),
+                );
+            };
+            let mut progress = |done: usize| {
+                ask(observer.on_progress(equivalent(wave, si, done, wave_len), cfg.runs))
+            };
+            let (done, next) = pass(
+                &p,
+                pool.as_ref(),
+                &mut states,
+                &mut merge,
+                &mut progress,
+                source,
+                fetch,
+            )?;
+            fetched = next;
+            if done < blocks.len() {
+                // Stopped inside the segment.
+                kept_what = match (n_waves, segments.len()) {
+                    (1, 1) => Kept::Blocks(done),
+                    _ if wave > 0 => Kept::Waves,
+                    _ => Kept::Steps(if si == 0 { 0 } else { segments[si - 1].1 }),
+                };
+                if let Kept::Blocks(j) = kept_what {
+                    // The merged prefix of blocks is complete: its moments are final.
+                    sink.segment_done(k0, k1, wave)?;
+                    seg_acc.0.emit(steps, &mut |mo| sink.epoch(mo))?;
+                    seg_acc.1.emit(steps, &mut |mo| sink.measurement(mo))?;
+                    emit_kept(sink, &mut kept)?;
+                    finish_blocks(
+                        path,
+                        &plan,
+                        &mut merged,
+                        &blocks[..j],
+                        &states[..j],
+                        rec.checkpoints.len(),
+                        cfg,
+                    );
+                } else if let Kept::Steps(through) = kept_what {
+                    let reached_now = rec.checkpoints.partition_point(|&k| k <= through);
+                    finish_blocks(path, &plan, &mut merged, &blocks, &states, reached_now, cfg);
+                }
+                break 'waves;
+            }
+            reached = rec.checkpoints.partition_point(|&k| k <= k1);
+            sink.segment_done(k0, k1, wave)?;
+            if merged.all.is_none() {
+                seg_acc.0.emit(steps, &mut |mo| sink.epoch(mo))?;
+                seg_acc.1.emit(steps, &mut |mo| sink.measurement(mo))?;
+            }
+            emit_kept(sink, &mut kept)?;
+            if stop.load(Ordering::Relaxed) && si + 1 < segments.len() {
+                kept_what = if wave > 0 {
+                    Kept::Waves
+                } else {
+                    Kept::Steps(k1)
+                };
+                if wave == 0 {
+                    finish_blocks(path, &plan, &mut merged, &blocks, &states, reached, cfg);
+                }
+                break 'waves;
             }
         }
-        Some(pool) => {
-            let window = if cfg.window_blocks > 0 {
-                cfg.window_blocks
-            } else {
-                let per_block = BlockOut::stats_bytes(&plan).max(1);
-                (4 * threads)
-                    .min(WAVE_MEMORY_BYTES / per_block)
-                    .max(threads)
-            };
-            let plan = &plan;
-            let stop = &stop;
-            let pool_of_outs: std::sync::Mutex<Vec<BlockOut>> = std::sync::Mutex::new(Vec::new());
-            let pool_of_outs = &pool_of_outs;
-            let (tx, rx) = std::sync::mpsc::channel::<(usize, Option<BlockOut>)>();
-            pool.in_place_scope_fifo(|scope| {
-                let spawn = |b: usize| {
-                    let tx = tx.clone();
-                    scope.spawn_fifo(move |_| {
-                        let out = if stop.load(Ordering::Relaxed) {
-                            None
-                        } else {
-                            let reuse = pool_of_outs.lock().ok().and_then(|mut v| v.pop());
-                            simulate_block(path, plan, block_request(b, cfg), Some(stop), reuse)
-                        };
-                        // The receiver is gone only after an interruption: nothing to do.
-                        let _ = tx.send((b, out));
-                    });
-                };
-                let mut next_spawn = 0;
-                while next_spawn < n_blocks.min(window) {
-                    spawn(next_spawn);
-                    next_spawn += 1;
-                }
-                // Merge strictly in block order, whatever order the blocks finish in; keep at
-                // most `window` blocks simulated-but-unmerged (bounded memory).
-                let mut pending: BTreeMap<usize, Option<BlockOut>> = BTreeMap::new();
-                let mut next_merge = 0;
-                while next_merge < n_blocks && !interrupted {
-                    let (b, out) = match rx.recv_timeout(POLL_INTERVAL) {
-                        Ok(done) => done,
-                        Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
-                            ask(observer.on_progress(merger.runs, cfg.runs));
-                            continue;
-                        }
-                        Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
-                            unreachable!("the runner holds a sender until the scope ends")
-                        }
-                    };
-                    pending.insert(b, out);
-                    while let Some(out) = pending.remove(&next_merge) {
-                        match out {
-                            Some(mut out) => {
-                                merger.merge(&mut out, block_request(next_merge, cfg).sample);
-                                if let Ok(mut v) = pool_of_outs.lock() {
-                                    v.push(out);
-                                }
-                                next_merge += 1;
-                                ask(observer.on_progress(merger.runs, cfg.runs));
-                                if next_spawn < n_blocks {
-                                    spawn(next_spawn);
-                                    next_spawn += 1;
-                                }
-                            }
-                            None => {
-                                interrupted = true;
-                                break;
-                            }
-                        }
-                    }
-                }
-            });
+        finish_blocks(path, &plan, &mut merged, &blocks, &states, reached, cfg);
+        snapshot = None;
+        if stop.load(Ordering::Relaxed) && wave + 1 < n_waves {
+            kept_what = Kept::Waves;
+            break;
         }
     }
 
-    crate::timing::mark("engine: blocks merged");
-    let n = plan.n;
-    let done = merger.runs > 0;
-    // Covariances and σ of every recorded epoch, each epoch on its own (so the pool cannot
-    // change a bit); on W2's 10 001 epochs this was a serial 3–5 ms after the last block.
-    let to_epochs = |steps: &[usize], acc: &[MomentAccumulator]| -> Vec<Moments> {
-        if !done {
-            return Vec::new();
-        }
-        match &pool {
-            Some(pool) => pool.install(|| {
-                steps
-                    .par_iter()
-                    .zip(acc.par_iter())
-                    .with_min_len(256)
-                    .map(|(&k, a)| a.moments_at(k))
-                    .collect()
-            }),
-            None => steps
-                .iter()
-                .zip(acc)
-                .map(|(&k, a)| a.moments_at(k))
-                .collect(),
-        }
+    // What an interrupted ensemble keeps.
+    if kept_what == Kept::Waves
+        && let Some(before) = snapshot.take()
+    {
+        merged = before;
+    }
+    let steps_completed = match kept_what {
+        Kept::Steps(through) => through,
+        _ => steps,
     };
-    let epochs = to_epochs(&plan.rec.epochs, &merger.epochs);
-    let measurement_epochs = to_epochs(&plan.rec.meas_epochs, &merger.meas);
-    let cn = plan.rec.checkpoints.len() * n;
+    if let Some((all, meas)) = &merged.all
+        && merged.runs > 0
+    {
+        all.emit(steps_completed, &mut |mo| sink.epoch(mo))?;
+        meas.emit(steps_completed, &mut |mo| sink.measurement(mo))?;
+    }
+    crate::timing::mark("engine: blocks merged");
+    let mut checkpoint_steps = rec.checkpoints.clone();
+    checkpoint_steps.retain(|&k| k <= steps_completed);
+    let done = merged.runs > 0;
+    let cn = checkpoint_steps.len() * n;
     let joint = StackedMoments {
-        steps: plan.rec.checkpoints.clone(),
-        runs: merger.joint.count(),
-        mean: if done {
-            merger.joint.mean().to_vec()
+        steps: checkpoint_steps.clone(),
+        runs: merged.joint.count(),
+        mean: if done && cn > 0 {
+            merged.joint.mean()[..cn].to_vec()
         } else {
             Vec::new()
         },
         cov: if done && cn > 0 {
-            merger.joint.covariance()
+            let full = merged.joint.covariance();
+            let d = merged.joint.dim();
+            (0..cn)
+                .flat_map(|i| full[i * d..i * d + cn].iter().copied())
+                .collect()
         } else {
             Vec::new()
         },
     };
     Ok(EnsembleResult {
         runs_requested: cfg.runs,
-        runs_completed: merger.runs,
-        interrupted,
+        runs_completed: merged.runs,
+        steps_completed,
+        interrupted: kept_what != Kept::All,
         seed: cfg.seed,
-        epochs,
-        checkpoint_steps: plan.rec.checkpoints.clone(),
+        epochs: Vec::new(),
+        checkpoint_steps,
         joint,
         sample: CheckpointSample {
-            runs: merger.sample_runs,
-            states: merger.sample,
+            runs: merged.sample_runs,
+            states: merged.sample,
         },
-        measurement_epochs,
-        kept: merger.kept,
+        measurement_epochs: Vec::new(),
+        kept: Vec::new(),
         simd: path,
     })
+}
+
+/// The kept runs' states of a segment, run by run in step order.
+fn emit_kept(sink: &mut dyn EnsembleSink, kept: &mut [(u64, KeptState)]) -> Result<(), Error> {
+    kept.sort_by_key(|(run, ks)| (*run, ks.step));
+    for (run, ks) in kept.iter() {
+        sink.kept(*run, ks.step, &ks.x, ks.y.as_deref())?;
+    }
+    Ok(())
+}
+
+/// Runs the ensemble of `cfg` on the discrete model `dm` held in memory (the model that is
+/// *simulated*: pass a mutated one to simulate something other than the analytic side), with
+/// x(0) ~ N(μ0, P0) and the measurement model (H, R) of `model`, and returns everything,
+/// epochs and kept trajectories included. [`run_streamed`] with a collecting sink.
+///
+/// # Errors
+/// As [`run_streamed`].
+pub fn run_ensemble(
+    dm: &DiscreteModel,
+    model: &LinearModel,
+    cfg: &EnsembleSettings,
+    observer: &mut dyn Observer,
+) -> Result<EnsembleResult, Error> {
+    assert_eq!(
+        dm.n(),
+        model.n(),
+        "discrete model and linear model have different state counts"
+    );
+    let mut source = ModelSource::new(dm);
+    let mut sink = Collect {
+        n: dm.n(),
+        steps: dm.n_steps(),
+        ..Collect::default()
+    };
+    let mut r = run_streamed(model, &mut source, cfg, &mut sink, observer)?;
+    let done = r.runs_completed > 0;
+    r.epochs = if done { sink.epochs } else { Vec::new() };
+    r.measurement_epochs = if done { sink.meas } else { Vec::new() };
+    r.kept = sink.kept.into_values().collect();
+    if r.interrupted {
+        r.kept.retain(|k| k.run < r.runs_completed);
+    }
+    Ok(r)
 }
 
 /// Replays run `run` alone with the ensemble's kernel: the same trajectory and measurements,
@@ -600,15 +1134,8 @@ pub fn replay_run(
     if cfg.measurement_every == 0 {
         return Err(InputError::at("ensemble.measurement_every", "must be >= 1, got 0").into());
     }
+    let plan = ModelPlan::new(model, cfg.seed, cfg.process_noise, cfg.measurement_every);
     let rec = cfg.recording(dm.n_steps(), Vec::new(), model.h().is_some());
-    let plan = SimPlan::new(
-        dm,
-        model,
-        rec,
-        cfg.seed,
-        cfg.process_noise,
-        pack_steps(dm, None),
-    );
     let req = BlockRequest {
         first_run: run,
         runs: 1,
@@ -616,13 +1143,33 @@ pub fn replay_run(
         sample: 0,
         stats: false,
     };
-    let out = simulate_block(
-        cfg.simd.unwrap_or_else(SimdPath::detect),
-        &plan,
-        req,
-        None,
-        None,
-    )
-    .expect("a block without a stop flag always finishes");
-    Ok(out.kept.into_iter().next().expect("one kept run"))
+    let path = cfg.simd.unwrap_or_else(SimdPath::detect);
+    let mut source = ModelSource::new(dm);
+    let mut st = start_block(path, &plan, req, 0);
+    let (mut sc, mut out) = (Scratch::default(), SegmentOut::default());
+    let mut sink = Collect {
+        n: dm.n(),
+        steps: dm.n_steps(),
+        ..Collect::default()
+    };
+    let len = cfg.segment_steps.max(MAX_SEGMENT_STEPS);
+    let mut k0 = 0;
+    loop {
+        let k1 = (k0 + len).min(dm.n_steps());
+        let seg = source.segment(k0, k1, 0)?;
+        let srec = SegmentRecording::new(&rec, k0, k1);
+        advance_block(path, &plan, &seg, &srec, &mut st, &mut sc, &mut out, None);
+        for ks in &out.kept {
+            sink.kept(run, ks.step, &ks.x, ks.y.as_deref())?;
+        }
+        if k1 == dm.n_steps() {
+            break;
+        }
+        k0 = k1;
+    }
+    Ok(sink
+        .kept
+        .into_values()
+        .next()
+        .expect("the replayed run is kept"))
 }

@@ -21,7 +21,7 @@ pub use expm::expm;
 pub(crate) use expm::{balance, expm_dense};
 pub use metrics::{covrel, norm_max, norm1, normrel, zero_abs};
 pub use psd::{PSD_TOL, cholesky_semidefinite, psd_factor};
-pub(crate) use psd::{psd_factor_dense, psd_part_factor};
+pub(crate) use psd::{cholesky_semidefinite_into, psd_factor_dense, psd_part_factor};
 
 #[cfg(test)]
 mod tests {

@@ -237,7 +237,15 @@ impl EvdWorkspace {
 pub fn cholesky_semidefinite(a: &Mat<f64>) -> Mat<f64> {
     let n = a.nrows();
     assert_eq!(n, a.ncols());
-    let mut l = Mat::<f64>::zeros(n, n);
+    let mut l = Dense::zeros(n, n);
+    cholesky_semidefinite_into(&Dense::from_mat(a.as_ref()), &mut l);
+    l.to_mat()
+}
+
+/// [`cholesky_semidefinite`] on row-major matrices: `l` (n × n) receives the factor of `a`.
+pub(crate) fn cholesky_semidefinite_into(a: &Dense, l: &mut Dense) {
+    let n = a.rows();
+    l.data_mut().fill(0.0);
     for j in 0..n {
         let mut d = a[(j, j)];
         for k in 0..j {
@@ -257,7 +265,6 @@ pub fn cholesky_semidefinite(a: &Mat<f64>) -> Mat<f64> {
             l[(i, j)] = s / ljj;
         }
     }
-    l
 }
 
 #[cfg(test)]

@@ -23,7 +23,7 @@ use crate::error::InputError;
 use crate::model::{LinearModel, TimeGrid};
 use serde::Deserialize;
 
-pub use build::{default_record_every, parse_csv};
+pub use build::{CsvTable, default_record_every, parse_csv};
 
 /// The `[ensemble]` table: how many runs, under which seed, how many kept.
 #[derive(Debug, Clone, PartialEq)]

@@ -355,6 +355,7 @@ pub struct RawProfile {
     pub t_s: Option<Vec<f64>>,
     pub values: Option<Vec<f64>>,
     pub file: Option<String>,
+    pub column: Option<String>,
 }
 
 impl RawProfile {
@@ -369,6 +370,7 @@ impl RawProfile {
             ("t_s", self.t_s.is_some()),
             ("values", self.values.is_some()),
             ("file", self.file.is_some()),
+            ("column", self.column.is_some()),
         ]
     }
 }

@@ -62,6 +62,8 @@ pub(super) struct Ctx<'a> {
     pub(super) attachments: Vec<(String, Vec<u8>)>,
     /// The `[profiles]` table, once built.
     pub(super) profiles: BTreeMap<String, Profile>,
+    /// Multi-column CSV files parsed so far, by the name as written (each parsed once).
+    pub(super) tables: BTreeMap<String, std::sync::Arc<super::profiles::CsvTable>>,
 }
 
 impl<'a> Ctx<'a> {
@@ -73,6 +75,7 @@ impl<'a> Ctx<'a> {
             resolve,
             attachments: Vec::new(),
             profiles: BTreeMap::new(),
+            tables: BTreeMap::new(),
         };
         if g != STANDARD_GRAVITY_MPS2 {
             cx.notes.push(format!(

@@ -39,7 +39,7 @@ use crate::units::STANDARD_GRAVITY_MPS2;
 use check::{check_dim, err, positive};
 use context::Ctx;
 
-pub use profiles::parse_csv;
+pub use profiles::{CsvTable, parse_csv};
 pub use time::default_record_every;
 
 /// Reads a file referenced by the scenario (a CSV profile) by its name as written.

@@ -82,21 +82,49 @@ impl Ctx<'_> {
         Ok(p)
     }
 
-    /// `kind = "csv"`: a table read from `file`.
+    /// `kind = "csv"`: a table read from `file` — its second column, or the column named
+    /// `column` of a multi-column file whose first column is `t_s`.
     fn csv_profile(&mut self, key: &str, t: &RawProfile) -> Result<Profile, InputError> {
-        only_keys(key, "csv", &t.given_keys(), &["file"])?;
+        only_keys(key, "csv", &t.given_keys(), &["file", "column"])?;
         let fkey = format!("{key}.file");
         let file = t
             .file
             .as_deref()
             .ok_or_else(|| err(&fkey, "missing: a csv profile needs `file`"))?;
-        let (t_s, value) = self.csv(&fkey, file)?;
-        Ok(Profile::Table { t_s, value })
+        let Some(column) = &t.column else {
+            let bytes = self.csv_bytes(&fkey, file)?;
+            let (t_s, value) = parse_csv(file.trim(), &bytes).map_err(|e| err(&fkey, e))?;
+            return Ok(Profile::Table { t_s, value });
+        };
+        let name = file.trim().to_string();
+        let table = match self.tables.get(&name) {
+            Some(t) => t.clone(),
+            None => {
+                let bytes = self.csv_bytes(&fkey, file)?;
+                let parsed =
+                    std::sync::Arc::new(CsvTable::parse(&name, &bytes).map_err(|e| err(&fkey, e))?);
+                self.tables.insert(name.clone(), parsed.clone());
+                parsed
+            }
+        };
+        let value = table.column(column).ok_or_else(|| {
+            err(
+                format!("{key}.column"),
+                format!(
+                    "{name} has no column {column:?} (its columns: {})",
+                    table.names[1..].join(", ")
+                ),
+            )
+        })?;
+        Ok(Profile::Table {
+            t_s: table.t_s.clone(),
+            value: value.to_vec(),
+        })
     }
 
-    /// Reads and parses a two-column CSV (`t_s,value` header, then rows), keeping the bytes as an
-    /// attachment under the name as written.
-    fn csv(&mut self, key: &str, file: &str) -> Result<(Vec<f64>, Vec<f64>), InputError> {
+    /// The bytes of a referenced file, read once through the resolver and kept as an attachment
+    /// under the name as written.
+    fn csv_bytes(&mut self, key: &str, file: &str) -> Result<Vec<u8>, InputError> {
         let f = file.trim();
         if f.is_empty() || f.starts_with('/') || f.starts_with('\\') || f.contains(':') {
             return Err(err(
@@ -104,15 +132,125 @@ impl Ctx<'_> {
                 format!("{file:?} must be a path relative to the scenario file"),
             ));
         }
-        let bytes = match self.attachments.iter().find(|(n, _)| n == f) {
+        Ok(match self.attachments.iter().find(|(n, _)| n == f) {
             Some((_, b)) => b.clone(),
             None => {
                 let b = (self.resolve)(f).map_err(|e| err(key, e))?;
                 self.attachments.push((f.to_string(), b.clone()));
                 b
             }
-        };
-        parse_csv(f, &bytes).map_err(|e| err(key, e))
+        })
+    }
+}
+
+/// A multi-column CSV of time series (a trajectory file): a header naming the columns, the first
+/// of which is `t_s` (seconds, strictly increasing), then rows of finite numbers, one per
+/// column. Blank lines and lines starting with `#` are skipped; a UTF-8 byte-order mark is
+/// allowed. A column drives a profile by linear interpolation between rows (held at the first
+/// and last values outside the file's time span), like a `table`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CsvTable {
+    /// The header, `t_s` first.
+    pub names: Vec<String>,
+    /// The times.
+    pub t_s: Vec<f64>,
+    /// The other columns, in header order.
+    pub columns: Vec<Vec<f64>>,
+}
+
+impl CsvTable {
+    /// Parses `bytes` of the file `name`. Errors name the file, the line and the column.
+    pub fn parse(name: &str, bytes: &[u8]) -> Result<CsvTable, String> {
+        let text = std::str::from_utf8(bytes).map_err(|_| format!("{name} is not UTF-8 text"))?;
+        let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+        let mut names: Option<Vec<String>> = None;
+        let (mut t_s, mut columns): (Vec<f64>, Vec<Vec<f64>>) = (Vec::new(), Vec::new());
+        for (i, raw_line) in text.lines().enumerate() {
+            let line = raw_line.trim();
+            let ln = i + 1;
+            if line.is_empty() || line.starts_with('#') {
+                continue;
+            }
+            let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+            let Some(header) = &names else {
+                if fields.first() != Some(&"t_s") {
+                    return Err(format!(
+                        "{name} line {ln}: the header's first column must be `t_s`, got {:?}",
+                        fields.first().copied().unwrap_or("")
+                    ));
+                }
+                if fields.len() < 2 {
+                    return Err(format!("{name} line {ln}: the header names no data column"));
+                }
+                for (c, f) in fields.iter().enumerate() {
+                    if f.is_empty() {
+                        return Err(format!("{name} line {ln}: column {} has no name", c + 1));
+                    }
+                    if fields[..c].contains(f) {
+                        return Err(format!("{name} line {ln}: column {f:?} is named twice"));
+                    }
+                }
+                columns = vec![Vec::new(); fields.len() - 1];
+                names = Some(fields.iter().map(|f| f.to_string()).collect());
+                continue;
+            };
+            if fields.len() != header.len() {
+                return Err(format!(
+                    "{name} line {ln}: {} columns, the header has {} ({})",
+                    fields.len(),
+                    header.len(),
+                    header.join(",")
+                ));
+            }
+            for (c, f) in fields.iter().enumerate() {
+                let v = f
+                    .parse::<f64>()
+                    .ok()
+                    .filter(|v| v.is_finite())
+                    .ok_or_else(|| {
+                        if f.is_empty() {
+                            format!(
+                                "{name} line {ln}, column {}: the value is missing",
+                                header[c]
+                            )
+                        } else {
+                            format!(
+                                "{name} line {ln}, column {}: {f:?} is not a finite number",
+                                header[c]
+                            )
+                        }
+                    })?;
+                if c == 0 {
+                    if let Some(&last) = t_s.last()
+                        && v <= last
+                    {
+                        return Err(format!(
+                            "{name} line {ln}, column t_s: times must be strictly increasing, got {v} after {last}"
+                        ));
+                    }
+                    t_s.push(v);
+                } else {
+                    columns[c - 1].push(v);
+                }
+            }
+        }
+        let names = names.ok_or_else(|| format!("{name}: no header line"))?;
+        if t_s.is_empty() {
+            return Err(format!("{name}: no data rows after the header"));
+        }
+        Ok(CsvTable {
+            names,
+            t_s,
+            columns,
+        })
+    }
+
+    /// The values of the column named `column` (not `t_s`).
+    pub fn column(&self, column: &str) -> Option<&[f64]> {
+        self.names[1..]
+            .iter()
+            .position(|n| n == column)
+            .map(|c| self.columns[c].as_slice())
     }
 }
 
