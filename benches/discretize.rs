@@ -20,7 +20,7 @@ fn diag(v: &[f64]) -> Mat<f64> {
     Mat::from_fn(v.len(), v.len(), |i, j| if i == j { v[i] } else { 0.0 })
 }
 
-/// Example 4.18 (SPEC §1.5 item 8), 100 Hz, a(t) = 2 sin(2π t/20).
+/// Example 4.18 (`docs/scenario-format.md` §7), 100 Hz, a(t) = 2 sin(2π t/20).
 fn example_4_18(duration_s: f64) -> (LinearModel, TimeGrid) {
     let beta = 1.0 / 60.0;
     let mut f = Mat::<f64>::zeros(5, 5);

@@ -1,6 +1,6 @@
-//! Engine benchmarks (SPEC §4): normals/s per SIMD path, run-steps/s of the ensemble engine on
-//! the W1/W2 workloads and on other sizes (LTI and time-varying), 1 vs 2 threads, and the
-//! hand-written block kernel against faer's matmul.
+//! Engine benchmarks (`docs/performance.md`): normals/s per SIMD path, run-steps/s of the
+//! ensemble engine on the W1/W2 workloads and on other sizes (LTI and time-varying), 1 vs 2
+//! threads, and the hand-written block kernel against faer's matmul.
 //!
 //! `cargo bench --bench engine` runs everything once (best of a few repetitions);
 //! `cargo bench --bench engine -- w1 w2` runs only the named groups

@@ -1,4 +1,5 @@
-//! Building blocks of truth models (SPEC §1.4, Farrell §4.6.3) and state augmentation (4.70–4.78).
+//! Building blocks of truth models (`docs/scenario-format.md` §3.8, Farrell §4.6.3) and state
+//! augmentation (4.70–4.78).
 //!
 //! Owns the catalogue of sensor-error processes — random constant, random walk, first- and
 //! second-order Gauss–Markov, white noise on an input — each with its closed-form moments where
@@ -44,7 +45,9 @@ impl RandomConstant {
 /// "constant plus random walk".
 #[derive(Debug, Clone, PartialEq)]
 pub struct RandomWalk {
+    /// Two-sided PSD Q of the driving white noise w, (state unit)²/s; the datasheet density is √Q.
     pub psd: f64,
+    /// Initial variance P0, (state unit)²; > 0 makes it a constant plus random walk.
     pub p0: f64,
 }
 
@@ -64,7 +67,9 @@ impl RandomWalk {
 pub struct GaussMarkov1 {
     /// β = 1/τ (1/s), > 0.
     pub beta: f64,
+    /// Two-sided PSD Q of the driving white noise w, (state unit)²/s; P∞ = Q/(2β).
     pub psd: f64,
+    /// Initial variance P0, (state unit)²; P0 = P∞ starts the process stationary.
     pub p0: f64,
 }
 
@@ -135,16 +140,23 @@ impl GaussMarkov2 {
 /// noise channel, no state.
 #[derive(Debug, Clone, PartialEq)]
 pub struct WhiteNoise {
+    /// Two-sided PSD Q of w, (unit of w)²·s = (unit of w)²/Hz, with w in the block's `unit`
+    /// (the scenario default: the unit of the first target's derivative); the density is √Q.
     pub psd: f64,
 }
 
 /// The process a block models.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Process {
+    /// ẋ = 0 (4.80): one state, no noise channel (`kind = "random_constant"`).
     RandomConstant(RandomConstant),
+    /// ẋ = w (4.83–4.86): one state, one noise channel (`kind = "random_walk"`).
     RandomWalk(RandomWalk),
+    /// ẋ = −βx + w (4.90): one state, one noise channel (`kind = "gauss_markov"`).
     GaussMarkov1(GaussMarkov1),
+    /// ẍ + 2ζω₀ẋ + ω₀²x = w: states [x, ẋ], one noise channel (`kind = "gauss_markov2"`).
     GaussMarkov2(GaussMarkov2),
+    /// White noise into the states it drives: no state, one noise channel (`kind = "white"`).
     White(WhiteNoise),
 }
 
@@ -165,11 +177,15 @@ impl Process {
 /// white block: ẋ_target += gain · w).
 #[derive(Debug, Clone, PartialEq)]
 pub enum Gain {
+    /// A constant gain, added to the F entry (for a white block: the G entry) of the coupling,
+    /// in (target unit/s) per unit of the block's output, already converted from the file's units.
     Constant(f64),
     /// `scale · profile(t)`: a time-varying F entry (e.g. a(t)·δk). Not allowed for white noise,
     /// whose gain lives in the constant G.
     Varying {
+        /// Constant factor of the entry, including the unit conversion between the two states.
         scale: f64,
+        /// The time function (e.g. the true acceleration a(t)), evaluated in seconds.
         profile: Profile,
     },
 }
@@ -177,7 +193,9 @@ pub enum Gain {
 /// One coupling of a block into a named state.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Coupling {
+    /// Name of the driven state (a nominal state or another block's state, never the block's own).
     pub target: String,
+    /// The factor with which the block's output enters the target's derivative.
     pub gain: Gain,
 }
 
@@ -188,11 +206,13 @@ pub struct Block {
     pub name: String,
     /// Unit of the (first) state ("" when unspecified).
     pub unit: String,
+    /// The process the block models, with its parameters in the block's own units.
     pub process: Process,
     /// Initial mean of the (first) state.
     pub mean0: f64,
     /// Name of the block's noise channel (unused by a random constant).
     pub noise_name: String,
+    /// Where the block's output enters other states (for a white block: at least one).
     pub drives: Vec<Coupling>,
 }
 

@@ -1,4 +1,4 @@
-//! Command-line flags (SPEC §3.1) and the terminal progress bar.
+//! Command-line flags (`docs/cli.md`) and the terminal progress bar.
 //!
 //! Owns the low-level argument structs (they mirror the flags; validation into domain values
 //! happens in the commands) and the only code that knows about terminals: the indicatif progress
@@ -89,7 +89,7 @@ pub struct CheckArgs {
 pub struct AnalyticArgs {
     /// A scenario TOML file or the name of a built-in scenario.
     pub scenario: String,
-    /// Print the SPEC §3.2 JSON object instead of a table.
+    /// Print the analytic moments as one JSON object (docs/cli.md) instead of a table.
     #[arg(long)]
     pub json: bool,
     /// Qd method: exact (default), taylor (4.119) or first-order (4.111).

@@ -106,7 +106,8 @@ fn all_finite(v: &Value) -> bool {
     }
 }
 
-/// The SPEC §3.2 object, its keys in the order the SPEC lists them (`format` first).
+/// The `analytic --json` object of `docs/cli.md`, its keys in the order listed there (`format`
+/// first).
 #[derive(serde::Serialize)]
 struct AnalyticJson<'a> {
     format: &'static str,
@@ -135,7 +136,7 @@ struct ModelJson<'a> {
     x0_mean: &'a [f64],
 }
 
-/// The SPEC §3.2 object as one line of JSON text.
+/// The `analytic --json` object (`docs/cli.md`) as one line of JSON text.
 fn analytic_json(
     s: &Scenario,
     dm: &DiscreteModel,

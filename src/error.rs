@@ -12,8 +12,13 @@ use std::fmt;
 /// whole file); `file` is the file the key lives in (empty for flags).
 #[derive(Debug, Clone, PartialEq)]
 pub struct InputError {
+    /// The file the bad value lives in, as the user named it (empty for a flag, or until the
+    /// loader fills it in with [`InputError::in_file`]).
     pub file: String,
+    /// Dotted key path with 0-based `[i]` indices (`model.blocks[2].tau_s`), or the flag
+    /// (`--runs`); empty when the problem is the whole file.
     pub key: String,
+    /// What is wrong, in words, with the offending value where it helps (`must be > 0, got -1`).
     pub reason: String,
 }
 
@@ -69,11 +74,14 @@ impl std::error::Error for InputError {}
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("numerical failure in {context}: {reason}")]
 pub struct NumericalError {
+    /// The computation that failed (e.g. `discretization step 12`).
     pub context: String,
+    /// Why it failed (e.g. `a value is NaN or infinite`).
     pub reason: String,
 }
 
 impl NumericalError {
+    /// A failure of the computation `context` for `reason`.
     pub fn new(context: impl Into<String>, reason: impl Into<String>) -> Self {
         NumericalError {
             context: context.into(),
@@ -85,21 +93,29 @@ impl NumericalError {
 /// Every error the library returns.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
+    /// Bad input (scenario, flag, log): exit code 2.
     #[error("{0}")]
     Input(#[from] InputError),
+    /// A numerical failure on valid input (e.g. a model that diverges): exit code 3.
     #[error("{0}")]
     Numerical(#[from] NumericalError),
+    /// An operating-system I/O failure: exit code 3.
     #[error("{context}: {source}")]
     Io {
+        /// What was being done, naming the file (e.g. `writing run.mcap`).
         context: String,
+        /// The underlying I/O error.
         #[source]
         source: std::io::Error,
     },
+    /// The run was stopped by its stop flag (Ctrl-C) before all runs finished; what finished
+    /// is kept by the caller (the CLI writes a log marked `interrupted`): exit code 130.
     #[error("interrupted")]
     Interrupted,
 }
 
 impl Error {
+    /// An [`Error::Io`] for `source` while doing `context`.
     pub fn io(context: impl Into<String>, source: std::io::Error) -> Self {
         Error::Io {
             context: context.into(),
@@ -107,7 +123,8 @@ impl Error {
         }
     }
 
-    /// The process exit code of SPEC §3.1: 2 bad input, 3 runtime failure, 130 interrupted.
+    /// The process exit code of `docs/cli.md` ("Exit codes"): 2 bad input, 3 runtime failure,
+    /// 130 interrupted.
     pub fn exit_code(&self) -> i32 {
         match self {
             Error::Input(_) => 2,
@@ -117,4 +134,5 @@ impl Error {
     }
 }
 
+/// `Result` with the library's [`Error`] as the default error type.
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -1,9 +1,9 @@
 //! The `truthsim` binary: parse flags → run a command → report → exit code.
 //!
-//! This is the only place that picks exit codes (SPEC §3.1): 0 accepted / success, 1 acceptance
-//! rejected (the run completed and its log is complete), 2 bad input, 3 runtime failure,
-//! 130 interrupted. Bad input never panics: every error is printed as one paragraph naming the
-//! file, the key and the problem.
+//! This is the only place that picks exit codes (`docs/cli.md`, "Exit codes"): 0 accepted /
+//! success, 1 acceptance rejected (the run completed and its log is complete), 2 bad input,
+//! 3 runtime failure, 130 interrupted. Bad input never panics: every error is printed as one
+//! paragraph naming the file, the key and the problem.
 
 mod cli;
 mod commands;

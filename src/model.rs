@@ -1,8 +1,9 @@
-//! The validated continuous-time model (SPEC §1.1, Farrell eqn 4.57) and its time grid.
+//! The validated continuous-time model (`docs/models.md` §1, Farrell eqn 4.57) and its time grid.
 //!
 //! Owns the nouns every later stage consumes: [`LinearModel`] (F(t), G, Q, H, R, μ0, P0, a known
 //! input, named states with units), [`Profile`] (a scalar function of time that drives a
-//! time-varying F entry or a known input) and [`TimeGrid`] (SPEC §3.4's step/duration rules).
+//! time-varying F entry or a known input) and [`TimeGrid`] (the step/duration rules of
+//! `docs/scenario-format.md` §3.3).
 //!
 //! A `LinearModel` is built only through [`LinearModel::new`], which checks dimensions,
 //! finiteness, symmetry and positive semi-definiteness and reports the offending key; once a
@@ -16,7 +17,10 @@ use crate::error::InputError;
 /// A named state with its unit (e.g. `dp` in `m`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct StateInfo {
+    /// The state's name, unique within a model (`dp`, `ba_rate`).
     pub name: String,
+    /// The unit the state is kept in, as a unit string (`m`, `m/s`, `deg`); `""` for a
+    /// unit-less state.
     pub unit: String,
 }
 
@@ -27,14 +31,23 @@ pub enum Profile {
     Constant(f64),
     /// `offset + amplitude · sin(2π · frequency_hz · t + phase_rad)`.
     Sinusoid {
+        /// Amplitude, in the driven quantity's unit.
         amplitude: f64,
+        /// Frequency f in Hz (cycles per second, not rad/s).
         frequency_hz: f64,
+        /// Phase at t = 0, in radians.
         phase_rad: f64,
+        /// Constant added to the sinusoid, in the driven quantity's unit.
         offset: f64,
     },
     /// Piecewise-linear interpolation through `(t_s[i], value[i])`, `t_s` strictly increasing,
     /// held at the end values outside `[t_s[0], t_s[last]]`.
-    Table { t_s: Vec<f64>, value: Vec<f64> },
+    Table {
+        /// Breakpoint times in seconds, strictly increasing, at least one.
+        t_s: Vec<f64>,
+        /// Values at the breakpoints (same length as `t_s`), in the driven quantity's unit.
+        value: Vec<f64>,
+    },
 }
 
 impl Profile {
@@ -112,13 +125,18 @@ impl Profile {
 /// `F[row][col](t) = F0[row][col] + scale · profile(t)`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct VaryingEntry {
+    /// 0-based row of the entry in F (the state whose derivative it feeds).
     pub row: usize,
+    /// 0-based column of the entry in F (the state it multiplies).
     pub col: usize,
+    /// Constant factor of the entry, unit conversion between the two states included.
     pub scale: f64,
+    /// The time function (seconds in, the profile's unit out), e.g. the true acceleration a(t).
     pub profile: Profile,
 }
 
-/// A known deterministic input (SPEC §1.1, section 4.8): ẋ gains `B u(t)`; it moves the mean only.
+/// A known deterministic input (`docs/models.md` §5, Farrell section 4.8): ẋ gains `B u(t)`; it
+/// moves the mean only.
 #[derive(Debug, Clone, PartialEq)]
 pub struct KnownInput {
     /// n × l input matrix.
@@ -129,7 +147,8 @@ pub struct KnownInput {
     pub names: Vec<String>,
 }
 
-/// Where a time-varying F is evaluated within each (sub-)step (SPEC §3.4).
+/// Where a time-varying F is evaluated within each (sub-)step (`[time] evaluate`,
+/// `docs/scenario-format.md` §3.3; accuracy in `docs/models.md` §5).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Evaluate {
     /// F held at F(t_k) over [t_k, t_k + h) — first-order accurate in h.
@@ -139,6 +158,7 @@ pub enum Evaluate {
 }
 
 impl Evaluate {
+    /// The scenario-file spelling: `left` or `midpoint`.
     pub fn as_str(&self) -> &'static str {
         match self {
             Evaluate::Left => "left",
@@ -147,7 +167,8 @@ impl Evaluate {
     }
 }
 
-/// The time grid of SPEC §3.4: K = round(duration/dt) steps, t_k = k·dt, dt a whole number of ns.
+/// The time grid of `docs/scenario-format.md` §3.3: K = round(duration/dt) steps, t_k = k·dt, dt
+/// a whole number of ns.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TimeGrid {
     dt_s: f64,
@@ -220,9 +241,11 @@ impl TimeGrid {
         })
     }
 
+    /// The step dt in seconds, as given.
     pub fn dt_s(&self) -> f64 {
         self.dt_s
     }
+    /// The step dt in whole nanoseconds (dt_s · 1e9, rounded; the log's time unit).
     pub fn dt_ns(&self) -> u64 {
         self.dt_ns
     }
@@ -230,9 +253,12 @@ impl TimeGrid {
     pub fn steps(&self) -> usize {
         self.steps
     }
+    /// Where a time-varying F (and a known input) is held within each sub-step.
     pub fn evaluate(&self) -> Evaluate {
         self.evaluate
     }
+    /// Number m ≥ 1 of sub-steps of length dt/m over which a time-varying F and a known input
+    /// are held and chained (an LTI model without input is unaffected).
     pub fn substeps(&self) -> usize {
         self.substeps
     }
@@ -244,6 +270,7 @@ impl TimeGrid {
     pub fn time_ns(&self, k: usize) -> u64 {
         k as u64 * self.dt_ns
     }
+    /// Simulated duration K·dt in seconds (the time of the last epoch).
     pub fn duration_s(&self) -> f64 {
         self.time(self.steps)
     }
@@ -256,6 +283,7 @@ impl TimeGrid {
 /// The unvalidated parts of a model; [`LinearModel::new`] checks them.
 #[derive(Debug, Clone)]
 pub struct ModelParts {
+    /// Named states with units, in model order (length n).
     pub states: Vec<StateInfo>,
     /// Names of the process-noise channels (length p = columns of G).
     pub noise_names: Vec<String>,
@@ -277,6 +305,7 @@ pub struct ModelParts {
     pub p0: Mat<f64>,
     /// Initial mean (length n).
     pub x0_mean: Vec<f64>,
+    /// The known deterministic input B u(t), `None` without one.
     pub input: Option<KnownInput>,
 }
 
@@ -436,15 +465,19 @@ impl LinearModel {
     pub fn m(&self) -> usize {
         self.parts.h.as_ref().map_or(0, |h| h.nrows())
     }
+    /// The named states with their units, in model order (length n).
     pub fn states(&self) -> &[StateInfo] {
         &self.parts.states
     }
+    /// The state names alone, in model order.
     pub fn state_names(&self) -> Vec<String> {
         self.parts.states.iter().map(|s| s.name.clone()).collect()
     }
+    /// Names of the process-noise channels, one per column of G (length p).
     pub fn noise_names(&self) -> &[String] {
         &self.parts.noise_names
     }
+    /// Names of the measurement channels, one per row of H (empty without a measurement model).
     pub fn measurement_names(&self) -> &[String] {
         &self.parts.measurement_names
     }
@@ -452,9 +485,11 @@ impl LinearModel {
     pub fn f0(&self) -> &Mat<f64> {
         &self.parts.f
     }
+    /// The time-varying entries added to F0 (empty for an LTI model).
     pub fn f_varying(&self) -> &[VaryingEntry] {
         &self.parts.f_varying
     }
+    /// Whether F depends on t (at least one varying entry); G, Q, H, R never do.
     pub fn is_time_varying(&self) -> bool {
         !self.parts.f_varying.is_empty()
     }
@@ -466,9 +501,12 @@ impl LinearModel {
         }
         f
     }
+    /// Noise input matrix G, n × p (constant).
     pub fn g(&self) -> &Mat<f64> {
         &self.parts.g
     }
+    /// Q, p × p: the two-sided PSD of the process noise w, (unit)²·s; symmetric positive
+    /// semi-definite (symmetrized on construction).
     pub fn q(&self) -> &Mat<f64> {
         &self.parts.q
     }
@@ -477,18 +515,25 @@ impl LinearModel {
         let w = &self.parts.g * &self.parts.q * self.parts.g.transpose();
         symmetrized(&w)
     }
+    /// Measurement matrix H, m × n, `None` without a measurement model.
     pub fn h(&self) -> Option<&Mat<f64>> {
         self.parts.h.as_ref()
     }
+    /// Measurement-noise covariance R, m × m, per measurement epoch (a covariance, not a PSD), in
+    /// the measurement units squared; `None` without a measurement model.
     pub fn r(&self) -> Option<&Mat<f64>> {
         self.parts.r.as_ref()
     }
+    /// Initial covariance P0 of x(0), n × n, in the state units (symmetric positive
+    /// semi-definite).
     pub fn p0(&self) -> &Mat<f64> {
         &self.parts.p0
     }
+    /// Initial mean μ0 of x(0) (length n), in the state units.
     pub fn x0_mean(&self) -> &[f64] {
         &self.parts.x0_mean
     }
+    /// The known input B u(t), `None` without one.
     pub fn input(&self) -> Option<&KnownInput> {
         self.parts.input.as_ref()
     }
@@ -499,6 +544,8 @@ impl LinearModel {
             .as_ref()
             .map_or_else(Vec::new, |inp| inp.u.iter().map(|p| p.eval(t)).collect())
     }
+    /// The validated parts (to inspect every matrix, or to edit a copy via
+    /// [`with_parts`](Self::with_parts)).
     pub fn parts(&self) -> &ModelParts {
         &self.parts
     }

@@ -22,9 +22,10 @@
 //!
 //! # Correctness
 //! The quantiles come from statrs (χ² by safeguarded Newton on the regularized gamma function,
-//! the normal by the inverse error function); the band formulas are the variance and mean tests
-//! of STATISTICS.md §2–3 at a single epoch, so an ensemble that passes those tests stays inside
-//! its band at about the 1 − α rate per epoch (not family-wise: some excursions are expected).
+//! the normal by the inverse error function); the band formulas are the `mean_z` and
+//! `var_chi2_sample_mean` tests of `docs/statistics.md` §3 at a single epoch, so an ensemble
+//! that passes those tests stays inside its band at about the 1 − α rate per epoch (not
+//! family-wise: some excursions are expected).
 
 use std::fmt::Write as _;
 use std::path::Path;

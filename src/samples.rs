@@ -18,10 +18,12 @@ use crate::scenario::Scenario;
 /// Bound on the raw sample kept for the normality test (the engine's cap).
 const SAMPLE_CAP: usize = crate::engine::DEFAULT_SAMPLE_CAP;
 
-/// Reads `path` (CSV, or MCAP by its magic bytes) into acceptance evidence at `checkpoints`.
 /// Another simulator's ensemble, reduced to what the acceptance tests read.
 #[derive(Debug, Clone)]
 pub struct Samples {
+    /// The sample moments at the checkpoints, their stack over all checkpoints, and the raw
+    /// states of the first runs (at most the engine's sample cap), in the scenario's state order
+    /// and units; no measurement moments (measurement columns are not read).
     pub evidence: Evidence,
     /// The most significant digits any state value was written with, for text (CSV) input;
     /// `None` for binary doubles (MCAP), which are exact. A CSV printed with `%.9g` says 9; one
@@ -50,6 +52,14 @@ fn significant_digits(text: &str) -> usize {
         .count()
 }
 
+/// Reads `path` (CSV, or MCAP by its magic bytes) into acceptance evidence at `checkpoints`
+/// (steps of `scenario`'s grid): states are matched to `scenario`'s by name, every run must
+/// have every checkpoint, and only those epochs are kept.
+///
+/// # Errors
+/// An [`InputError`] naming the file and the line and column (CSV) or topic (MCAP): a missing or
+/// unknown column, a value that is not a finite number, a step beyond the grid, other state
+/// names, fewer than 2 runs, a run that misses a checkpoint.
 pub fn read(
     path: &Path,
     scenario: &Scenario,

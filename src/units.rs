@@ -1,7 +1,8 @@
 //! Datasheet units: parsing unit strings and converting values into the units a state is kept in.
 //!
 //! Owns the unit vocabulary of scenario files (`deg/sqrt(hr)`, `µg/√Hz`, `m/s^2`, `ppm`, …), the
-//! dimension check that stops a σ from being read as a PSD, and the noise conventions of SPEC §1.4.
+//! dimension check that stops a σ from being read as a PSD, and the noise conventions of
+//! `docs/scenario-format.md` §1.
 //! It knows nothing about TOML keys or models: the scenario layer calls it with a value, the unit
 //! the user wrote and the unit of the state the value belongs to, and records what it converted.
 //!
@@ -33,17 +34,22 @@ const MAX_EXP2: i32 = 24;
 /// Physical dimension, as *doubled* exponents of length, angle and time (so √s is `time2 = 1`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct Dim {
+    /// Twice the exponent of length (m): `m²` is 4, `√m` is 1.
     pub length2: i32,
+    /// Twice the exponent of angle (rad), kept apart from "dimensionless": `deg` is 2.
     pub angle2: i32,
+    /// Twice the exponent of time (s): `1/√Hz` = `√s` is 1, `m/s` has −2.
     pub time2: i32,
 }
 
 impl Dim {
+    /// Dimensionless (`1`, `ppm`, `%`).
     pub const NONE: Dim = Dim {
         length2: 0,
         angle2: 0,
         time2: 0,
     };
+    /// Time (s).
     pub const TIME: Dim = Dim {
         length2: 0,
         angle2: 0,
@@ -117,7 +123,10 @@ impl fmt::Display for Dim {
 /// A parsed unit: one of it equals `scale` SI units (m, rad, s) of dimension `dim`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Unit {
+    /// Size of one of this unit in SI units of its dimension (m, rad, s); e.g. `deg/sqrt(hr)` is
+    /// (π/180)/60 rad·s^(-1/2).
     pub scale: f64,
+    /// Its physical dimension.
     pub dim: Dim,
     /// The text as written (trimmed), for messages.
     pub text: String,

@@ -313,8 +313,9 @@ fn null_p_values_are_uniform_for_the_joint_in_time_lrt() {
 }
 
 /// The Bartlett-corrected LRT at p = 10, N = 100 is calibrated; the uncorrected one is
-/// anti-conservative (SPEC §2.3: ~1.7–2.6 % at 1 %, ~7.3–9.4 % at 5 %). 5000 replications;
-/// rates judged by their Clopper–Pearson interval at confidence 1 − 1e-3.
+/// anti-conservative (`docs/statistics.md` §3, "Bartlett correction": ~1.7–2.6 % at 1 %,
+/// ~7.3–9.4 % at 5 %). 5000 replications; rates judged by their Clopper–Pearson interval at
+/// confidence 1 − 1e-3.
 #[test]
 fn bartlett_correction_calibrates_the_lrt_at_p10_n100() {
     let (p, runs, reps) = (10usize, 100usize, 5000u64);
@@ -611,8 +612,8 @@ fn power_missing_cross_covariance_via_lrt_at_step_one() {
     }
 }
 
-/// M5 at N = 1000, α = 1e-3. STATISTICS §5 measured power 0.995 at α = 0.01; assert ≥ 18 of
-/// 20 seeds.
+/// M5 at N = 1000, α = 1e-3. The reference study of `docs/statistics.md` §8 measured power
+/// 0.995 at α = 0.01; assert ≥ 18 of 20 seeds.
 #[test]
 fn power_uniform_noise_via_anderson_darling_at_step_one() {
     let mut g = rng(0x5eed_0007);
@@ -623,9 +624,9 @@ fn power_uniform_noise_via_anderson_darling_at_step_one() {
     assert!(hits >= 18, "uniform noise detected in {hits}/20");
 }
 
-/// M3 at N = 10⁴, α = 0.01. STATISTICS §8 measured power 0.96 (joint LRT only); assert ≥ 15
-/// of 20 seeds (at power 0.96, P(fewer) < 1e-3). The marginals are exactly right: only the
-/// joint test can see this mutant.
+/// M3 at N = 10⁴, α = 0.01. The reference study of `docs/statistics.md` §8 measured power 0.96
+/// (joint LRT only); assert ≥ 15 of 20 seeds (at power 0.96, P(fewer) < 1e-3). The marginals are
+/// exactly right: only the joint test can see this mutant.
 #[test]
 fn power_wrong_correlation_time_via_joint_in_time_lrt() {
     let mut g = rng(0x5eed_0008);
@@ -638,7 +639,7 @@ fn power_wrong_correlation_time_via_joint_in_time_lrt() {
 
 /// The power table of docs/statistics.md: 200 seeds per cell, α = 0.01 (print it with
 /// `cargo test --release --test main acceptance::power_study -- --nocapture`). Asserts the
-/// claims the table supports: power ≥ 0.9 at the N where STATISTICS §8 reports ≥ 0.94.
+/// claims the table supports: power ≥ 0.9 at the N where its reference study reports ≥ 0.94.
 #[test]
 fn power_study() {
     let seeds = 200;
@@ -1024,7 +1025,7 @@ fn anderson_darling_p_values_are_uniform_at_small_and_large_n() {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Single long run of a Gauss–Markov process (STATISTICS §6).
+// Single long run of a Gauss–Markov process (docs/statistics.md §4).
 
 fn gm_series(g: &mut Xoshiro256PlusPlus, m: &Ar1Model, n: usize, qd: f64) -> Vec<f64> {
     let mut x = Vec::with_capacity(n);
@@ -1064,8 +1065,8 @@ fn single_run_tests_are_calibrated() {
 }
 
 /// Simulator keeps P∞ but uses β' = 1.1 β (q_d' = P∞(1 − φ'²)): the prewhitened variance test
-/// rejects every seed at n = 3·10⁴, α = 1e-3 (STATISTICS §6: power 1.00); the AR(1) test
-/// alone has little power there.
+/// rejects every seed at n = 3·10⁴, α = 1e-3 (`docs/statistics.md` §8: reference power 1.00);
+/// the AR(1) test alone has little power there.
 #[test]
 fn single_run_power_against_wrong_beta() {
     let m = Ar1Model::from_gauss_markov(0.01, 3.0, 1.0).unwrap();
@@ -1088,7 +1089,7 @@ fn single_run_power_against_wrong_beta() {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Allan variance (STATISTICS §7).
+// Allan variance (docs/statistics.md §4).
 
 fn white(g: &mut Xoshiro256PlusPlus, n: usize, var: f64) -> Vec<f64> {
     (0..n).map(|_| var.sqrt() * normal(g)).collect()
@@ -1220,7 +1221,8 @@ fn allan_per_cluster_size_rates_are_calibrated_for_white_noise() {
 }
 
 /// A white-noise coefficient 5 % high (σ² 10.25 % high), n = 2·10⁴: rejected at α = 1e-3
-/// (Holm over the octaves) in every one of 10 seeds (STATISTICS §7: power 1.00 at 2·10⁴).
+/// (Holm over the octaves) in every one of 10 seeds (`docs/statistics.md` §8: reference power
+/// 1.00 at 2·10⁴).
 #[test]
 fn allan_power_against_a_coefficient_five_percent_high() {
     let dt = 0.01;

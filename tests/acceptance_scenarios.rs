@@ -1,8 +1,8 @@
 //! Every shipped scenario passes its own acceptance test at family-wise α = 1e-3 with its fixed seed and its own N, run in-process through the library (`Prepared`, `Design`, `Evidence`).
 //!
-//! A failure here is a 0.1 % event for a correct engine (SPEC §2.3): investigate it (the
-//! discretization, the engine, the analytic side or a test's null law), never re-pick the seed.
-//! No scenario is shortened: every one runs at the N, seed and duration of its file (the
+//! A failure here is a 0.1 % event for a correct engine (`docs/statistics.md` §6): investigate it
+//! (the discretization, the engine, the analytic side or a test's null law), never re-pick the
+//! seed. No scenario is shortened: every one runs at the N, seed and duration of its file (the
 //! whole module takes a few seconds in release).
 
 use truthsim::acceptance::{self, AcceptanceConfig, AcceptanceReport};
@@ -10,7 +10,7 @@ use truthsim::engine::{EnsembleResult, Execution, run_ensemble};
 use truthsim::pipeline::{Design, Evidence, Overrides, Prepared};
 use truthsim::scenario::{Scenario, builtin_names};
 
-/// The fixed-seed family-wise level of the project's own tests (SPEC §2.3).
+/// The fixed-seed family-wise level of the project's own tests (`docs/statistics.md` §6).
 pub const ALPHA_FIXED_SEED: f64 = 1e-3;
 
 /// Runs the ensemble of `prepared` (its simulated side, so a `[mutation]` applies) on the

@@ -37,7 +37,8 @@ const BEYOND_SEED_BASE: u64 = 3_000_000;
 
 /// The correct models whose family-wise false-alarm rate is measured: shipped scenarios as
 /// they are, plus Example 4.16 with a zero-variance bias (b_a(0) = 0 exactly, so the bias is a
-/// deterministic state at every epoch and the structural check meets exact zeros, STATISTICS §0).
+/// deterministic state at every epoch and the structural check meets exact zeros,
+/// `docs/models.md` §3).
 fn calibrated() -> Vec<(String, Prepared)> {
     let mut out: Vec<(String, Prepared)> = [
         "double_integrator",

@@ -1,4 +1,4 @@
-//! The `truthsim` binary end to end (SPEC §3.1, §3.2, §5): exit codes and one-paragraph messages
+//! The `truthsim` binary end to end (`docs/cli.md`): exit codes and one-paragraph messages
 //! for bad input, the analytic JSON, run/replay/inspect/plot, determinism, crash safety, check.
 //!
 //! Every test spawns the built binary in its own folder under the system temp dir (removed on
@@ -126,8 +126,8 @@ fn ok(dir: &Path, args: &[&str]) -> String {
     o.stdout
 }
 
-/// Bad input per SPEC §3.1: exit 2, nothing on stdout, one paragraph (here: one line) on stderr
-/// that contains every needle, and no trace of a panic.
+/// Bad input per `docs/cli.md` ("Errors and output files"): exit 2, nothing on stdout, one
+/// paragraph (here: one line) on stderr that contains every needle, and no trace of a panic.
 fn assert_input_error(o: &Out, args: &[&str], needles: &[&str]) {
     let ctx = format!("truthsim {args:?} → {o:?}");
     assert_eq!(o.code, Some(2), "exit code, {ctx}");
@@ -299,8 +299,9 @@ fn one_json(stdout: &str, what: &str) -> Value {
 // 1. Malformed scenarios
 // ---------------------------------------------------------------------------------------------
 
-/// SPEC §5: every malformed scenario is exit 2 with one paragraph naming the file and the key,
-/// for both commands that read one, with and without RUST_BACKTRACE, and leaves no file behind.
+/// `docs/cli.md`, `docs/scenario-format.md` §4: every malformed scenario is exit 2 with one
+/// paragraph naming the file and the key, for both commands that read one, with and without
+/// RUST_BACKTRACE, and leaves no file behind.
 #[test]
 fn every_bad_scenario_is_exit_2_naming_its_file_and_key() {
     let dir = TempDir::new("bad");
@@ -341,8 +342,8 @@ fn every_bad_scenario_is_exit_2_naming_its_file_and_key() {
 // 2. Bad flags and bad logs
 // ---------------------------------------------------------------------------------------------
 
-/// SPEC §5: every bad flag or unreadable log is exit 2 with a clear one-line message naming the
-/// flag or file, never a panic, and no log is written by a refused run.
+/// `docs/cli.md`: every bad flag or unreadable log is exit 2 with a clear one-line message naming
+/// the flag or file, never a panic, and no log is written by a refused run.
 #[test]
 fn bad_flags_and_bad_logs_are_exit_2_with_a_clear_message() {
     let dir = TempDir::new("flags");
@@ -600,8 +601,9 @@ fn help_and_version_exit_0() {
 // 3. analytic --json
 // ---------------------------------------------------------------------------------------------
 
-/// SPEC §3.2: for every built-in scenario, exactly the documented keys and shapes, and every
-/// value equal to the library's (exact discretization, `propagate`) to the last bit.
+/// `docs/cli.md` ("analytic --json"): for every built-in scenario, exactly the documented keys
+/// and shapes, and every value equal to the library's (exact discretization, `propagate`) to the
+/// last bit.
 #[test]
 fn analytic_json_matches_the_spec_and_the_library_bit_for_bit() {
     let dir = TempDir::new("analytic");
@@ -619,7 +621,7 @@ fn analytic_json_matches_the_spec_and_the_library_bit_for_bit() {
         let text = ok(&dir.0, &["analytic", name, "--json"]);
         assert!(
             text.starts_with("{\"format\":\"truthsim.analytic/1\","),
-            "{name}: the keys come in the SPEC's order, `format` first"
+            "{name}: the keys come in the order of docs/cli.md, `format` first"
         );
         let v = one_json(&text, name);
         let s = Scenario::load(name).expect("built-in loads");
@@ -966,8 +968,9 @@ fn run_without_arguments_uses_the_default_scenario_and_path() {
     );
 }
 
-/// SPEC §2.1: the same seed gives a byte-identical log (hence identical statistics) at 1 and 2
-/// threads; another seed gives another log. 600 runs = 3 reduction blocks, so threads matter.
+/// `docs/reproducibility.md`: the same seed gives a byte-identical log (hence identical
+/// statistics) at 1 and 2 threads; another seed gives another log. 600 runs = 3 reduction
+/// blocks, so threads matter.
 #[test]
 fn same_seed_same_bytes_for_any_thread_count() {
     let dir = TempDir::new("threads");
@@ -1093,7 +1096,7 @@ fn assert_interrupted_log(path: &Path) {
     );
 }
 
-/// SPEC §2.2: Ctrl-C ends with exit 130 and a valid log marked `interrupted`.
+/// `docs/cli.md` ("Exit codes"): Ctrl-C ends with exit 130 and a valid log marked `interrupted`.
 #[test]
 fn sigint_gives_exit_130_and_an_interrupted_log() {
     let dir = TempDir::new("sigint");
@@ -1130,7 +1133,7 @@ fn sigint_gives_exit_130_and_an_interrupted_log() {
     }
 }
 
-/// SPEC §5: an interrupted run does not clobber an existing log; it writes
+/// `docs/cli.md`: an interrupted run does not clobber an existing log; it writes
 /// `<stem>.interrupted.mcap` beside it.
 #[test]
 fn sigint_keeps_an_existing_log_and_writes_beside_it() {
@@ -1154,9 +1157,10 @@ fn sigint_keeps_an_existing_log_and_writes_beside_it() {
     assert!(dir.temp_logs().is_empty(), "left: {:?}", dir.temp_logs());
 }
 
-/// SPEC §3.3/§5: a killed run (SIGKILL, no chance to clean up) never leaves a file at --out,
-/// let alone one claiming `complete`, and an existing log stays byte for byte. What it does
-/// leave is its temporary sibling `.<name>.tmp-<pid>-<k>`, which no reader takes for a log.
+/// `docs/log-format.md` ("Crash safety"): a killed run (SIGKILL, no chance to clean up) never
+/// leaves a file at --out, let alone one claiming `complete`, and an existing log stays byte for
+/// byte. What it does leave is its temporary sibling `.<name>.tmp-<pid>-<k>`, which no reader
+/// takes for a log.
 #[test]
 fn sigkill_leaves_no_log_claiming_complete() {
     let dir = TempDir::new("sigkill");
@@ -1202,7 +1206,7 @@ fn sigkill_leaves_no_log_claiming_complete() {
     );
 }
 
-/// SPEC §5: a run that fails — bad input (2) or a runtime failure (3, here a model whose
+/// `docs/cli.md`: a run that fails — bad input (2) or a runtime failure (3, here a model whose
 /// covariance overflows, caught when the log refuses ∞) — never clobbers an existing log and
 /// removes its temporary file.
 #[test]

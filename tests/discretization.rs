@@ -525,8 +525,9 @@ pub fn diag(v: &[f64]) -> Mat<f64> {
     Mat::from_fn(v.len(), v.len(), |i, j| if i == j { v[i] } else { 0.0 })
 }
 
-/// Example 4.18 (SPEC §1.5 item 8): [δp, δv, δk, δb_a, ζ] with a(t) = 2 sin(2π t/20) m/s²,
-/// MEMS-like noise: VRW 0.1 m/s/√hr, bias random walk 1e-4 m/s²/√s, ζ with τ = 60 s, σ = 0.5 m.
+/// Example 4.18 (`docs/scenario-format.md` §7): [δp, δv, δk, δb_a, ζ] with
+/// a(t) = 2 sin(2π t/20) m/s², MEMS-like noise: VRW 0.1 m/s/√hr, bias random walk
+/// 1e-4 m/s²/√s, ζ with τ = 60 s, σ = 0.5 m.
 pub fn example_4_18() -> LinearModel {
     let beta = 1.0 / 60.0;
     let f = mat(&[
@@ -705,7 +706,7 @@ fn hard_cases_match_double_double_reference() {
 
 #[test]
 fn van_loan_loses_everything_on_stiff_nonnormal_f() {
-    // Why the exact path is the doubling one: e^{−FT} ~ e^{50} enters Φ·Υ₁₂ (SPEC §1.2).
+    // Why the exact path is the doubling one: e^{−FT} ~ e^{50} enters Φ·Υ₁₂ (docs/models.md §2.2).
     let (name, n, f, w, t) = hard_cases().into_iter().next().unwrap();
     assert_eq!(name, "stiff_mixed3_T1");
     let (_, qd_r) = dd::discretize(n, &f, &w, t);

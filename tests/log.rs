@@ -1,4 +1,5 @@
-//! The MCAP log contract (SPEC §3.3): round trip, schemas, determinism, crash safety, bad files, report.
+//! The MCAP log contract (`docs/log-format.md`): round trip, schemas, determinism, crash safety,
+//! bad files, report.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

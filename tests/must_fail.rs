@@ -1,7 +1,7 @@
 //! Must-fail variants (`scenarios/must-fail/`): each is its correct twin with one defect, and the binary must reject it — `truthsim check LOG --against TWIN` exits 1, and so do `run` and `check LOG` alone when the defect is a `[mutation]` of the simulated side.
 //!
-//! Everything here runs at α = 1e-3 (the fixed-seed level of SPEC §2.3), stricter than the
-//! scenarios' CLI level 0.01, at the N the issue binds each variant to. Controls: the twin
+//! Everything here runs at α = 1e-3 (the fixed-seed level of `docs/statistics.md` §6), stricter
+//! than the scenarios' CLI level 0.01, at the N the issue binds each variant to. Controls: the twin
 //! itself passes at the variant's N and seed, and each variant file differs from its twin in
 //! exactly the defect it names.
 

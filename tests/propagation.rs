@@ -45,7 +45,7 @@ fn route_gap(a: &truthsim::propagate::Analytic, b: &truthsim::propagate::Analyti
 }
 
 // ------------------------------------------------------------------------------------------------
-// Building-block closed forms (SPEC §1.4)
+// Building-block closed forms (docs/scenario-format.md §3.8)
 // ------------------------------------------------------------------------------------------------
 
 #[test]
@@ -225,7 +225,8 @@ fn known_input_moves_the_mean() {
 // Discrete route vs the continuous route
 // ------------------------------------------------------------------------------------------------
 
-/// The LTI systems of the chapter (SPEC §1.5) with realistic noise, as (name, model, dt, steps).
+/// The LTI systems of the chapter (`docs/scenario-format.md` §6) with realistic noise,
+/// as (name, model, dt, steps).
 fn chapter_models() -> Vec<(&'static str, LinearModel, f64, usize)> {
     let mut out = Vec::new();
     let di = mat(&[vec![0.0, 1.0], vec![0.0, 0.0]]);
@@ -355,7 +356,7 @@ fn time_varying_discrete_route_converges_to_the_continuous_one() {
         }
         println!("{eval:?}: covariance gap to the ODE at m = 5..40: {errs:?}");
         if eval == Evaluate::Midpoint {
-            // SPEC/STATISTICS: with m = 20 midpoint sub-steps P agrees to a few 1e-7.
+            // docs/models.md §5: with m = 20 midpoint sub-steps P agrees to a few 1e-7.
             assert!(errs[2] < 1e-6);
         }
     }

@@ -75,9 +75,10 @@ done
 [[ -n $tasks ]] || die "--tasks K is required"
 is_pos "$tasks" || die "--tasks must be a positive integer, not '$tasks'"
 is_pos "$cpus" || die "--cpus-per-task must be a positive integer, not '$cpus'"
-# K above the number of reduction blocks is bad input (SPEC §3.6): say so now rather than in K
-# failed tasks. 256 runs per block is a constant of the statistics contract
-# (docs/reproducibility.md, REDUCTION_BLOCK_RUNS). Without --runs, truthsim checks it itself.
+# K above the number of reduction blocks is bad input (docs/distributed.md, "How sharding
+# works"): say so now rather than in K failed tasks. 256 runs per block is a constant of the
+# statistics contract (docs/reproducibility.md, REDUCTION_BLOCK_RUNS). Without --runs, truthsim
+# checks it itself.
 if [[ -n $runs ]] && ((tasks > (runs + 255) / 256)); then
   die "--tasks $tasks is more than the $(((runs + 255) / 256)) reduction blocks of 256 runs in --runs $runs"
 fi

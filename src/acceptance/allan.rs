@@ -1,6 +1,6 @@
 //! Allan variance of a simulated sensor error against its closed forms, with a χ² test per
 //! cluster size whose degrees of freedom come from the estimator's exact moments
-//! (STATISTICS §7).
+//! (`docs/statistics.md` §4, "Allan variance").
 //!
 //! Owns the overlapping estimator, the continuous and exactly-sampled closed forms (white
 //! noise, random walk, first-order Gauss–Markov) and the exact mean/variance of the estimator
@@ -41,12 +41,23 @@ use super::single_run::SeriesTest;
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum AllanNoise {
     /// iid samples of variance `var` (white rate noise with two-sided PSD N²: var = N²/dt).
-    White { var: f64 },
+    White {
+        /// Variance of one sample, (unit of y)².
+        var: f64,
+    },
     /// Point samples of a random walk whose increment per sample has variance `increment_var`
     /// (rate random walk with PSD K²: increment_var = K² dt).
-    RandomWalk { increment_var: f64 },
+    RandomWalk {
+        /// Variance of the walk's increment over one sample interval, (unit of y)².
+        increment_var: f64,
+    },
     /// Stationary sampled first-order Gauss–Markov, r(l) = var · φ^|l| (φ = e^{−dt/Tc}).
-    GaussMarkov { var: f64, phi: f64 },
+    GaussMarkov {
+        /// Stationary variance σ² of the process, (unit of y)².
+        var: f64,
+        /// Lag-one autocorrelation φ = e^{−dt/Tc} of the samples (dimensionless, in (0, 1)).
+        phi: f64,
+    },
 }
 
 impl AllanNoise {
@@ -170,7 +181,9 @@ pub fn overlapping_avar(y: &[f64], m: usize) -> f64 {
 /// Exact mean and variance of the overlapping estimator and its Satterthwaite EDF.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AllanMoments {
+    /// E σ̂²(m) = ρ_d(0)/2, the expected Allan variance at this cluster size, (unit of y)².
     pub mean: f64,
+    /// Var σ̂²(m), the exact variance of the estimator, (unit of y)⁴.
     pub variance: f64,
     /// ν = 2 E²/Var.
     pub edf: f64,

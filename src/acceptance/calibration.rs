@@ -1,5 +1,5 @@
-//! Tools of the calibration protocol (STATISTICS §9): exact binomial confidence intervals for
-//! measured rejection rates and the Kolmogorov–Smirnov test of p-value uniformity.
+//! Tools of the calibration protocol (`docs/statistics.md` §7): exact binomial confidence
+//! intervals for measured rejection rates and the Kolmogorov–Smirnov test of p-value uniformity.
 //!
 //! Owns nothing but these two functions; the calibration runs themselves (≥ 500 seeds of the
 //! engine) live with whoever runs them. No sampling, no I/O.
@@ -73,7 +73,8 @@ mod tests {
 
     #[test]
     fn clopper_pearson_defining_equations() {
-        // 5 rejections in 500 seeds: the interval quoted in STATISTICS is [0.003, 0.023].
+        // 5 rejections in 500 seeds: the acceptable range docs/statistics.md §7 quotes at 0.01 is
+        // [0.003, 0.023].
         let (lo, hi) = clopper_pearson(5, 500, 0.95);
         assert!(
             (lo - 0.00325).abs() < 5e-5 && (hi - 0.0232).abs() < 1e-4,

@@ -1,7 +1,7 @@
 //! Holm's step-down adjustment: one family-wise α over every test of a run.
 //!
-//! Owns the multiple-testing rule of the acceptance suite (STATISTICS §9). Pure functions over
-//! p-values; it knows nothing about which test produced them.
+//! Owns the multiple-testing rule of the acceptance suite (`docs/statistics.md` §6). Pure
+//! functions over p-values; it knows nothing about which test produced them.
 //!
 //! # Algorithm
 //!

@@ -1,5 +1,5 @@
 //! Anderson–Darling test of normality with fully specified parameters (case 0), for whitened
-//! ensemble components (STATISTICS §5).
+//! ensemble components (`docs/statistics.md` §3, "Anderson–Darling p-values").
 //!
 //! Owns the A² statistic against N(0, 1) and its finite-n p-value. Pure functions; the caller
 //! whitens the data with the analytic μ, P and decides at which checkpoints to test (early ones:

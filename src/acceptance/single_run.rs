@@ -1,6 +1,6 @@
-//! Tests on one long run of a stationary first-order Gauss–Markov state (STATISTICS §6): the
-//! sampled process is AR(1), x_{k+1} = φ x_k + e_k with φ = e^{−βT}, e_k ~ N(0, q_d),
-//! q_d = P∞ (1 − φ²).
+//! Tests on one long run of a stationary first-order Gauss–Markov state (`docs/statistics.md`
+//! §4, "Gauss–Markov series"): the sampled process is AR(1), x_{k+1} = φ x_k + e_k with
+//! φ = e^{−βT}, e_k ~ N(0, q_d), q_d = P∞ (1 − φ²).
 //!
 //! Owns the series statistics and their null laws; each function returns a [`SeriesTest`] that
 //! can join the acceptance family through [`SeriesTest::external`]. The series is the
@@ -23,10 +23,14 @@ use crate::distributions::{chi2_sf, chi2_two_sided_p, normal_two_sided_p};
 /// The result of one series test.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SeriesTest {
+    /// Test name as it appears in reports, e.g. `ar1_coefficient`, `autocov_lag50`,
+    /// `allan_m4`, `welch_global`.
     pub test: String,
+    /// Value of the test statistic (a z-score for N(0, 1) laws, the χ² value otherwise).
     pub statistic: f64,
     /// Degrees of freedom of the null law (0 for N(0, 1)).
     pub dof: f64,
+    /// p-value under the null law, with the tail (two-sided or upper) the test documents.
     pub p_value: f64,
 }
 
@@ -54,6 +58,8 @@ pub struct Ar1Model {
 }
 
 impl Ar1Model {
+    /// The AR(1) model with coefficient `phi` (|φ| < 1) and stationary variance `p_inf`
+    /// (> 0, finite, in the series' unit squared); an [`InputError`] names the bad argument.
     pub fn new(phi: f64, p_inf: f64) -> Result<Self, InputError> {
         if phi.is_nan() || phi.abs() >= 1.0 {
             return Err(InputError::at(

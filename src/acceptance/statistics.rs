@@ -1,5 +1,5 @@
 //! The test statistics of the ensemble suite and their null distributions, as pure functions
-//! of sample moments (STATISTICS §2–§4).
+//! of sample moments (`docs/statistics.md` §3).
 //!
 //! Owns the formulas only: each function takes moments that the caller has already restricted
 //! (a state's marginal, or whitened range coordinates) and returns the statistic, its degrees of
@@ -19,9 +19,12 @@ use super::whiten::symmetric_eigenvalues;
 /// A statistic with its null distribution's degrees of freedom and its p-value.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Statistic {
+    /// Value of the statistic (z for a normal law, the χ² value or ρL otherwise); +∞ for the
+    /// LRT of a numerically singular sample covariance (p = 0), which reports clamp to `f64::MAX`.
     pub statistic: f64,
     /// Degrees of freedom of the null law (0 for a standard-normal statistic).
     pub dof: f64,
+    /// p-value under the null law, in the tail the test uses (two-sided or upper).
     pub p_value: f64,
 }
 

@@ -1,5 +1,5 @@
 //! Welch power spectral density of a long run against the *exact* expectation of the sampled
-//! process, with per-bin and global χ² tests (STATISTICS §7, "PSD").
+//! process, with per-bin and global χ² tests (`docs/statistics.md` §4, "Welch PSD").
 //!
 //! Owns a small radix-2 FFT, the Welch estimator (periodic Hann window, 50 % overlap, no
 //! detrending, one-sided per-Hz density), its exact expectation for a given autocovariance

@@ -1,5 +1,5 @@
 //! Correlation-scaled whitening of an analytic covariance: the range/null split every ensemble
-//! test runs on (STATISTICS §1, SPEC §2.3).
+//! test runs on (`docs/statistics.md` §2, "Null space" and "Whitening").
 //!
 //! Owns the map z = Λ_r^{-1/2} U_rᵀ D⁻¹ (x − μ) from the active (non-deterministic) states to
 //! the r whitened range coordinates, and the null directions the structural check inspects.

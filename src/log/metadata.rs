@@ -1,4 +1,5 @@
-//! The typed metadata records of a truthsim log and their string-map form (SPEC §3.3).
+//! The typed metadata records of a truthsim log and their string-map form (`docs/log-format.md`,
+//! "Metadata").
 //!
 //! Owns `truthsim.run_config` ([`RunConfig`]), `truthsim.acceptance` ([`AcceptanceSummary`]) and
 //! `truthsim.run_status` ([`Status`]): which keys exist, how values are spelled (every value is a
@@ -12,8 +13,12 @@ use crate::error::InputError;
 /// `truthsim.run_config` `format` value; bumped on any incompatible change of the log layout.
 pub const FORMAT: &str = "truthsim.log/1";
 
+/// Name of the metadata record holding the effective [`RunConfig`]; the first record of a log.
 pub const RUN_CONFIG: &str = "truthsim.run_config";
+/// Name of the metadata record holding the [`AcceptanceSummary`]; present when the tests ran.
 pub const ACCEPTANCE: &str = "truthsim.acceptance";
+/// Name of the metadata record holding the [`Status`] and the number of completed runs; the last
+/// record of a log, and a log without it is refused as unfinished.
 pub const RUN_STATUS: &str = "truthsim.run_status";
 
 /// The effective configuration of a run, after command-line overrides: what `check` re-runs the
@@ -27,10 +32,13 @@ pub struct RunConfig {
     pub version: String,
     /// Scenario name.
     pub scenario: String,
+    /// Master seed of every random stream of the run (written as a decimal string).
     pub seed: u64,
     /// Runs requested (the status record says how many completed).
     pub runs: u64,
+    /// Step length dt in seconds (shortest round-trip form).
     pub dt_s: f64,
+    /// The same step in whole nanoseconds: message log_time = step · dt_ns.
     pub dt_ns: u64,
     /// Number of steps K; the run covers epochs 0..=K, duration K·dt_s.
     pub steps: u64,
@@ -445,11 +453,14 @@ impl AcceptanceSummary {
 /// `truthsim.run_status` `status`: whether every requested run finished.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Status {
+    /// Every requested run finished (`complete`).
     Complete,
+    /// Stopped by Ctrl-C (`interrupted`): the log holds the runs that finished.
     Interrupted,
 }
 
 impl Status {
+    /// The metadata spelling: `complete` or `interrupted`.
     pub fn as_str(&self) -> &'static str {
         match self {
             Status::Complete => "complete",
@@ -457,6 +468,7 @@ impl Status {
         }
     }
 
+    /// The status spelled `s` (exactly as [`Status::as_str`] writes it), `None` for anything else.
     pub fn parse(s: &str) -> Option<Status> {
         match s {
             "complete" => Some(Status::Complete),

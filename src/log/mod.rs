@@ -32,12 +32,24 @@ pub use writer::{LogOptions, LogWriter, MomentsAt};
 /// must be finite: the writer refuses NaN and ±∞.
 #[derive(Debug, Clone, PartialEq)]
 pub struct AcceptanceRecord {
+    /// Test name (`mean_z`, `cov_lrt_bartlett`, `y_var_chi2_sample_mean`, `w_normality_ad`, …;
+    /// the list is `docs/statistics.md` §3).
     pub test: String,
+    /// State index (measurement component for `y_…` tests, state component of the one-step
+    /// innovation for `w_…` tests), or −1 for a joint test.
     pub state: i64,
+    /// The checkpoint step k (the last one of a joint-in-time set; for `w_…` tests the k of the
+    /// step k → k + 1).
     pub step: u64,
+    /// Value of the test statistic (`f64::MAX` stands for +∞).
     pub statistic: f64,
+    /// Degrees of freedom of the null law (0 for N(0, 1) statistics, the sample size for
+    /// Anderson–Darling).
     pub dof: f64,
+    /// Unadjusted p-value of this test alone.
     pub p_value: f64,
+    /// Holm-adjusted p-value over the whole family, the one compared with the family-wise α.
     pub p_adjusted: f64,
+    /// `true` when the test does not reject (p_adjusted > α).
     pub passed: bool,
 }

@@ -24,8 +24,11 @@ use crate::moments::{Moments, StackedMoments};
 /// One epoch of a kept run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RunState {
+    /// The epoch index k.
     pub step: u64,
+    /// t_k = k · dt_s, in seconds.
     pub t: f64,
+    /// The run's state x_k, n values in the state units.
     pub x: Vec<f64>,
     /// Present at measurement epochs only.
     pub y: Option<Vec<f64>>,
@@ -34,14 +37,18 @@ pub struct RunState {
 /// A kept run as the log holds it: its index and its epochs in step order.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LoggedRun {
+    /// The run index i (its topic is `/runs/<i>/state`).
     pub run: u64,
+    /// Its recorded epochs, in ascending step order.
     pub states: Vec<RunState>,
 }
 
 /// The bounded raw sample at one checkpoint, reassembled from its blocks.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LoggedSample {
+    /// The checkpoint step k.
     pub step: u64,
+    /// t_k = k · dt_s, in seconds.
     pub t: f64,
     /// Runs 0..runs are present.
     pub runs: u64,
@@ -52,16 +59,22 @@ pub struct LoggedSample {
 /// An attachment (the scenario text, a profile it references).
 #[derive(Debug, Clone, PartialEq)]
 pub struct AttachmentData {
+    /// The name the scenario uses for it (`scenario.toml`, or a CSV path relative to it).
     pub name: String,
+    /// Media type, e.g. `application/toml` or `text/csv`.
     pub media_type: String,
+    /// The exact bytes.
     pub data: Vec<u8>,
 }
 
 /// A topic of the log, as `inspect` lists it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TopicInfo {
+    /// Topic name, e.g. `/ensemble/moments`.
     pub topic: String,
+    /// Schema name of its channel, e.g. `truthsim.Moments`.
     pub schema: String,
+    /// Number of messages on the topic.
     pub messages: u64,
 }
 
@@ -70,21 +83,33 @@ pub struct TopicInfo {
 pub struct RunLog {
     /// The file it was read from (as given).
     pub path: String,
+    /// The effective run configuration (`truthsim.run_config`).
     pub config: RunConfig,
+    /// Whether the run completed or was interrupted (`truthsim.run_status`).
     pub status: Status,
+    /// Runs that finished and are in the statistics (≤ `config.runs`).
     pub runs_completed: u64,
     /// `None` when the run wrote no acceptance results (e.g. interrupted before the tests).
     pub acceptance_summary: Option<AcceptanceSummary>,
+    /// `/analytic/moments`: μ_k, P_k at the recorded epochs, ascending step, `runs` = 0.
     pub analytic: Vec<Moments>,
+    /// `/ensemble/moments`: sample mean and unbiased sample covariance at the recorded epochs,
+    /// ascending step.
     pub ensemble: Vec<Moments>,
+    /// `/measurements/moments`: sample moments of y = Hx + v at the recorded measurement epochs,
+    /// ascending step (empty without a measurement model).
     pub measurements: Vec<Moments>,
+    /// `/checkpoints/moments`: the ensemble moments at every acceptance checkpoint, ascending step.
     pub checkpoints: Vec<Moments>,
+    /// `/checkpoints/joint`: the stacked moments of each joint-in-time set, in file order.
     pub joint: Vec<StackedMoments>,
+    /// `/checkpoints/samples`: the raw sample of the first runs at each checkpoint, ascending step.
     pub samples: Vec<LoggedSample>,
     /// Kept runs in run order.
     pub runs: Vec<LoggedRun>,
     /// In file order.
     pub acceptance: Vec<AcceptanceRecord>,
+    /// Attachments in file order: `scenario.toml` and the files it references.
     pub attachments: Vec<AttachmentData>,
     /// Every metadata record, by name (including the three truthsim ones).
     pub metadata: BTreeMap<String, BTreeMap<String, String>>,

@@ -9,12 +9,26 @@ pub const MESSAGE_ENCODING: &str = "json";
 /// Schema encoding of every schema.
 pub const SCHEMA_ENCODING: &str = "jsonschema";
 
+/// Topic of the propagated analytic μ_k, P_k at every recorded epoch (`truthsim.Moments`,
+/// `runs` = 0).
 pub const TOPIC_ANALYTIC: &str = "/analytic/moments";
+/// Topic of the ensemble's sample mean and unbiased sample covariance at every recorded epoch
+/// (`truthsim.Moments`).
 pub const TOPIC_ENSEMBLE: &str = "/ensemble/moments";
+/// Topic of the sample moments of the measurements y = Hx + v at the recorded measurement epochs
+/// (`truthsim.Moments`; absent without a measurement model).
 pub const TOPIC_MEASUREMENTS: &str = "/measurements/moments";
+/// Topic of the ensemble moments at every acceptance checkpoint, whatever the decimation
+/// (`truthsim.Moments`).
 pub const TOPIC_CHECKPOINT_MOMENTS: &str = "/checkpoints/moments";
+/// Topic of the stacked sample moments of each joint-in-time checkpoint set, at its last step
+/// (`truthsim.JointMoments`).
 pub const TOPIC_CHECKPOINT_JOINT: &str = "/checkpoints/joint";
+/// Topic of the raw states of the first `sample_runs` runs at every checkpoint, in blocks
+/// (`truthsim.CheckpointSample`), for the normality and innovation tests.
 pub const TOPIC_CHECKPOINT_SAMPLES: &str = "/checkpoints/samples";
+/// Topic of the acceptance results, one message per test at its checkpoint's log_time
+/// (`truthsim.AcceptanceResult`).
 pub const TOPIC_ACCEPTANCE: &str = "/acceptance/results";
 
 /// `/runs/<i>/state` for kept run `i`.
@@ -49,10 +63,15 @@ pub fn schema_of(topic: &str) -> Option<&'static str> {
     }
 }
 
+/// Schema name of the moment topics; its text is [`MOMENTS_JSON`].
 pub const SCHEMA_MOMENTS: &str = "truthsim.Moments";
+/// Schema name of the kept-run topics `/runs/<i>/state`.
 pub const SCHEMA_RUN_STATE: &str = "truthsim.RunState";
+/// Schema name of [`TOPIC_CHECKPOINT_JOINT`].
 pub const SCHEMA_JOINT: &str = "truthsim.JointMoments";
+/// Schema name of [`TOPIC_CHECKPOINT_SAMPLES`].
 pub const SCHEMA_SAMPLES: &str = "truthsim.CheckpointSample";
+/// Schema name of [`TOPIC_ACCEPTANCE`].
 pub const SCHEMA_ACCEPTANCE: &str = "truthsim.AcceptanceResult";
 
 /// `/analytic/moments`, `/ensemble/moments`, `/measurements/moments`, `/checkpoints/moments`.

@@ -1,4 +1,4 @@
-//! [`LogWriter`]: writes a truthsim MCAP log from plain data (SPEC §3.3).
+//! [`LogWriter`]: writes a truthsim MCAP log from plain data (`docs/log-format.md`).
 //!
 //! Owns the write side of the log contract: channels and schemas, log_time = publish_time =
 //! step · dt_ns, deterministic per-channel sequence numbers, the finiteness guard in front of
@@ -282,6 +282,7 @@ fn media_type(name: &str) -> &'static str {
 /// ([`LogWriter::write_ensemble_all`], [`LogWriter::write_analytic_all`]).
 #[derive(Debug, Clone, Copy)]
 pub struct MomentsAt<'a> {
+    /// The epoch index k; the message's log_time is k · dt_ns.
     pub step: u64,
     /// 0 for the analytic side.
     pub runs: u64,
