@@ -45,6 +45,7 @@ pub mod discrete;
 pub mod distributions;
 pub mod ensemble;
 pub mod error;
+pub mod ins;
 pub mod linalg;
 pub mod log;
 pub mod model;
