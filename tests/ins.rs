@@ -540,10 +540,10 @@ fn straight() -> Trajectory {
 fn turn() -> Trajectory {
     Builtin::Turn(Turn {
         lat_rad: deg(52.0),
-        lon_rad: deg(179.9),
+        lon_rad: deg(179.99),
         h_m: 300.0,
         speed_mps: 80.0,
-        heading_rad: deg(-170.0),
+        heading_rad: deg(10.0),
         size: TurnSize::RadiusM(1500.0),
         duration_s: 120.0,
         dt_s: 0.5,
@@ -838,11 +838,13 @@ fn stationary_eigenvalues_without_earth_rate_are_exact() {
 
 #[test]
 fn stationary_eigenvalues_with_earth_rate_follow_the_textbook_split() {
-    // Textbook (Titterton & Weston 2004 §12.3; Farrell 2008 §11.?): spherical Earth, vertical
-    // channel cut, s = ±iΩ (the 24-h modes), s = ±i(√(ω_s² + Ω² sin²L) ± Ω sin L) (Schuler split
-    // by Foucault), and the vertical ±√(2g/R) on its own. Neglected here: the ellipsoid's
-    // ω_N ≠ ω_E (|ω_N − ω_E| ≈ ω_s e² cos²L·3/4 … ), and the Coriolis coupling 2Ω cos L of the
-    // vertical channel with the east one, which moves eigenvalues by O((2Ω cos L)²/ω_v).
+    // Textbook (Titterton & Weston 2004 ch. 12): spherical Earth, vertical channel cut,
+    // (s² + Ω²)[(s² + ω_s²)² + 4s²Ω² sin²L] = 0, so s = ±iΩ (the 24-h modes) and
+    // s = ±i(√(ω_s² + Ω² sin²L) ± Ω sin L) (Schuler split by Foucault); the vertical ±√(2g/R)
+    // (here √(−∂γ/∂h)) on its own. Neglected by the textbook: the ellipsoid's ω_N ≠ ω_E
+    // (|ω_N − ω_E| ≈ ω_s e² cos²L/2, 4.2e-6 rad/s at the equator; ω_s is taken as √(ω_N ω_E)),
+    // and the Coriolis coupling 2Ω cos L of the vertical channel with the east one, which moves
+    // eigenvalues by O((2Ω cos L)²/k). The tolerance is twice their sum.
     let om = geodesy::EARTH_RATE_RPS;
     for lat_d in [0.0, 45.0, 70.0] {
         let (pt, _) = stationary_point(lat_d, 0.0, om);
@@ -1343,7 +1345,8 @@ fn f_expected(lat: f64, h: f64, v: [f64; 3], vdot: [f64; 3]) -> [f64; 3] {
 }
 
 /// Central differences of the rows against the mechanization: L̇, λ̇ from v, f from v̇.
-fn check_consistency(tr: &Trajectory, f_tol: f64, what: &str) {
+/// `f_tol` (m/s²) and `p_tol` (rad/s) are the central differences' truncation errors.
+fn check_consistency(tr: &Trajectory, f_tol: f64, p_tol: f64, what: &str) {
     let s = tr.samples();
     let mut worst_f = 0.0f64;
     let mut worst_p = 0.0f64;
@@ -1352,8 +1355,8 @@ fn check_consistency(tr: &Trajectory, f_tol: f64, what: &str) {
         let dt = b.t_s - a.t_s;
         let vdot = [0, 1, 2].map(|i| (b.v_ned[i] - a.v_ned[i]) / dt);
         let f = f_expected(m.lat_rad, m.h_m, m.v_ned, vdot);
-        for i in 0..3 {
-            worst_f = worst_f.max((f[i] - m.f_ned[i]).abs());
+        for (x, y) in f.iter().zip(m.f_ned) {
+            worst_f = worst_f.max((x - y).abs());
         }
         let (rn, re) = radii_c(c(m.lat_rad));
         let ldot = m.v_ned[0] / (rn.re + m.h_m);
@@ -1369,7 +1372,7 @@ fn check_consistency(tr: &Trajectory, f_tol: f64, what: &str) {
         "{what}: worst |f − f(mechanization)| {worst_f:.1e} m/s², worst position-rate error {worst_p:.1e} rad/s"
     );
     assert!(worst_f <= f_tol, "{what}: {worst_f:e}");
-    assert!(worst_p <= 1e-13, "{what}: {worst_p:e}");
+    assert!(worst_p <= p_tol, "{what}: {worst_p:e}");
 }
 
 #[test]
@@ -1381,9 +1384,9 @@ fn generated_trajectories_are_consistent_with_the_mechanization() {
         assert_eq!(s.f_ned, [0.0, 0.0, -g]);
         assert_eq!((s.lat_rad, s.yaw_rad), (deg(45.0), deg(3.0)));
     }
-    check_consistency(&st, 1e-13, "stationary");
+    check_consistency(&st, 1e-13, 1e-13, "stationary");
     // Straight: v̇ = 0, so the central differences are exact up to rounding.
-    check_consistency(&straight(), 1e-12, "straight");
+    check_consistency(&straight(), 1e-12, 1e-13, "straight");
     // Turn at 0.01 s rows: the central difference of v errs by (ω dt)²/6 · Vω ≈ 2e-7 m/s².
     let fine = Builtin::Turn(Turn {
         lat_rad: deg(52.0),
@@ -1397,7 +1400,8 @@ fn generated_trajectories_are_consistent_with_the_mechanization() {
     })
     .generate()
     .unwrap();
-    check_consistency(&fine, 1e-6, "turn");
+    // and L, λ by (dt²/6)·Vω²/R ≈ 6e-13 rad/s.
+    check_consistency(&fine, 1e-6, 2e-12, "turn");
     // Coordinated: no side force in body axes; bank ≈ atan(Vω/g); the heading advances by ωt.
     let t = turn();
     let w: f64 = 80.0 / 1500.0;
@@ -1406,7 +1410,7 @@ fn generated_trajectories_are_consistent_with_the_mechanization() {
         let f_b_y = cnb[0][1] * s.f_ned[0] + cnb[1][1] * s.f_ned[1] + cnb[2][1] * s.f_ned[2];
         assert!(f_b_y.abs() < 1e-12, "side force {f_b_y}");
         assert!((s.roll_rad / (80.0 * w / 9.81).atan() - 1.0).abs() < 1e-2);
-        let turned = s.yaw_rad - deg(-170.0) - w * s.t_s;
+        let turned = s.yaw_rad - deg(10.0) - w * s.t_s;
         assert!((turned - 2.0 * PI * (turned / (2.0 * PI)).round()).abs() < 1e-12);
         assert!(
             s.lon_rad.abs() <= PI,
@@ -1566,7 +1570,7 @@ fn bad_trajectory_csv_names_file_line_and_column() {
     // Both units of one angle.
     let e = csv_error(&format!("{HEADER},lat_rad\n"));
     assert!(
-        e.key.contains("column lat_rad") && e.reason.contains("both"),
+        e.key.contains("column lat_deg") && e.reason.contains("both"),
         "{e}"
     );
     // Non-increasing time (line numbers count comments and blank lines).
@@ -1634,7 +1638,9 @@ fn bad_trajectory_csv_names_file_line_and_column() {
         "0,45,7,100,0,10,0,0,0,400,0,0,-9.8"
     ));
     assert_eq!(e.key, "line 2, column yaw_deg");
-    let e = csv_error(&"t_s,lat_rad,lon_rad,h_m,vn,ve,vd,roll_rad,pitch_rad,yaw_rad,fn,fe,fd\n0,1.6,0,0,0,0,0,0,0,0,0,0,-9.8\n".to_string());
+    let e = csv_error(
+        "t_s,lat_rad,lon_rad,h_m,vn,ve,vd,roll_rad,pitch_rad,yaw_rad,fn,fe,fd\n0,1.6,0,0,0,0,0,0,0,0,0,0,-9.8\n",
+    );
     assert_eq!(e.key, "line 2, column lat_rad");
     let e = csv_error(&format!(
         "{HEADER}\n{}\n",

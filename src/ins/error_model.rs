@@ -261,7 +261,7 @@ impl InsModel {
     /// # Correctness
     /// `tests/ins.rs` compares every entry with a complex-step Jacobian of a nonlinear NED
     /// mechanization written independently there, at stationary, straight, turning and generic
-    /// points (≤ 1e-7 relative, measured ≈ 1e-15), and checks the zero pattern. Singular at the
+    /// points (≤ 1e-7 relative asked, ≤ 2.4e-13 measured), and checks the zero pattern. Singular at the
     /// poles (cos L = 0), which the trajectory validation excludes.
     pub fn f(&self, pt: &NavPoint) -> Mat<f64> {
         let n = self.n();

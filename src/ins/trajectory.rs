@@ -656,6 +656,9 @@ pub enum Builtin {
     Turn(Turn),
 }
 
+/// A kind's closed-form kinematics: t ↦ (vⁿ, v̇ⁿ, roll, pitch, yaw).
+type KinematicsFn = Box<dyn Fn(f64) -> ([f64; 3], [f64; 3], f64, f64, f64)>;
+
 /// The largest RK4 sub-step of the position integration (s).
 const MAX_SUBSTEP_S: f64 = 0.05;
 
@@ -747,7 +750,7 @@ impl Builtin {
         }
         let rows = rows_f.max(1.0) as usize;
         // The kinematics: (v, v̇, roll, pitch, yaw) at t.
-        let kin: Box<dyn Fn(f64) -> ([f64; 3], [f64; 3], f64, f64, f64)> = match self {
+        let kin: KinematicsFn = match self {
             Builtin::Stationary(p) => {
                 for (k, v) in [
                     ("roll_rad", p.roll_rad),
