@@ -41,6 +41,7 @@ pub mod distributions;
 pub mod engine;
 pub mod error;
 pub mod experiment;
+pub mod ins;
 pub mod linalg;
 pub mod log;
 pub mod model;
