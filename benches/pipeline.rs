@@ -56,15 +56,15 @@ fn no_log(s: &Scenario, log_to: Option<&PathBuf>) -> f64 {
     let ex = Execution::default();
     let rep = match log {
         Some(mut log) => {
-            let (r, rep) = p.run_logged(&mut log, &design, ex, &mut ()).expect("run");
-            log.finish(Status::Complete, r.runs_completed)
+            let run = p.run_logged(&mut log, &design, ex, &mut ()).expect("run");
+            log.finish(Status::Complete, run.ensemble.runs_completed)
                 .expect("finish");
-            rep.expect("a complete run has its report")
+            run.report.expect("a complete run has its report")
         }
         None => {
-            let r = p.simulate(&design.checkpoints, ex, &mut ()).expect("run");
+            let (r, side) = p.simulate(&design, ex, &mut ()).expect("run");
             let ev = Evidence::from_result(&r);
-            let input = p.acceptance_input(&ev, &design);
+            let input = p.acceptance_input_with(&ev, &design, &side);
             truthsim::acceptance::evaluate(&input, p.scenario.acceptance.alpha)
         }
     };

@@ -7,14 +7,12 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use serde_json::{Value, json};
 
 use truthsim::acceptance;
-use truthsim::discrete::{DiscreteModel, QdMethod};
-use truthsim::engine::{Execution, Flow, Observer, replay_run};
+use truthsim::discrete::QdMethod;
+use truthsim::engine::{Flow, Observer};
 use truthsim::error::{Error, InputError, NumericalError};
 use truthsim::log::{LogWriter, RunLog, Status};
-use truthsim::pipeline::{
-    self, Design, Evidence, Overrides, Prepared, check_kept_memory, check_step_memory,
-};
-use truthsim::propagate::propagate;
+use truthsim::pipeline::{self, AnalyticWalk, Design, Evidence, Overrides, Prepared};
+use truthsim::propagate::AnalyticPlan;
 use truthsim::scenario::{self, Scenario};
 use truthsim::timing;
 
@@ -74,16 +72,28 @@ pub fn analytic(args: AnalyticArgs) -> Outcome {
         )
     })?;
     let s = load(Some(&args.scenario))?;
-    check_step_memory(&s, false)?;
-    let dm = DiscreteModel::new(&s.model, &s.grid, method)?;
-    let an = propagate(&s.model, &s.grid, &dm);
-    let steps = pipeline::recorded_steps(s.grid.steps(), s.record_every);
+    let design = Design::of(&s);
+    let mut checkpoints = vec![0];
+    checkpoints.extend(&design.checkpoints);
+    let plan = AnalyticPlan {
+        record_every: if args.json { s.record_every.max(1) } else { 0 },
+        checkpoints,
+        ..AnalyticPlan::default()
+    };
+    let mut recorded: Vec<(usize, Vec<f64>, Vec<f64>)> = Vec::new();
+    let walk = pipeline::walk_analytic(
+        &s,
+        method,
+        plan,
+        &mut |k, mean, cov| recorded.push((k, mean.to_vec(), cov.to_vec())),
+        &mut (),
+    )?;
     if args.json {
-        let text = analytic_json(&s, &dm, &an, &steps)?;
+        let text = analytic_json(&s, &walk, &recorded)?;
         emit(&format!("{text}\n"));
         return Ok(0);
     }
-    emit(&analytic_table(&s, &dm, &an));
+    emit(&analytic_table(&s, &walk));
     Ok(0)
 }
 
@@ -136,16 +146,24 @@ struct ModelJson<'a> {
     x0_mean: &'a [f64],
 }
 
+/// An n × n row-major matrix as JSON rows.
+fn rows_json(n: usize, a: &[f64]) -> Value {
+    Value::Array(
+        a.chunks(n.max(1))
+            .map(|row| Value::Array(row.iter().map(|v| json!(v)).collect()))
+            .collect(),
+    )
+}
+
 /// The `analytic --json` object (`docs/cli.md`) as one line of JSON text.
 fn analytic_json(
     s: &Scenario,
-    dm: &DiscreteModel,
-    an: &truthsim::propagate::Analytic,
-    steps: &[usize],
+    walk: &AnalyticWalk,
+    recorded: &[(usize, Vec<f64>, Vec<f64>)],
 ) -> Result<String, Error> {
     let m = &s.model;
+    let n = m.n();
     let empty = Value::Array(Vec::new());
-    let step0 = dm.step(0);
     let doc = AnalyticJson {
         format: "truthsim.analytic/1",
         scenario: &s.name,
@@ -161,11 +179,17 @@ fn analytic_json(
             P0: mat_json(m.p0()),
             x0_mean: m.x0_mean(),
         },
-        phi: mat_json(&step0.phi),
-        qd: mat_json(&step0.qd),
-        times: steps.iter().map(|&k| s.grid.time(k)).collect(),
-        mean: steps.iter().map(|&k| an.mean[k].as_slice()).collect(),
-        covariance: steps.iter().map(|&k| mat_json(&an.cov[k])).collect(),
+        phi: rows_json(n, &walk.first.phi),
+        qd: rows_json(n, &walk.first.qd),
+        times: recorded.iter().map(|(k, _, _)| s.grid.time(*k)).collect(),
+        mean: recorded
+            .iter()
+            .map(|(_, mean, _)| mean.as_slice())
+            .collect(),
+        covariance: recorded
+            .iter()
+            .map(|(_, _, cov)| rows_json(n, cov))
+            .collect(),
     };
     let diverged = || -> Error {
         NumericalError::new(
@@ -182,19 +206,20 @@ fn analytic_json(
     serde_json::to_string(&doc).map_err(|_| diverged())
 }
 
-fn fmt_mat(a: &faer::Mat<f64>, indent: &str) -> String {
+/// An n × n row-major matrix as indented text rows.
+fn fmt_mat(n: usize, a: &[f64], indent: &str) -> String {
     let mut out = String::new();
-    for i in 0..a.nrows() {
+    for row in a.chunks(n.max(1)) {
         out.push_str(indent);
-        for j in 0..a.ncols() {
-            out.push_str(&format!("{:>13.5e}", a[(i, j)]));
+        for v in row {
+            out.push_str(&format!("{v:>13.5e}"));
         }
         out.push('\n');
     }
     out
 }
 
-fn analytic_table(s: &Scenario, dm: &DiscreteModel, an: &truthsim::propagate::Analytic) -> String {
+fn analytic_table(s: &Scenario, walk: &AnalyticWalk) -> String {
     let m = &s.model;
     let mut out = format!(
         "scenario {}: {}\n{} states, dt = {} s, {} steps ({} s){}\ndiscretization: {}\n",
@@ -213,27 +238,25 @@ fn analytic_table(s: &Scenario, dm: &DiscreteModel, an: &truthsim::propagate::An
         } else {
             String::new()
         },
-        dm.report().description
+        walk.report.description
     );
     for note in &s.notes {
         out.push_str(&format!("  note: {note}\n"));
     }
+    let n = m.n();
     out.push_str("Φ (first step):\n");
-    out.push_str(&fmt_mat(&dm.step(0).phi, "  "));
+    out.push_str(&fmt_mat(n, &walk.first.phi, "  "));
     out.push_str("Qd (first step):\n");
-    out.push_str(&fmt_mat(&dm.step(0).qd, "  "));
-    let mut epochs = vec![0];
-    epochs.extend(Design::of(s).checkpoints);
-    epochs.dedup();
+    out.push_str(&fmt_mat(n, &walk.first.qd, "  "));
     out.push_str(&format!("\n{:>10} {:>12}", "step", "t [s]"));
     for st in m.states() {
         out.push_str(&format!(" {:>14}", format!("σ {} [{}]", st.name, st.unit)));
     }
     out.push('\n');
-    for k in epochs {
-        out.push_str(&format!("{k:>10} {:>12.4}", s.grid.time(k)));
-        for i in 0..m.n() {
-            out.push_str(&format!(" {:>14.6e}", an.cov[k][(i, i)].max(0.0).sqrt()));
+    for (k, (_, cov)) in &walk.side.checkpoints {
+        out.push_str(&format!("{k:>10} {:>12.4}", s.grid.time(*k)));
+        for i in 0..n {
+            out.push_str(&format!(" {:>14.6e}", cov[i * n + i].max(0.0).sqrt()));
         }
         out.push('\n');
     }
@@ -303,15 +326,11 @@ pub fn run(args: RunArgs) -> Outcome {
     let s = overrides.apply(&base)?;
     let execution = pipeline::execution(args.threads)?;
     if args.replay_run.is_none() {
-        check_kept_memory(&s, args.keep_runs.is_some())?;
+        pipeline::check_kept_runs(&s, args.keep_runs.is_some())?;
     }
-    check_step_memory(&s, args.duration.is_some())?;
-    // The discretization of a time-varying model runs on the ambient rayon pool: give it the
-    // thread count the run was given.
-    let pool = execution.pool("truthsim-prepare")?;
+
     timing::mark("scenario loaded");
-    let prepared = pool.install(|| Prepared::new(s))?;
-    drop(pool);
+    let prepared = Prepared::new(s)?;
     if let Some(run) = args.replay_run {
         return replay(&prepared, run);
     }
@@ -330,7 +349,8 @@ pub fn run(args: RunArgs) -> Outcome {
     let mut bar = Bar(progress);
     let run = prepared.run_logged(&mut log, &design, execution, &mut bar);
     bar.0.finish();
-    let (result, report) = run?;
+    let run = run?;
+    let (result, report) = (run.ensemble, run.report);
 
     if result.interrupted {
         // Never clobber an existing log with a partial one: write beside it.
@@ -340,9 +360,20 @@ pub fn run(args: RunArgs) -> Outcome {
             out.clone()
         };
         log.retarget(&target);
+        log.set_steps_completed(result.steps_completed as u64);
         log.finish(Status::Interrupted, result.runs_completed)?;
+        let steps = if result.steps_completed < s.grid.steps() {
+            format!(
+                " over steps 0..={} of {}",
+                result.steps_completed,
+                s.grid.steps()
+            )
+        } else {
+            String::new()
+        };
         eprintln!(
-            "interrupted: {} of {} runs finished; partial log (status `interrupted`) written to {}",
+            "interrupted: {} of {} runs finished{steps}; partial log (status `interrupted`) \
+             written to {}",
             result.runs_completed,
             result.runs_requested,
             target.display()
@@ -392,9 +423,6 @@ fn replay(p: &Prepared, run: u64) -> Outcome {
         )
         .into());
     }
-    let cfg = p.ensemble_settings(&[], Execution::Serial);
-    let kept = replay_run(p.simulated(), &s.model, &cfg, run)?;
-    let n = s.model.n();
     let meas = s.model.measurement_names();
     let mut out = String::from("run,step,t");
     for name in s.model.state_names() {
@@ -406,23 +434,26 @@ fn replay(p: &Prepared, run: u64) -> Outcome {
         out.push_str(name);
     }
     out.push('\n');
-    let mut y_iter = kept.y.iter().peekable();
-    for (k, x) in kept.x.chunks(n).enumerate() {
+    p.replay(run, &mut |k, x, y| {
         out.push_str(&format!("{run},{k},{}", s.grid.time(k)));
         for v in x {
             out.push_str(&format!(",{v:e}"));
         }
-        match y_iter.peek() {
-            Some((ks, y)) if *ks == k => {
+        match y {
+            Some(y) => {
                 for v in y {
                     out.push_str(&format!(",{v:e}"));
                 }
-                y_iter.next();
             }
-            _ => out.push_str(&",".repeat(meas.len())),
+            None => out.push_str(&",".repeat(meas.len())),
         }
         out.push('\n');
-    }
+        // Stream the rows out as they come: a long run's replay does not build up in memory.
+        if out.len() > 1 << 16 {
+            emit(&std::mem::take(&mut out));
+        }
+        Ok(())
+    })?;
     emit(&out);
     Ok(0)
 }
@@ -527,7 +558,7 @@ pub fn check(args: CheckArgs) -> Outcome {
         }
     };
     let alpha = alpha.unwrap_or(prepared.scenario.acceptance.alpha);
-    let mut input = prepared.acceptance_input(&ev, &design);
+    let mut input = prepared.acceptance_input(&ev, &design)?;
     // Samples written with fewer digits than a double carries: the exact-zero checks allow
     // their rounding, and the innovations x_{k+1} − Φ_k x_k — differences of nearly equal
     // numbers — are not compared with Qd below 15 digits.

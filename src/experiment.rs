@@ -198,39 +198,56 @@ impl Experiment {
     ///
     /// # Errors
     /// [`Error::Interrupted`] when the observer stopped it (use [`simulate`](Self::simulate)
-    /// to keep a partial ensemble), invalid settings, a thread pool that cannot be built.
+    /// to keep a partial ensemble), invalid settings, a thread pool that cannot be built, a
+    /// numerical failure of the discretization.
     pub fn run_with(&self, observer: &mut dyn Observer) -> Result<RunOutcome, Error> {
-        let ensemble = self.simulate(observer)?;
+        crate::pipeline::check_kept_memory(&self.prepared.scenario, false)?;
+        let (ensemble, side) = self
+            .prepared
+            .simulate(&self.design, self.execution, observer)?;
         if ensemble.interrupted {
             return Err(Error::Interrupted);
         }
-        let report = self.check(&Evidence::from_result(&ensemble))?;
+        let report = self.check_against(&Evidence::from_result(&ensemble), &side)?;
         Ok(RunOutcome { ensemble, report })
     }
 
-    /// Simulates the ensemble at the design's checkpoints. A stopped run returns the whole
-    /// reduction blocks finished so far, marked `interrupted`.
+    /// Simulates the ensemble at the design's checkpoints (streamed through time; the recorded
+    /// moments and kept runs are collected). A stopped run returns the smaller ensemble it
+    /// completed, marked `interrupted`.
     ///
     /// # Errors
-    /// Invalid settings, a thread pool that cannot be built.
+    /// Invalid settings, a thread pool that cannot be built, a numerical failure of the
+    /// discretization.
     pub fn simulate(&self, observer: &mut dyn Observer) -> Result<EnsembleResult, Error> {
-        self.prepared
-            .simulate(&self.design.checkpoints, self.execution, observer)
+        crate::pipeline::check_kept_memory(&self.prepared.scenario, false)?;
+        Ok(self
+            .prepared
+            .simulate(&self.design, self.execution, observer)?
+            .0)
     }
 
     /// Tests `evidence` (of this experiment's ensemble, of another experiment's, read back from
     /// a log or from another simulator's runs) against this experiment's analytic side at its α.
     ///
     /// # Errors
-    /// Evidence that does not fit the model (shapes, steps past K, too few runs), named by key.
+    /// Evidence that does not fit the model (shapes, steps past K, too few runs), named by key;
+    /// a numerical failure of the discretization.
     pub fn check(&self, evidence: &Evidence) -> Result<AcceptanceReport, Error> {
+        let side = self.prepared.analytic_side(&self.design)?;
+        self.check_against(evidence, &side)
+    }
+
+    fn check_against(
+        &self,
+        evidence: &Evidence,
+        side: &crate::propagate::AnalyticSide,
+    ) -> Result<AcceptanceReport, Error> {
         let s = &self.prepared.scenario;
         evidence.validate(s.model.n(), s.model.m(), s.grid.steps())?;
-        let input = self.prepared.acceptance_input(evidence, &self.design);
-        Ok(try_evaluate_with(
-            &input,
-            self.prepared.scenario.acceptance.alpha,
-            &self.tests,
-        )?)
+        let input = self
+            .prepared
+            .acceptance_input_with(evidence, &self.design, side);
+        Ok(try_evaluate_with(&input, s.acceptance.alpha, &self.tests)?)
     }
 }

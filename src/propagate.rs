@@ -12,9 +12,11 @@
 //!
 //! No sampling, no threads, no I/O.
 
+use std::collections::BTreeMap;
+
 use faer::{Mat, MatRef};
 
-use crate::discrete::DiscreteModel;
+use crate::discrete::{DiscreteModel, Segment, StepData, StepRef};
 use crate::error::NumericalError;
 use crate::linalg::Dense;
 use crate::model::{LinearModel, TimeGrid};
@@ -756,12 +758,205 @@ pub fn joint_moments<'p>(
     mean: impl Fn(usize) -> &'p [f64],
     cov: impl Fn(usize) -> MatRef<'p, f64>,
 ) -> (Vec<f64>, Vec<f64>) {
-    let n = dm.n();
+    // Every block Φ(k_b, k_a) P_{k_a}, a ≤ b, from one walk over the steps.
+    let cross = joint_cross_covariances(dm, steps, &cov);
+    assemble_joint(dm.n(), steps, mean, &cross)
+}
+
+/// The analytic moments of the measurement y = H x + v given μ, P of x: H μ (m) and
+/// H P Hᵀ + R (m·m, row-major, exactly symmetric).
+pub fn measurement_moments(
+    h: MatRef<'_, f64>,
+    r: MatRef<'_, f64>,
+    mean: &[f64],
+    cov: MatRef<'_, f64>,
+) -> (Vec<f64>, Vec<f64>) {
+    let (m, n) = (h.nrows(), h.ncols());
+    let y_mean = (0..m)
+        .map(|i| (0..n).map(|j| h[(i, j)] * mean[j]).sum())
+        .collect();
+    let mut y_cov = Dense::sandwich(&Dense::from_mat(h), &Dense::from_mat(cov));
+    y_cov.axpy(1.0, &Dense::from_mat(r));
+    y_cov.symmetrize();
+    (y_mean, y_cov.into_data())
+}
+
+// ------------------------------------------------------------------------------------------------
+// The streamed analytic side
+// ------------------------------------------------------------------------------------------------
+
+/// The discrete recursion one step at a time from given step matrices, keeping only μ_k, P_k:
+/// what a long run propagates segment by segment. The same arithmetic as [`Propagator`].
+#[derive(Debug, Clone)]
+pub struct StepPropagator {
+    n: usize,
+    k: usize,
+    mean: Vec<f64>,
+    cov: Dense,
+    phi: Dense,
+    qd: Dense,
+    next_mean: Vec<f64>,
+    phi_p: Dense,
+    next_cov: Dense,
+}
+
+impl StepPropagator {
+    /// Starts at epoch 0 with μ0, P0 (P0 is symmetrized).
+    pub fn new(x0_mean: &[f64], p0: MatRef<'_, f64>) -> Self {
+        let n = x0_mean.len();
+        assert!(p0.nrows() == n && p0.ncols() == n, "P0 has the wrong shape");
+        let mut cov = Dense::from_mat(p0);
+        cov.symmetrize();
+        StepPropagator {
+            n,
+            k: 0,
+            mean: x0_mean.to_vec(),
+            cov,
+            phi: Dense::zeros(n, n),
+            qd: Dense::zeros(n, n),
+            next_mean: vec![0.0; n],
+            phi_p: Dense::zeros(n, n),
+            next_cov: Dense::zeros(n, n),
+        }
+    }
+
+    /// The current epoch k.
+    pub fn epoch(&self) -> usize {
+        self.k
+    }
+    /// μ_k.
+    pub fn mean(&self) -> &[f64] {
+        &self.mean
+    }
+    /// P_k, row-major n·n.
+    pub fn cov(&self) -> &[f64] {
+        self.cov.data()
+    }
+
+    /// Advances by step k: μ ← Φ_k μ + Γ_k u_k, P ← Φ_k P Φ_kᵀ + Qd_k.
+    pub fn advance(&mut self, step: StepRef<'_>) {
+        let n = self.n;
+        self.phi.data_mut().copy_from_slice(step.phi);
+        self.qd.data_mut().copy_from_slice(step.qd);
+        for (i, v) in self.next_mean.iter_mut().enumerate() {
+            let row = &self.phi.data()[i * n..(i + 1) * n];
+            *v = row.iter().zip(&self.mean).map(|(a, b)| a * b).sum();
+        }
+        if let Some(g) = step.input {
+            for (v, gi) in self.next_mean.iter_mut().zip(g) {
+                *v += gi;
+            }
+        }
+        std::mem::swap(&mut self.mean, &mut self.next_mean);
+        Dense::sandwich_into(&mut self.next_cov, &mut self.phi_p, &self.phi, &self.cov);
+        self.next_cov.axpy(1.0, &self.qd);
+        self.next_cov.symmetrize();
+        std::mem::swap(&mut self.cov, &mut self.next_cov);
+        self.k += 1;
+    }
+
+    fn cov_dense(&self) -> &Dense {
+        &self.cov
+    }
+}
+
+/// What the acceptance tests need of the analytic side, gathered in one pass over the steps
+/// ([`AnalyticStream`]): μ_k, P_k at the checkpoints, the blocks of the joint-in-time
+/// covariance, and Φ_k, Qd_k, Γ_k u_k at the steps of the one-step innovations.
+#[derive(Debug, Clone, Default)]
+pub struct AnalyticSide {
+    /// μ_k and P_k (n·n row-major) at each checkpoint reached.
+    pub checkpoints: BTreeMap<usize, (Vec<f64>, Vec<f64>)>,
+    /// Cov(x_to, x_from) = Φ(to, from) P_from for every pair from ≤ to of the joint steps.
+    pub cross: Option<CrossCovariances>,
+    /// Φ_k, Qd_k, L_k and Γ_k u_k at each innovation step k reached.
+    pub steps: BTreeMap<usize, (StepData, Option<Vec<f64>>)>,
+}
+
+impl AnalyticSide {
+    /// μ_k and P_k of a checkpoint (None when it was not reached).
+    pub fn at(&self, k: usize) -> Option<(&[f64], &[f64])> {
+        self.checkpoints
+            .get(&k)
+            .map(|(m, p)| (m.as_slice(), p.as_slice()))
+    }
+
+    /// The one-step innovations w = x_{k+1} − Φ_k x_k − Γ_k u_k of runs given as rows of n
+    /// states (`xk`, `xk1`: runs × n row-major, the same runs in the same order), with the
+    /// exact Φ_k and Γ_k u_k; under the model each w is N(0, Qd_k). Returns (w, the rounding
+    /// scale of each component, Qd_k exactly symmetric), or None when step k or the epochs k,
+    /// k + 1 were not kept.
+    ///
+    /// The scale is the magnitude on which rounding of x (or of its text) acts: w_i is the
+    /// difference of x_{k+1,i} and Σ_j Φ_ij x_{k,j}, so its rounding scales with
+    /// |x_{k+1,i}| + Σ_j |Φ_ij x_{k,j}|, taken with |μ| + σ for |x|.
+    pub fn one_step_innovations(
+        &self,
+        n: usize,
+        k: usize,
+        xk: &[f64],
+        xk1: &[f64],
+    ) -> Option<(Vec<f64>, Vec<f64>, Vec<f64>)> {
+        let (step, input) = self.steps.get(&k)?;
+        let magnitude = |k: usize| -> Option<Vec<f64>> {
+            let (mean, cov) = self.at(k)?;
+            Some(
+                (0..n)
+                    .map(|i| mean[i].abs() + cov[i * n + i].max(0.0).sqrt())
+                    .collect(),
+            )
+        };
+        let (mag_k, mag_k1) = (magnitude(k)?, magnitude(k + 1)?);
+        let phi = &step.phi;
+        let mut w = Vec::with_capacity(xk.len());
+        for (a, b) in xk.chunks_exact(n).zip(xk1.chunks_exact(n)) {
+            for i in 0..n {
+                let row = &phi[i * n..(i + 1) * n];
+                let predicted: f64 = row.iter().zip(a).map(|(p, x)| p * x).sum();
+                w.push(b[i] - predicted - input.as_ref().map_or(0.0, |g| g[i]));
+            }
+        }
+        let scale = (0..n)
+            .map(|i| {
+                let row = &phi[i * n..(i + 1) * n];
+                let predicted: f64 = (0..n).map(|j| row[j].abs() * mag_k[j]).sum();
+                mag_k1[i] + predicted
+            })
+            .collect();
+        let mut qd = Dense::from_fn(n, n, |i, j| step.qd[i * n + j]);
+        qd.symmetrize();
+        Some((w, scale, qd.into_data()))
+    }
+
+    /// The analytic moments of [x(k_1); …; x(k_C)] over `steps` (all of them joint steps and
+    /// checkpoints): the mean (C·n) and the covariance ((C·n)², row-major, exactly symmetric),
+    /// as [`joint_moments`] computes them.
+    pub fn joint_moments(&self, n: usize, steps: &[usize]) -> Option<(Vec<f64>, Vec<f64>)> {
+        let cross = self.cross.as_ref()?;
+        if steps.iter().any(|k| !self.checkpoints.contains_key(k))
+            || steps.iter().any(|k| cross.steps.binary_search(k).is_err())
+        {
+            return None;
+        }
+        Some(assemble_joint(
+            n,
+            steps,
+            |k| self.checkpoints[&k].0.as_slice(),
+            cross,
+        ))
+    }
+}
+
+/// The stacked mean and covariance over `steps` from the cross-covariance blocks.
+fn assemble_joint<'a>(
+    n: usize,
+    steps: &[usize],
+    mean: impl Fn(usize) -> &'a [f64],
+    cross: &CrossCovariances,
+) -> (Vec<f64>, Vec<f64>) {
     let d = steps.len() * n;
     let mut a_mean = vec![0.0; d];
     let mut a_cov = Dense::zeros(d, d);
-    // Every block Φ(k_b, k_a) P_{k_a}, a ≤ b, from one walk over the steps.
-    let cross = joint_cross_covariances(dm, steps, &cov);
     for (bi, &ki) in steps.iter().enumerate() {
         a_mean[bi * n..(bi + 1) * n].copy_from_slice(mean(ki));
         for (bj, &kj) in steps.iter().enumerate() {
@@ -787,20 +982,158 @@ pub fn joint_moments<'p>(
     (a_mean, a_cov.into_data())
 }
 
-/// The analytic moments of the measurement y = H x + v given μ, P of x: H μ (m) and
-/// H P Hᵀ + R (m·m, row-major, exactly symmetric).
-pub fn measurement_moments(
-    h: MatRef<'_, f64>,
-    r: MatRef<'_, f64>,
-    mean: &[f64],
-    cov: MatRef<'_, f64>,
-) -> (Vec<f64>, Vec<f64>) {
-    let (m, n) = (h.nrows(), h.ncols());
-    let y_mean = (0..m)
-        .map(|i| (0..n).map(|j| h[(i, j)] * mean[j]).sum())
-        .collect();
-    let mut y_cov = Dense::sandwich(&Dense::from_mat(h), &Dense::from_mat(cov));
-    y_cov.axpy(1.0, &Dense::from_mat(r));
-    y_cov.symmetrize();
-    (y_mean, y_cov.into_data())
+/// Which epochs an [`AnalyticStream`] looks at.
+#[derive(Debug, Clone, Default)]
+pub struct AnalyticPlan {
+    /// Emit μ_k, P_k at epochs 0, r, 2r, … and K (r = `record_every` ≥ 1; 0 emits nothing).
+    pub record_every: usize,
+    /// Keep μ_k, P_k at these steps.
+    pub checkpoints: Vec<usize>,
+    /// Build the joint-in-time blocks over these steps (each a checkpoint).
+    pub joint: Vec<usize>,
+    /// Keep Φ_k, Qd_k, Γ_k u_k at these steps.
+    pub innovation_steps: Vec<usize>,
+}
+
+/// The analytic side of a run, streamed: [`StepPropagator`] through the segments of a
+/// discretization, handing μ_k, P_k at the recorded epochs to the caller and keeping what the
+/// acceptance tests need ([`AnalyticSide`]) — memory independent of the number of steps.
+#[derive(Debug, Clone)]
+pub struct AnalyticStream {
+    prop: StepPropagator,
+    steps: usize,
+    plan: AnalyticPlan,
+    side: AnalyticSide,
+    /// The joint walk: the distinct joint steps, the next one to reach, the running products
+    /// Φ(k, k_i) of the steps passed, the blocks closed so far.
+    joint: Vec<usize>,
+    joint_next: usize,
+    acc: Vec<Dense>,
+    /// P at each joint step passed.
+    joint_p: Vec<Dense>,
+    blocks: Vec<Option<Mat<f64>>>,
+    tmp: Dense,
+    phi: Dense,
+}
+
+impl AnalyticStream {
+    /// Starts at epoch 0 with μ0, P0 on a grid of `steps` steps.
+    pub fn new(x0_mean: &[f64], p0: MatRef<'_, f64>, steps: usize, mut plan: AnalyticPlan) -> Self {
+        let n = x0_mean.len();
+        for list in [
+            &mut plan.checkpoints,
+            &mut plan.joint,
+            &mut plan.innovation_steps,
+        ] {
+            list.sort_unstable();
+            list.dedup();
+        }
+        let joint = plan.joint.clone();
+        let m = joint.len();
+        AnalyticStream {
+            prop: StepPropagator::new(x0_mean, p0),
+            steps,
+            plan,
+            side: AnalyticSide::default(),
+            joint,
+            joint_next: 0,
+            acc: Vec::with_capacity(m),
+            joint_p: Vec::with_capacity(m),
+            blocks: vec![None; m * m],
+            tmp: Dense::zeros(n, n),
+            phi: Dense::zeros(n, n),
+        }
+    }
+
+    /// The epoch the stream is at.
+    pub fn epoch(&self) -> usize {
+        self.prop.epoch()
+    }
+
+    /// What happens at epoch k before its step: emit, keep, close the joint blocks ending here.
+    fn visit(&mut self, emit: &mut dyn FnMut(usize, &[f64], &[f64])) {
+        let k = self.prop.epoch();
+        let r = self.plan.record_every;
+        if r > 0 && (k.is_multiple_of(r) || k == self.steps) {
+            emit(k, self.prop.mean(), self.prop.cov());
+        }
+        if self.plan.checkpoints.binary_search(&k).is_ok() {
+            self.side
+                .checkpoints
+                .insert(k, (self.prop.mean().to_vec(), self.prop.cov().to_vec()));
+        }
+        let m = self.joint.len();
+        if self.joint_next < m && self.joint[self.joint_next] == k {
+            // Φ(k, k_i) P_{k_i} for every joint step k_i passed, then the diagonal block P_k.
+            let j = self.joint_next;
+            let n = self.prop.n;
+            for (i, a) in self.acc.iter().enumerate() {
+                let p_i = &self.joint_p[i];
+                self.blocks[i * m + j] = Some(Dense::matmul(a, p_i).to_mat());
+            }
+            let p = self.prop.cov_dense().clone();
+            let id = Dense::identity(n);
+            self.blocks[j * m + j] = Some(Dense::matmul(&id, &p).to_mat());
+            self.joint_p.push(p);
+            self.acc.push(id);
+            self.joint_next += 1;
+        }
+    }
+
+    /// Advances through the steps of `seg` (which must start at the stream's epoch), calling
+    /// `emit(k, μ_k, P_k)` at each recorded epoch, epoch 0 included.
+    pub fn advance(&mut self, seg: &Segment, emit: &mut dyn FnMut(usize, &[f64], &[f64])) {
+        assert_eq!(
+            seg.k0(),
+            self.epoch(),
+            "the segment does not start at the stream's epoch"
+        );
+        if self.epoch() == 0 {
+            self.visit(emit);
+        }
+        for k in seg.k0()..seg.k1() {
+            let step = seg.step(k);
+            if self.plan.innovation_steps.binary_search(&k).is_ok() {
+                self.side.steps.insert(
+                    k,
+                    (
+                        StepData {
+                            phi: step.phi.to_vec(),
+                            qd: step.qd.to_vec(),
+                            factor: step.factor.to_vec(),
+                        },
+                        step.input.map(<[f64]>::to_vec),
+                    ),
+                );
+            }
+            if self.joint_next < self.joint.len() && !self.acc.is_empty() {
+                self.phi.data_mut().copy_from_slice(step.phi);
+                for a in self.acc.iter_mut() {
+                    Dense::matmul_into(&mut self.tmp, &self.phi, a);
+                    std::mem::swap(a, &mut self.tmp);
+                }
+            }
+            self.prop.advance(step);
+            self.visit(emit);
+        }
+    }
+
+    /// What the acceptance tests need, over the epochs passed.
+    pub fn finish(mut self) -> AnalyticSide {
+        let reached = self.joint_next;
+        if reached > 0 {
+            let m = self.joint.len();
+            let mut blocks = vec![None; reached * reached];
+            for i in 0..reached {
+                for j in i..reached {
+                    blocks[i * reached + j] = self.blocks[i * m + j].take();
+                }
+            }
+            self.side.cross = Some(CrossCovariances {
+                steps: self.joint[..reached].to_vec(),
+                blocks,
+            });
+        }
+        self.side
+    }
 }

@@ -55,7 +55,9 @@ pub fn evaluate_against_with(
     let result = run_ensemble(sim.simulated(), &s.model, &cfg, &mut ())
         .unwrap_or_else(|e| panic!("{}: {e}", s.name));
     let ev = Evidence::from_result(&result);
-    let input = reference.acceptance_input(&ev, &design);
+    let input = reference
+        .acceptance_input(&ev, &design)
+        .expect("the analytic side");
     let report = acceptance::evaluate_with(&input, alpha, config);
     (result, report)
 }
@@ -214,7 +216,9 @@ fn wrong_measurement_noise_is_rejected_by_the_measurement_tests() {
         let result =
             run_ensemble(reference.simulated(), &wrong, &cfg, &mut ()).expect("the ensemble runs");
         let ev = Evidence::from_result(&result);
-        let input = reference.acceptance_input(&ev, &design);
+        let input = reference
+            .acceptance_input(&ev, &design)
+            .expect("the analytic side");
         assert!(!input.measurements.is_empty(), "no measurement moments");
         let report = acceptance::evaluate(&input, ALPHA_FIXED_SEED);
         assert!(
@@ -289,7 +293,9 @@ fn innovation_tests_see_qd_defects_the_checkpoints_cannot() {
         let result = run_ensemble(sim.simulated(), &sim.scenario.model, &cfg, &mut ())
             .expect("the ensemble runs");
         let ev = Evidence::from_result(&result);
-        let mut input = reference.acceptance_input(&ev, &design);
+        let mut input = reference
+            .acceptance_input(&ev, &design)
+            .expect("the analytic side");
         // The shipped checkpoints hold the pair (1, 2) and no other adjacent pair.
         let steps: Vec<usize> = input.innovations.iter().map(|w| w.step).collect();
         assert_eq!(steps, vec![1], "{name}: innovation steps");

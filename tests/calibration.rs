@@ -224,7 +224,7 @@ fn binomial_band(n: u64, p: f64) -> (u64, u64) {
 fn expected_evidence(sim: &Prepared, reference: &Prepared) -> Evidence {
     let an = propagate(&sim.scenario.model, &sim.scenario.grid, sim.simulated());
     let checkpoints = Design::of(&reference.scenario).checkpoints;
-    let n = sim.dm.n();
+    let n = sim.n();
     let c = checkpoints.len();
     let d = c * n;
     let mut mean = vec![0.0; d];
@@ -272,7 +272,9 @@ fn expected_evidence(sim: &Prepared, reference: &Prepared) -> Evidence {
 /// point (a little beyond it for χ² tests, whose mean also carries the null dof).
 fn expected_min_adjusted_p(sim: &Prepared, reference: &Prepared) -> f64 {
     let ev = expected_evidence(sim, reference);
-    let input = reference.acceptance_input(&ev, &Design::of(&reference.scenario));
+    let input = reference
+        .acceptance_input(&ev, &Design::of(&reference.scenario))
+        .expect("the analytic side");
     let report = evaluate(&input, 0.01);
     if report.structural_failures().next().is_some() {
         return 0.0;
@@ -610,7 +612,9 @@ fn calibration_smallest_detectable_noise_error() {
         let reference = prepare(&name, &Overrides::default());
         let (_, report) = {
             let ev = expected_evidence(&reference, &reference);
-            let input = reference.acceptance_input(&ev, &Design::of(&reference.scenario));
+            let input = reference
+                .acceptance_input(&ev, &Design::of(&reference.scenario))
+                .expect("the analytic side");
             ((), evaluate(&input, 0.01))
         };
         // The exact model at its expected moments is accepted with every p-value at 1.

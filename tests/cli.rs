@@ -397,7 +397,7 @@ fn bad_flags_and_bad_logs_are_exit_2_with_a_clear_message() {
                 "--out",
                 o,
             ],
-            vec!["--keep-runs", "GiB"],
+            vec!["--keep-runs", "log channels"],
         ),
         (
             vec!["run", "--alpha", "0", "--out", o],
@@ -520,69 +520,53 @@ fn bad_flags_and_bad_logs_are_exit_2_with_a_clear_message() {
     assert_eq!(dir.entries(), before, "a refused command wrote a file");
 }
 
-/// A time-varying run whose per-step matrices would not fit in the available memory is refused
-/// up front (exit 2, naming the key and the sizes), instead of being killed part-way through
-/// the discretization: Example 4.18 over 9e8 steps would need about 2 TB. Only where the
-/// available memory is known (`/proc/meminfo`); elsewhere the check does not apply.
+/// A time-varying run of any length streams through time: Example 4.18 over 9e8 steps (what
+/// would once have needed about 2 TB of per-step matrices) starts, keeps its memory far below
+/// 200 MB while it runs, and stops on Ctrl-C with exit 130 and a valid interrupted log that
+/// covers a prefix of the steps (`docs/cli.md`).
 #[test]
-fn a_time_varying_run_too_long_for_memory_is_refused() {
-    if !std::fs::read_to_string("/proc/meminfo").is_ok_and(|t| t.contains("MemTotal:")) {
-        return;
-    }
+fn a_very_long_time_varying_run_streams_in_bounded_memory() {
     let dir = TempDir::new("steps");
-    let before = dir.entries();
-    for args in [
-        vec![
-            "run",
-            "--duration",
-            "9000000",
-            "--keep-runs",
-            "0",
-            "--out",
-            "x.mcap",
-        ],
-        vec![
-            "run",
-            "ex4_18_raw",
-            "--duration",
-            "9000000",
-            "--keep-runs",
-            "0",
-        ],
-    ] {
-        assert_input_error(
-            &truthsim(&dir.0, &args),
-            &args,
-            &[
-                "--duration",
-                "time-varying",
-                "GiB",
-                "memory of this machine",
-            ],
-        );
+    let out = dir.s("long.mcap");
+    let args = [
+        "run",
+        "ex4_18_raw",
+        "--duration",
+        "9000000",
+        "--runs",
+        "300",
+        "--keep-runs",
+        "0",
+        "--out",
+        out.as_str(),
+    ];
+    let mut child = spawn(&dir.0, &args);
+    wait_for_temp_log(&dir, &mut child);
+    std::thread::sleep(Duration::from_millis(1500));
+    let status =
+        std::fs::read_to_string(format!("/proc/{}/status", child.id())).unwrap_or_default();
+    if let Some(kib) = status
+        .lines()
+        .find(|l| l.starts_with("VmRSS:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|v| v.parse::<u64>().ok())
+    {
+        assert!(kib < 200 * 1024, "resident {kib} KiB while streaming");
     }
-    let long = dir.0.join("long.toml");
-    let text = Scenario::load("ex4_18_ins_1d")
-        .expect("built-in")
-        .source
-        .text;
-    std::fs::write(
-        &long,
-        text.replace("duration_s = 100.0", "duration_s = 9000000.0"),
-    )
-    .expect("write");
-    let l = long.display().to_string();
-    let args = ["analytic", l.as_str()];
-    assert_input_error(
-        &truthsim(&dir.0, &args),
-        &args,
-        &["long.toml", "time.duration_s", "GiB"],
+    signal(&child, "-INT");
+    let started = std::time::Instant::now();
+    let o = wait_timeout(child, Duration::from_secs(60));
+    assert_eq!(o.code, Some(130), "{o:?}");
+    assert!(
+        started.elapsed() < Duration::from_secs(5),
+        "{:?}",
+        started.elapsed()
     );
-    assert_eq!(
-        dir.entries().len(),
-        before.len() + 1,
-        "only the scenario file was written"
-    );
+    let log = RunLog::open(&out).expect("an interrupted log is a valid log");
+    assert_eq!(log.status, Status::Interrupted);
+    let through = log.steps_completed.expect("a time prefix of the steps");
+    assert!(through > 0 && through < log.config.steps, "{through}");
+    assert!(log.ensemble.iter().all(|m| m.step as u64 <= through));
 }
 
 /// Help and version are not errors: exit 0 on stdout.
@@ -697,8 +681,8 @@ fn analytic_json_matches_the_spec_and_the_library_bit_for_bit() {
                 );
             }
         }
-        mat_bits(&v["phi"], &p.dm.step(0).phi, &format!("{name} phi"));
-        mat_bits(&v["qd"], &p.dm.step(0).qd, &format!("{name} qd"));
+        mat_bits(&v["phi"], &p.dm().step(0).phi, &format!("{name} phi"));
+        mat_bits(&v["qd"], &p.dm().step(0).qd, &format!("{name} qd"));
 
         let steps = pipeline::recorded_steps(s.grid.steps(), s.record_every);
         let times = vec_of(&v["times"], "times");
@@ -723,12 +707,12 @@ fn analytic_json_matches_the_spec_and_the_library_bit_for_bit() {
             assert_eq!(mu.len(), n);
             same_bits(
                 &mu,
-                &p.analytic.mean[k],
+                &p.analytic().mean[k],
                 &format!("{name} mean at step {k}"),
             );
             mat_bits(
                 &cov[i],
-                &p.analytic.cov[k],
+                &p.analytic().cov[k],
                 &format!("{name} P at step {k}"),
             );
         }

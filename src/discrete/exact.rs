@@ -77,14 +77,6 @@ pub(crate) fn doubling_levels(fb_norm_t: f64) -> u32 {
     }
 }
 
-/// The doubling levels [`doubling_dense`] takes for F over t (from the balanced F).
-pub(crate) fn doubling_levels_of(f: &Dense, t: f64) -> u32 {
-    let n = f.rows();
-    let d = balance(f);
-    let fb = Dense::from_fn(n, n, |i, j| f[(i, j)] * d[j] / d[i]);
-    doubling_levels(fb.norm1() * t)
-}
-
 /// Qd by the balanced series on T/2ˢ followed by s doublings; returns (Qd, s).
 pub(crate) fn doubling_dense(f: &Dense, w: &Dense, t: f64) -> (Dense, u32) {
     let n = f.rows();

@@ -46,11 +46,10 @@ use faer::Mat;
 pub use exact::{
     ExactChoice, doubling_qd, exact_qd, first_order_qd, input_gamma, taylor_qd, van_loan_qd,
 };
-pub use segment::{Discretizer, Segment, StepData, StepRef};
+pub use segment::{Discretizer, Segment, SegmentReport, StepData, StepRef};
 pub use structure::Structure;
 
 use crate::error::NumericalError;
-use crate::linalg::Dense;
 use crate::model::{LinearModel, TimeGrid};
 
 /// How Qd is computed (`--qd`).
@@ -173,7 +172,7 @@ impl DiscreteModel {
         method: QdMethod,
     ) -> Result<Self, NumericalError> {
         let d = Discretizer::new(model, grid, method)?;
-        let (seg, note) = d.segment(0, grid.steps())?;
+        let (seg, done) = d.segment(0, grid.steps())?;
         let to_mat = |n: usize, v: &[f64]| Mat::from_fn(n, n, |i, j| v[i * n + j]);
         let n = d.n();
         let steps = match d.lti_step() {
@@ -203,7 +202,7 @@ impl DiscreteModel {
             n_steps: grid.steps(),
             steps,
             input,
-            report: d.report(note.as_deref()),
+            report: d.report(Some(&done)),
         })
     }
 
@@ -301,51 +300,5 @@ impl DiscreteModel {
     /// What was done, for reports and logs.
     pub fn report(&self) -> &DiscretizationReport {
         &self.report
-    }
-
-    /// The one-step innovations w = x_{k+1} − Φ_k x_k − Γ_k u_k of runs given as rows of n
-    /// states (`xk`, `xk1`: runs × n row-major, the same runs in the same order); under the
-    /// model each w is N(0, Qd_k). Returns runs × n values.
-    pub fn innovations(&self, k: usize, xk: &[f64], xk1: &[f64]) -> Vec<f64> {
-        let n = self.n;
-        assert_eq!(
-            xk.len(),
-            xk1.len(),
-            "innovations: x_k and x_k+1 differ in length"
-        );
-        let phi = Dense::from_mat(self.step(k).phi.as_ref());
-        let phi = phi.data();
-        let input = self.input(k);
-        let mut w = Vec::with_capacity(xk.len());
-        for (a, b) in xk.chunks_exact(n).zip(xk1.chunks_exact(n)) {
-            for i in 0..n {
-                let row = &phi[i * n..(i + 1) * n];
-                let predicted: f64 = row.iter().zip(a).map(|(p, x)| p * x).sum();
-                w.push(b[i] - predicted - input.map_or(0.0, |g| g[i]));
-            }
-        }
-        w
-    }
-
-    /// The magnitude on which rounding of x (or of its text) acts in each innovation
-    /// component: w_i is the difference of x_{k+1,i} and Σ_j Φ_ij x_{k,j}, so its rounding
-    /// scales with |x_{k+1,i}| + Σ_j |Φ_ij x_{k,j}|; `magnitude_k[j]`, `magnitude_k1[i]` stand
-    /// for |x| (e.g. |μ| + σ).
-    pub fn innovation_scale(
-        &self,
-        k: usize,
-        magnitude_k: &[f64],
-        magnitude_k1: &[f64],
-    ) -> Vec<f64> {
-        let n = self.n;
-        let phi = Dense::from_mat(self.step(k).phi.as_ref());
-        let phi = phi.data();
-        (0..n)
-            .map(|i| {
-                let row = &phi[i * n..(i + 1) * n];
-                let predicted: f64 = (0..n).map(|j| row[j].abs() * magnitude_k[j]).sum();
-                magnitude_k1[i] + predicted
-            })
-            .collect()
     }
 }

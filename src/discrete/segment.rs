@@ -22,9 +22,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use rayon::prelude::*;
 
-use super::exact::{
-    ExactChoice, doubling_levels_of, exact_dense, expm_scaled, gamma_dense, qd_series,
-};
+use super::exact::{ExactChoice, exact_dense, expm_scaled, gamma_dense, qd_series};
 use super::short_step::{SparseF, Workspace, short_step, squarings};
 use super::structure::{Structure, gqgt_exact};
 use super::{DiscretizationReport, ExactPath, QdMethod};
@@ -173,12 +171,77 @@ impl Segment {
         self.input.as_deref()
     }
 
+    /// The same steps with each step's matrices replaced by `f(step)` (the input kept).
+    ///
+    /// # Errors
+    /// The first error of `f`, in step order.
+    pub fn map_steps<E>(
+        &self,
+        mut f: impl FnMut(StepRef<'_>) -> Result<StepData, E>,
+    ) -> Result<Segment, E> {
+        let n = self.n;
+        if let Some(lti) = self.lti_step() {
+            let data = f(lti)?;
+            return Ok(Segment::from_parts(
+                self.k0,
+                self.len,
+                n,
+                Some(Arc::new(data)),
+                (Vec::new(), Vec::new(), Vec::new()),
+                self.input.clone(),
+            ));
+        }
+        let nn = n * n;
+        let (mut phi, mut qd, mut factor) = (
+            Vec::with_capacity(self.len * nn),
+            Vec::with_capacity(self.len * nn),
+            Vec::with_capacity(self.len * nn),
+        );
+        for k in self.k0..self.k1() {
+            let d = f(self.step(k))?;
+            phi.extend(d.phi);
+            qd.extend(d.qd);
+            factor.extend(d.factor);
+        }
+        Ok(Segment::from_parts(
+            self.k0,
+            self.len,
+            n,
+            None,
+            (phi, qd, factor),
+            self.input.clone(),
+        ))
+    }
+
     /// Bytes the segment holds (its per-step matrices and inputs).
     pub fn bytes(&self) -> usize {
         8 * (self.phi.len()
             + self.qd.len()
             + self.factor.len()
             + self.input.as_ref().map_or(0, Vec::len))
+    }
+}
+
+/// What a segment's computation reported: the exact paths its steps took (distinct, in order
+/// of first use) and the first note a step's factor produced (the audit methods'
+/// positive-part fallback).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SegmentReport {
+    /// The paths, in order of first use.
+    pub paths: Vec<ExactPath>,
+    /// The first note, with its step in the text.
+    pub note: Option<String>,
+}
+
+impl SegmentReport {
+    /// Adds a later segment's report (its new paths after these, its note if none yet).
+    pub fn absorb(&mut self, later: &SegmentReport) {
+        for &p in &later.paths {
+            push_path(&mut self.paths, p);
+        }
+        if self.note.is_none() {
+            self.note.clone_from(&later.note);
+        }
     }
 }
 
@@ -222,6 +285,8 @@ struct StepWork {
     g: Vec<f64>,
     next: Vec<f64>,
     u: Vec<f64>,
+    /// The paths this worker has reported (a worker's steps come in increasing order).
+    seen: Vec<ExactPath>,
 }
 
 /// One sub-step's Φ, Qd (not masked), its path, and its Γ (masked) when there is an input.
@@ -354,7 +419,6 @@ impl<'m> Discretizer<'m> {
         if model.is_time_varying() {
             if method == QdMethod::Exact {
                 d.sparse = Some(SparseF::new(model));
-                d.paths = d.time_varying_paths();
             }
         } else {
             let dt = grid.dt_s();
@@ -378,55 +442,6 @@ impl<'m> Discretizer<'m> {
             }));
         }
         Ok(d)
-    }
-
-    /// The exact paths of every time-varying sub-step, distinct, in order of first use.
-    fn time_varying_paths(&self) -> Vec<ExactPath> {
-        let sparse = self.sparse.as_ref().expect("the exact time-varying path");
-        let (m, h) = (
-            self.grid.substeps(),
-            self.grid.dt_s() / self.grid.substeps() as f64,
-        );
-        let offset = self.offset();
-        let merge = |mut a: Vec<ExactPath>, b: Vec<ExactPath>| {
-            for p in b {
-                push_path(&mut a, p);
-            }
-            a
-        };
-        (0..self.grid.steps())
-            .into_par_iter()
-            .with_min_len(4096)
-            .fold(
-                || {
-                    (
-                        Vec::new(),
-                        Vec::new(),
-                        vec![0.0; self.n],
-                        Dense::zeros(self.n, self.n),
-                    )
-                },
-                |(mut paths, mut vals, mut colsum, mut f), k| {
-                    let tk = self.grid.time(k);
-                    for i in 0..m {
-                        sparse.fill(tk + (i as f64 + offset) * h, &mut vals);
-                        let theta = sparse.norm1(&vals, &mut colsum) * h;
-                        let path = match squarings(theta) {
-                            Some(s) => ExactPath::ShortStep { squarings: s },
-                            None => {
-                                sparse.to_dense(&vals, &mut f);
-                                ExactPath::Doubling {
-                                    levels: doubling_levels_of(&f, h),
-                                }
-                            }
-                        };
-                        push_path(&mut paths, path);
-                    }
-                    (paths, vals, colsum, f)
-                },
-            )
-            .map(|(paths, ..)| paths)
-            .reduce(Vec::new, merge)
     }
 
     fn offset(&self) -> f64 {
@@ -465,13 +480,25 @@ impl<'m> Discretizer<'m> {
         self.lti.as_ref()
     }
 
-    /// What is done, for reports and logs: the method, the exact paths (for a time-varying
-    /// model, over every step) and a one-line description. `note` is a note a segment
-    /// returned (the audit methods' positive-part fallback), if any.
-    pub fn report(&self, note: Option<&str>) -> DiscretizationReport {
+    /// What is done, for reports and logs: the method, the exact paths and a one-line
+    /// description. A time-varying model chooses its path per step, so before its steps are
+    /// computed the report names the rule; `done` gives what the segments computed so far
+    /// reported (their paths, in order of first use, and the first note), which the report then
+    /// names instead.
+    pub fn report(&self, done: Option<&SegmentReport>) -> DiscretizationReport {
+        let mut paths = self.paths.clone();
+        if let Some(r) = done {
+            for &p in &r.paths {
+                push_path(&mut paths, p);
+            }
+        }
         let path_text = match self.method {
+            QdMethod::Exact if paths.is_empty() => format!(
+                "exact (short-step series; series + doublings where ‖F h‖₁ > {})",
+                super::short_step::MAX_NORM
+            ),
             QdMethod::Exact => {
-                let names: Vec<String> = self.paths.iter().map(ExactPath::describe).collect();
+                let names: Vec<String> = paths.iter().map(ExactPath::describe).collect();
                 format!("exact ({})", names.join(", "))
             }
             QdMethod::Taylor => "taylor (4.119, to T^4)".to_string(),
@@ -490,18 +517,22 @@ impl<'m> Discretizer<'m> {
         } else {
             format!("{path_text}, LTI")
         };
-        if let Some(note) = self.lti_note.as_deref().or(note) {
+        if let Some(note) = self
+            .lti_note
+            .as_deref()
+            .or(done.and_then(|r| r.note.as_deref()))
+        {
             description.push_str("; ");
             description.push_str(note);
         }
         DiscretizationReport {
             method: self.method,
-            paths: self.paths.clone(),
+            paths,
             description,
         }
     }
 
-    /// The steps k0 … k1 − 1, with the first note a step's factor produced (audit methods).
+    /// The steps k0 … k1 − 1, with what their computation reported.
     ///
     /// # Errors
     /// The error of the first failing step (smallest k): a non-finite Φ, Qd or Γ.
@@ -509,7 +540,7 @@ impl<'m> Discretizer<'m> {
         &self,
         k0: usize,
         k1: usize,
-    ) -> Result<(Segment, Option<String>), NumericalError> {
+    ) -> Result<(Segment, SegmentReport), NumericalError> {
         assert!(
             k0 <= k1 && k1 <= self.grid.steps(),
             "segment {k0}..{k1} is out of range"
@@ -528,7 +559,7 @@ impl<'m> Discretizer<'m> {
                 (Vec::new(), Vec::new(), Vec::new()),
                 input,
             );
-            return Ok((seg, None));
+            return Ok((seg, SegmentReport::default()));
         }
         let nn = n * n;
         let (mut phi, mut qd, mut factor) = (
@@ -545,6 +576,8 @@ impl<'m> Discretizer<'m> {
         // the first error in step order, which is at or before it).
         let failed = AtomicUsize::new(usize::MAX);
         let first = std::sync::Mutex::new(None::<(usize, Result<String, NumericalError>)>);
+        // Each path with the first step that took it.
+        let used = std::sync::Mutex::new(Vec::<(ExactPath, usize)>::new());
         let g_chunk = if self.input.is_some() { n } else { 0 };
         let work = || self.step_work();
         let body = |ws: &mut StepWork,
@@ -556,7 +589,7 @@ impl<'m> Discretizer<'m> {
             if k > failed.load(Ordering::Relaxed) {
                 return;
             }
-            let outcome = match self.time_varying_step(k, ws, p, q, l, g) {
+            let outcome = match self.time_varying_step(k, ws, p, q, l, g, &used) {
                 Ok(None) => return,
                 Ok(Some(note)) => Ok(note),
                 Err(e) => {
@@ -587,9 +620,14 @@ impl<'m> Discretizer<'m> {
             Some((_, Ok(note))) => Some(note),
             None => None,
         };
+        let mut used = used.into_inner().unwrap_or_else(|p| p.into_inner());
+        used.sort_by_key(|&(_, k)| k);
         Ok((
             Segment::from_parts(k0, len, n, None, (phi, qd, factor), input),
-            note,
+            SegmentReport {
+                paths: used.into_iter().map(|(p, _)| p).collect(),
+                note,
+            },
         ))
     }
 
@@ -607,6 +645,7 @@ impl<'m> Discretizer<'m> {
             g: vec![0.0; n],
             next: vec![0.0; n],
             u: vec![0.0; self.model.input().map_or(0, |i| i.u.len())],
+            seen: Vec::new(),
         }
     }
 
@@ -676,7 +715,9 @@ impl<'m> Discretizer<'m> {
     }
 
     /// Step k of a time-varying model into the slots `phi`, `qd`, `factor` (n² each) and `g`
-    /// (n, or empty without an input). Returns the note its factor produced, if any.
+    /// (n, or empty without an input); each path it takes goes into `used` with the smallest
+    /// step that took it. Returns the note its factor produced, if any.
+    #[allow(clippy::too_many_arguments)]
     fn time_varying_step(
         &self,
         k: usize,
@@ -685,7 +726,21 @@ impl<'m> Discretizer<'m> {
         qd_out: &mut [f64],
         factor_out: &mut [f64],
         g_out: &mut [f64],
+        used: &std::sync::Mutex<Vec<(ExactPath, usize)>>,
     ) -> Result<Option<String>, NumericalError> {
+        let mut note_path = |path: ExactPath, w: &mut StepWork| {
+            // This worker's first step on this path is the only one that can be a new minimum.
+            if !w.seen.contains(&path) {
+                w.seen.push(path);
+                let mut u = used
+                    .lock()
+                    .unwrap_or_else(std::sync::PoisonError::into_inner);
+                match u.iter_mut().find(|(p, _)| *p == path) {
+                    Some((_, first)) => *first = (*first).min(k),
+                    None => u.push((path, k)),
+                }
+            }
+        };
         let m = self.grid.substeps();
         let dt = self.grid.dt_s();
         let h = dt / m as f64;
@@ -708,6 +763,7 @@ impl<'m> Discretizer<'m> {
                     match squarings(theta) {
                         Some(s) => {
                             short_step(sparse, &w.vals, theta, &self.w, h, s, has_input, &mut w.ws);
+                            note_path(ExactPath::ShortStep { squarings: s }, w);
                             true
                         }
                         None => {
@@ -730,6 +786,9 @@ impl<'m> Discretizer<'m> {
                 })
             } else {
                 let p = piece(&w.f, &self.w, h, self.method);
+                if let Some(path) = p.path {
+                    note_path(path, w);
+                }
                 w.ws.phi = p.phi;
                 w.ws.qd = p.qd;
                 self.input.as_ref().map(|inp| {

@@ -36,6 +36,10 @@ use crate::model::{LinearModel, Profile};
 /// expm-based doubling instead.
 pub(crate) const MAX_SQUARINGS: u32 = 4;
 
+/// Largest ‖F h‖₁ the short-step path takes: [`SERIES_THETA`] · 2^[`MAX_SQUARINGS`].
+pub(crate) const MAX_NORM: f64 = 8.0;
+const _: () = assert!(MAX_NORM == SERIES_THETA * (1u32 << MAX_SQUARINGS) as f64);
+
 /// F(t) = F0 + Σ scale · profile(t) on a fixed sparse pattern (row-compressed).
 #[derive(Debug, Clone)]
 pub(crate) struct SparseF<'m> {

@@ -182,9 +182,14 @@ impl PackedStep {
     /// Step `step` of an n-state model in kernel form.
     pub fn of(step: StepRef<'_>, n: usize) -> Self {
         let mut p = PackedStep::default();
-        p.phi.fill_from(n, n, |i, j| step.phi[i * n + j], None);
-        p.factor.fill_from(n, |i, j| step.factor[i * n + j]);
+        p.fill(step, n);
         p
+    }
+
+    /// Packs `step` into this step's buffers (their capacity is reused).
+    fn fill(&mut self, step: StepRef<'_>, n: usize) {
+        self.phi.fill_from(n, n, |i, j| step.phi[i * n + j], None);
+        self.factor.fill_from(n, |i, j| step.factor[i * n + j]);
     }
 
     fn bytes(&self) -> usize {
@@ -306,6 +311,11 @@ pub(crate) struct ModelPlan {
     uniform_process: bool,
     /// Measurements every this many epochs.
     meas_every: usize,
+    /// Kept runs' states every this many epochs (and at the last one and every measurement
+    /// epoch).
+    keep_every: usize,
+    /// The last epoch K.
+    steps: usize,
 }
 
 impl ModelPlan {
@@ -315,6 +325,8 @@ impl ModelPlan {
         seed: u64,
         distribution: NoiseDistribution,
         meas_every: usize,
+        keep_every: usize,
+        steps: usize,
     ) -> Self {
         let n = model.n();
         let meas = match (model.h(), model.r()) {
@@ -338,6 +350,8 @@ impl ModelPlan {
             seed,
             uniform_process: distribution == NoiseDistribution::Uniform,
             meas_every,
+            keep_every: keep_every.max(1),
+            steps,
         }
     }
 
@@ -361,8 +375,22 @@ pub struct PackedSegment {
 impl PackedSegment {
     /// `seg` in kernel form; an LTI segment reuses `lti` (the one step, packed once) when given.
     pub fn of(seg: &Segment, lti: Option<&std::sync::Arc<PackedStep>>) -> PackedSegment {
+        PackedSegment::refill(None, seg, lti)
+    }
+
+    /// [`of`](Self::of), reusing the buffers of `old` (a segment that is done): a long run packs
+    /// its segments into the same memory instead of allocating every step afresh.
+    pub fn refill(
+        old: Option<PackedSegment>,
+        seg: &Segment,
+        lti: Option<&std::sync::Arc<PackedStep>>,
+    ) -> PackedSegment {
         let n = seg.n();
-        let (lti, steps) = if seg.is_constant() {
+        let (mut spare, mut input) = match old {
+            Some(o) => (o.steps, o.input.unwrap_or_default()),
+            None => (Vec::new(), Vec::new()),
+        };
+        if seg.is_constant() {
             let packed = match lti {
                 Some(p) => p.clone(),
                 None => std::sync::Arc::new(PackedStep::of(
@@ -370,23 +398,37 @@ impl PackedSegment {
                     n,
                 )),
             };
-            (Some(packed), Vec::new())
-        } else {
-            (
-                None,
-                (seg.k0()..seg.k1())
-                    .map(|k| PackedStep::of(seg.step(k), n))
-                    .collect(),
-            )
-        };
-        let input = seg.inputs().map(<[f64]>::to_vec);
+            return PackedSegment {
+                k0: seg.k0(),
+                k1: seg.k1(),
+                n,
+                lti: Some(packed),
+                steps: Vec::new(),
+                input: seg.inputs().map(|g| {
+                    input.clear();
+                    input.extend_from_slice(g);
+                    input
+                }),
+            };
+        }
+        spare.truncate(seg.len());
+        for (i, k) in (seg.k0()..seg.k1()).enumerate() {
+            match spare.get_mut(i) {
+                Some(p) => p.fill(seg.step(k), n),
+                None => spare.push(PackedStep::of(seg.step(k), n)),
+            }
+        }
         PackedSegment {
             k0: seg.k0(),
             k1: seg.k1(),
             n,
-            lti,
-            steps,
-            input,
+            lti: None,
+            steps: spare,
+            input: seg.inputs().map(|g| {
+                input.clear();
+                input.extend_from_slice(g);
+                input
+            }),
         }
     }
 
@@ -636,16 +678,19 @@ fn observe(
     }
     let keep = st.req.keep;
     let first_kept = out.kept.len();
-    for l in 0..keep {
-        out.kept.push(KeptState {
-            lane: l,
-            step: k,
-            x: (0..n).map(|r| st.x[r * stride + l]).collect(),
-            y: None,
-        });
+    let meas_epoch = plan.meas.is_some() && k.is_multiple_of(plan.meas_every);
+    if k.is_multiple_of(plan.keep_every) || k == plan.steps || meas_epoch {
+        for l in 0..keep {
+            out.kept.push(KeptState {
+                lane: l,
+                step: k,
+                x: (0..n).map(|r| st.x[r * stride + l]).collect(),
+                y: None,
+            });
+        }
     }
     if let (Some(mp_plan), Some(mr)) = (plan.meas.as_ref(), st.meas.as_mut())
-        && k.is_multiple_of(plan.meas_every)
+        && meas_epoch
     {
         let slot = if st.req.stats {
             rec.meas_slot[i]

@@ -33,8 +33,8 @@ pub mod stats;
 
 pub use kernel::{KeptRun, NoiseDistribution};
 pub use runner::{
-    DEFAULT_SAMPLE_CAP, EnsembleResult, EnsembleSettings, Execution, Flow, Observer, replay_run,
-    run_ensemble,
+    Collect, DEFAULT_SAMPLE_CAP, EnsembleResult, EnsembleSettings, EnsembleSink, Execution, Flow,
+    Observer, SegmentSource, replay_run, replay_streamed, run_ensemble, run_streamed,
 };
 pub use simd::SimdPath;
 pub use stats::{

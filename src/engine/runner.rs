@@ -69,7 +69,7 @@ const WINDOW_BYTES: usize = 128 << 20;
 const WAVE_BYTES: usize = 96 << 20;
 
 /// Memory one segment's per-step matrices (and their packed copy) may take.
-const SEGMENT_BYTES: usize = 12 << 20;
+const SEGMENT_BYTES: usize = 1 << 20;
 
 /// Bounds of the automatic segment length.
 const MIN_SEGMENT_STEPS: usize = 64;
@@ -129,6 +129,9 @@ pub struct EnsembleSettings {
     pub measurement_every: usize,
     /// Trajectories of runs 0 … keep_runs − 1 are returned (or streamed to the sink).
     pub keep_runs: usize,
+    /// The kept runs' states are recorded every this many epochs, at the last one and at every
+    /// measurement epoch (1 = every epoch; ≥ 1).
+    pub keep_every: usize,
     /// Bound on the checkpoint sample (runs 0 … min(N, cap) − 1).
     pub sample_cap: usize,
     /// Where the blocks run.
@@ -161,6 +164,7 @@ impl EnsembleSettings {
             checkpoints: Vec::new(),
             measurement_every: 1,
             keep_runs: 0,
+            keep_every: 1,
             sample_cap: DEFAULT_SAMPLE_CAP,
             execution: Execution::default(),
             window_blocks: 0,
@@ -321,12 +325,19 @@ pub trait SegmentSource: Send {
     /// model), which sizes the automatic segments.
     fn step_bytes(&self) -> usize;
 
+    /// How many waves the run takes (called once, before the first segment): a source may keep
+    /// its segments for the later waves.
+    fn waves(&mut self, _waves: usize) {}
+
     /// The steps k0 … k1 − 1 in kernel form, for wave `wave` (0-based; a source may compute
     /// them again for a later wave or keep them).
     ///
     /// # Errors
     /// A numerical failure of the discretization, or any error of the source's own side work.
     fn segment(&mut self, k0: usize, k1: usize, wave: usize) -> Result<Arc<PackedSegment>, Error>;
+
+    /// A segment the runner is done with, for the source to reuse its buffers.
+    fn recycle(&mut self, _seg: Arc<PackedSegment>) {}
 }
 
 /// Where a streamed ensemble's results go, in a fixed order: per segment of the last wave
@@ -373,14 +384,39 @@ pub trait EnsembleSink {
 /// The no-op sink.
 impl EnsembleSink for () {}
 
-/// A sink that keeps everything in memory (what [`run_ensemble`] returns).
+/// A sink that keeps everything in memory: the epoch and measurement moments and the kept runs'
+/// whole trajectories (what [`run_ensemble`] returns).
 #[derive(Debug, Default)]
-struct Collect {
+pub struct Collect {
     n: usize,
     steps: usize,
     epochs: Vec<Moments>,
     meas: Vec<Moments>,
     kept: BTreeMap<u64, KeptRun>,
+}
+
+impl Collect {
+    /// A collector for an n-state model over `steps` steps.
+    pub fn new(n: usize, steps: usize) -> Self {
+        Collect {
+            n,
+            steps,
+            ..Collect::default()
+        }
+    }
+
+    /// Fills `r`'s epochs, measurement epochs and kept runs with what was collected (the kept
+    /// runs of an interrupted result limited to its runs).
+    pub fn into_result(self, mut r: EnsembleResult) -> EnsembleResult {
+        let done = r.runs_completed > 0;
+        r.epochs = if done { self.epochs } else { Vec::new() };
+        r.measurement_epochs = if done { self.meas } else { Vec::new() };
+        r.kept = self.kept.into_values().collect();
+        if r.interrupted {
+            r.kept.retain(|k| k.run < r.runs_completed);
+        }
+        r
+    }
 }
 
 impl EnsembleSink for Collect {
@@ -487,7 +523,7 @@ fn sizes(
             .saturating_mul(rec.every);
         by_steps
             .min(by_outputs)
-            .clamp(MIN_SEGMENT_STEPS, MAX_SEGMENT_STEPS.max(rec.steps))
+            .clamp(MIN_SEGMENT_STEPS, MAX_SEGMENT_STEPS)
             .min(rec.steps.max(1))
     };
     let state = BlockState::bytes(plan, rec.checkpoints.len(), REDUCTION_BLOCK_RUNS).max(1);
@@ -811,7 +847,14 @@ pub fn run_streamed(
     let steps = source.n_steps();
     let checkpoints = cfg.validate(steps)?;
     let rec = cfg.recording(steps, checkpoints, model.h().is_some());
-    let plan = ModelPlan::new(model, cfg.seed, cfg.process_noise, cfg.measurement_every);
+    let plan = ModelPlan::new(
+        model,
+        cfg.seed,
+        cfg.process_noise,
+        cfg.measurement_every,
+        cfg.keep_every,
+        steps,
+    );
     let threads = cfg.execution.threads();
     let pool = match cfg.execution {
         Execution::Serial => None,
@@ -851,19 +894,31 @@ pub fn run_streamed(
     };
     ask(observer.on_start(cfg.runs));
     crate::timing::mark("engine: planned");
-    // Progress in run equivalents of the (wave, segment, block) work done.
-    let units = (n_waves * segments.len()).max(1) as f64;
-    let equivalent = |wave: usize, seg: usize, blocks: usize, wave_len: usize| -> u64 {
-        let done = (wave * segments.len() + seg) as f64 + blocks as f64 / wave_len.max(1) as f64;
-        (cfg.runs as f64 * done / units) as u64
+    // Progress in run equivalents: each (wave, segment) unit is worth N runs over all units, and
+    // the runs merged in the running unit count in proportion (with one wave and one segment:
+    // the runs merged so far).
+    let units = (n_waves * segments.len()).max(1) as u128;
+    let equivalent = |wave: usize, seg: usize, merged_blocks: &[usize]| -> u64 {
+        let merged_runs: u128 = merged_blocks
+            .iter()
+            .map(|&b| block_request(b, cfg).runs as u128)
+            .sum();
+        let done = (wave * segments.len() + seg) as u128 * cfg.runs as u128
+            + merged_runs * n_waves as u128;
+        (done / units) as u64
     };
-
     let mut kept_what = Kept::All;
     let mut snapshot: Option<Merged> = None;
+    source.waves(n_waves);
     let mut fetched = if stop.load(Ordering::Relaxed) {
         None
     } else {
-        Some(source.segment(segments[0].0, segments[0].1, 0)?)
+        let (k0, k1) = segments[0];
+        Some(match &pool {
+            // On the pool, so a source that works in parallel uses the run's threads.
+            Some(pool) => pool.install(|| source.segment(k0, k1, 0))?,
+            None => source.segment(k0, k1, 0)?,
+        })
     };
     'waves: for wave in 0..n_waves {
         if stop.load(Ordering::Relaxed) {
@@ -884,7 +939,10 @@ pub fn run_streamed(
         for (si, &(k0, k1)) in segments.iter().enumerate() {
             let seg = match fetched.take() {
                 Some(s) => s,
-                None => source.segment(k0, k1, wave)?,
+                None => match &pool {
+                    Some(pool) => pool.install(|| source.segment(k0, k1, wave))?,
+                    None => source.segment(k0, k1, wave)?,
+                },
             };
             let fetch = match segments.get(si + 1) {
                 Some(&(a, b)) => Some((a, b, wave)),
@@ -917,7 +975,6 @@ pub fn run_streamed(
                 checkpoints: rec.checkpoints.len(),
                 stop: &stop,
             };
-            let wave_len = blocks.len();
             let mut merge = |b: usize, out: &SegmentOut| {
                 let runs = out.runs as u64;
                 match &mut merged.all {
@@ -950,7 +1007,7 @@ pub fn run_streamed(
                 );
             };
             let mut progress = |done: usize| {
-                ask(observer.on_progress(equivalent(wave, si, done, wave_len), cfg.runs))
+                ask(observer.on_progress(equivalent(wave, si, &blocks[..done]), cfg.runs))
             };
             let (done, next) = pass(
                 &p,
@@ -962,6 +1019,7 @@ pub fn run_streamed(
                 fetch,
             )?;
             fetched = next;
+            source.recycle(seg);
             if done < blocks.len() {
                 // Stopped inside the segment.
                 kept_what = match (n_waves, segments.len()) {
@@ -984,7 +1042,10 @@ pub fn run_streamed(
                         rec.checkpoints.len(),
                         cfg,
                     );
-                } else if let Kept::Steps(through) = kept_what {
+                } else if let Kept::Steps(through) = kept_what
+                    && si > 0
+                {
+                    // The first wave's runs over the completed segments (none before the first).
                     let reached_now = rec.checkpoints.partition_point(|&k| k <= through);
                     finish_blocks(path, &plan, &mut merged, &blocks, &states, reached_now, cfg);
                 }
@@ -1103,20 +1164,9 @@ pub fn run_ensemble(
         "discrete model and linear model have different state counts"
     );
     let mut source = ModelSource::new(dm);
-    let mut sink = Collect {
-        n: dm.n(),
-        steps: dm.n_steps(),
-        ..Collect::default()
-    };
-    let mut r = run_streamed(model, &mut source, cfg, &mut sink, observer)?;
-    let done = r.runs_completed > 0;
-    r.epochs = if done { sink.epochs } else { Vec::new() };
-    r.measurement_epochs = if done { sink.meas } else { Vec::new() };
-    r.kept = sink.kept.into_values().collect();
-    if r.interrupted {
-        r.kept.retain(|k| k.run < r.runs_completed);
-    }
-    Ok(r)
+    let mut sink = Collect::new(dm.n(), dm.n_steps());
+    let r = run_streamed(model, &mut source, cfg, &mut sink, observer)?;
+    Ok(sink.into_result(r))
 }
 
 /// Replays run `run` alone with the ensemble's kernel: the same trajectory and measurements,
@@ -1131,11 +1181,46 @@ pub fn replay_run(
     cfg: &EnsembleSettings,
     run: u64,
 ) -> Result<KeptRun, Error> {
+    let mut sink = Collect::new(dm.n(), dm.n_steps());
+    replay_streamed(
+        model,
+        &mut ModelSource::new(dm),
+        cfg,
+        run,
+        &mut |k, x, y| sink.kept(run, k, x, y),
+    )?;
+    Ok(sink
+        .kept
+        .into_values()
+        .next()
+        .expect("the replayed run is kept"))
+}
+
+/// [`replay_run`] on the steps of `source`, one segment at a time: `visit(k, x_k, y_k)` at every
+/// epoch, with y at the measurement epochs.
+///
+/// # Errors
+/// A measurement cadence of 0, the source's and `visit`'s errors.
+pub fn replay_streamed(
+    model: &LinearModel,
+    source: &mut dyn SegmentSource,
+    cfg: &EnsembleSettings,
+    run: u64,
+    visit: &mut dyn FnMut(usize, &[f64], Option<&[f64]>) -> Result<(), Error>,
+) -> Result<(), Error> {
     if cfg.measurement_every == 0 {
         return Err(InputError::at("ensemble.measurement_every", "must be >= 1, got 0").into());
     }
-    let plan = ModelPlan::new(model, cfg.seed, cfg.process_noise, cfg.measurement_every);
-    let rec = cfg.recording(dm.n_steps(), Vec::new(), model.h().is_some());
+    let steps = source.n_steps();
+    let plan = ModelPlan::new(
+        model,
+        cfg.seed,
+        cfg.process_noise,
+        cfg.measurement_every,
+        cfg.keep_every,
+        steps,
+    );
+    let rec = cfg.recording(steps, Vec::new(), model.h().is_some());
     let req = BlockRequest {
         first_run: run,
         runs: 1,
@@ -1144,32 +1229,22 @@ pub fn replay_run(
         stats: false,
     };
     let path = cfg.simd.unwrap_or_else(SimdPath::detect);
-    let mut source = ModelSource::new(dm);
+    let len = sizes(cfg, &plan, &rec, source.step_bytes(), 1, 1).segment_steps;
+    source.waves(1);
     let mut st = start_block(path, &plan, req, 0);
     let (mut sc, mut out) = (Scratch::default(), SegmentOut::default());
-    let mut sink = Collect {
-        n: dm.n(),
-        steps: dm.n_steps(),
-        ..Collect::default()
-    };
-    let len = cfg.segment_steps.max(MAX_SEGMENT_STEPS);
     let mut k0 = 0;
     loop {
-        let k1 = (k0 + len).min(dm.n_steps());
+        let k1 = (k0 + len).min(steps);
         let seg = source.segment(k0, k1, 0)?;
         let srec = SegmentRecording::new(&rec, k0, k1);
         advance_block(path, &plan, &seg, &srec, &mut st, &mut sc, &mut out, None);
         for ks in &out.kept {
-            sink.kept(run, ks.step, &ks.x, ks.y.as_deref())?;
+            visit(ks.step, &ks.x, ks.y.as_deref())?;
         }
-        if k1 == dm.n_steps() {
-            break;
+        if k1 == steps {
+            return Ok(());
         }
         k0 = k1;
     }
-    Ok(sink
-        .kept
-        .into_values()
-        .next()
-        .expect("the replayed run is kept"))
 }

@@ -477,14 +477,27 @@ impl Status {
         }
     }
 
-    pub(crate) fn to_metadata(self, runs_completed: u64) -> BTreeMap<String, String> {
-        BTreeMap::from([
+    /// The `truthsim.run_status` record; `steps_completed` only when an interrupted run kept
+    /// fewer steps than the run config's.
+    pub(crate) fn to_metadata(
+        self,
+        runs_completed: u64,
+        steps_completed: Option<u64>,
+    ) -> BTreeMap<String, String> {
+        let mut m = BTreeMap::from([
             ("status".to_string(), self.as_str().to_string()),
             ("runs_completed".to_string(), runs_completed.to_string()),
-        ])
+        ]);
+        if let Some(k) = steps_completed {
+            m.insert("steps_completed".to_string(), k.to_string());
+        }
+        m
     }
 
-    pub(crate) fn from_metadata(m: &BTreeMap<String, String>) -> Result<(Status, u64), InputError> {
+    /// The status, the runs completed and the steps completed (None: every step).
+    pub(crate) fn from_metadata(
+        m: &BTreeMap<String, String>,
+    ) -> Result<(Status, u64, Option<u64>), InputError> {
         let f = Fields {
             map: m,
             record: RUN_STATUS,
@@ -496,7 +509,11 @@ impl Status {
                 format!("is `{s}`, expected `complete` or `interrupted`"),
             )
         })?;
-        Ok((status, f.parse("runs_completed")?))
+        let steps = m
+            .contains_key("steps_completed")
+            .then(|| f.parse("steps_completed"))
+            .transpose()?;
+        Ok((status, f.parse("runs_completed")?, steps))
     }
 }
 

@@ -89,6 +89,9 @@ pub struct RunLog {
     pub status: Status,
     /// Runs that finished and are in the statistics (≤ `config.runs`).
     pub runs_completed: u64,
+    /// The last step an interrupted run covers, when it kept fewer steps than its config's
+    /// (None: every step).
+    pub steps_completed: Option<u64>,
     /// `None` when the run wrote no acceptance results (e.g. interrupted before the tests).
     pub acceptance_summary: Option<AcceptanceSummary>,
     /// `/analytic/moments`: μ_k, P_k at the recorded epochs, ascending step, `runs` = 0.
@@ -551,7 +554,7 @@ impl RunLog {
                 metadata::RUN_STATUS
             )));
         };
-        let (status, runs_completed) = Status::from_metadata(status)?;
+        let (status, runs_completed, steps_completed) = Status::from_metadata(status)?;
         let acceptance_summary = metadata
             .get(metadata::ACCEPTANCE)
             .map(AcceptanceSummary::from_metadata)
@@ -617,6 +620,7 @@ impl RunLog {
             path: name.to_string(),
             status,
             runs_completed,
+            steps_completed,
             acceptance_summary,
             analytic: by_step(schema::TOPIC_ANALYTIC, got.analytic, |x| x.step as u64)?,
             ensemble: by_step(schema::TOPIC_ENSEMBLE, got.ensemble, |x| x.step as u64)?,

@@ -39,14 +39,15 @@ use crate::error::{Error, InputError, NumericalError, Result};
 #[derive(Debug, Clone, PartialEq)]
 pub struct LogOptions {
     /// zstd worker threads. The mcap crate defaults to one per physical core; the default here is
-    /// 2: with 8 MiB chunks zstd splits a chunk into a few jobs, so two workers compress while
+    /// 2: with MiB-sized chunks zstd splits a chunk into a few jobs, so two workers compress while
     /// the caller keeps encoding (with 1 MiB chunks and one worker, measured, compression did
     /// not overlap encoding at all). 0 compresses on the calling thread.
     pub compression_threads: u32,
     /// zstd level (0 = zstd's default, 3). Level 1 is about as small for these logs and faster.
     pub compression_level: u32,
     /// Target uncompressed chunk size in bytes: what the writer buffers before compressing
-    /// (default 8 MiB; readers such as Foxglove load a chunk at a time).
+    /// (default 2 MiB, so a long run's writer holds little; readers such as Foxglove load a chunk
+    /// at a time; 2, 8 and 32 MiB cost the same CPU, `docs/performance.md`).
     pub chunk_size: u64,
 }
 
@@ -55,7 +56,7 @@ impl Default for LogOptions {
         LogOptions {
             compression_threads: 2,
             compression_level: 1,
-            chunk_size: 8 << 20,
+            chunk_size: 2 << 20,
         }
     }
 }
@@ -236,6 +237,8 @@ pub struct LogWriter {
     json: Vec<u8>,
     std: Vec<f64>,
     renamed: bool,
+    /// The last step an interrupted run covers, when fewer than the config's.
+    steps_completed: Option<u64>,
 }
 
 static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
@@ -426,6 +429,7 @@ impl LogWriter {
             json: Vec::with_capacity(4096),
             std: Vec::with_capacity(config.n().max(config.m())),
             renamed: false,
+            steps_completed: None,
         };
         // From here on `writer`'s Drop removes the temporary file on any error.
         let mcap = write_options
@@ -688,6 +692,14 @@ impl LogWriter {
             "write_measurement_moments without a measurement model"
         );
         self.moments(Fixed::Measurements, m, step, runs, mean, cov)
+    }
+
+    /// Records that an interrupted run covers the steps 0 ..= `steps` only (a time prefix of
+    /// the run config's); written into `truthsim.run_status` by an interrupted [`finish`].
+    ///
+    /// [`finish`]: Self::finish
+    pub fn set_steps_completed(&mut self, steps: u64) {
+        self.steps_completed = (steps < self.config.steps).then_some(steps);
     }
 
     /// `/checkpoints/moments` at checkpoint `step`: the same numbers as the ensemble moments there,
@@ -984,8 +996,14 @@ impl LogWriter {
     /// asked for the run there and the log says it is partial). Any error leaves the final path
     /// untouched and removes the temporary file.
     pub fn finish(mut self, status: Status, runs_completed: u64) -> Result<()> {
+        if status == Status::Complete {
+            self.steps_completed = None;
+        }
         self.flush_samples()?;
-        self.metadata(metadata::RUN_STATUS, status.to_metadata(runs_completed))?;
+        self.metadata(
+            metadata::RUN_STATUS,
+            status.to_metadata(runs_completed, self.steps_completed),
+        )?;
         let mut mcap = self
             .mcap
             .take()

@@ -118,6 +118,29 @@ impl Evidence {
         }
     }
 
+    /// From a streamed run of an n-state model: its result (the joint stack, the sample) and the
+    /// ensemble and measurement moments at the checkpoints its sink kept.
+    pub fn from_streamed(
+        r: &EnsembleResult,
+        n: usize,
+        checkpoints: Vec<Moments>,
+        measurements: Vec<Moments>,
+    ) -> Evidence {
+        let joint = (r.joint.runs >= 2 && !r.joint.steps.is_empty()).then(|| r.joint.clone());
+        let samples = if r.sample.runs > 0 && !r.checkpoint_steps.is_empty() && n > 0 {
+            split_checkpoint_sample(&r.checkpoint_steps, n, &r.sample.states)
+        } else {
+            Vec::new()
+        };
+        Evidence {
+            runs: r.runs_completed,
+            checkpoints,
+            joint,
+            samples,
+            measurements,
+        }
+    }
+
     /// From a finished log's `/checkpoints/...` topics.
     pub fn from_log(log: &RunLog) -> Evidence {
         let runs = log

@@ -1,111 +1,228 @@
 //! The logged run: what `truthsim run` does between creating the log and finishing it.
 //!
-//! Owns the overlap of the phases that only read finished data — the analytic records written
-//! while the ensemble runs, the ensemble records written while the acceptance tests run — and
-//! the rule that the log's bytes are those of doing them one after the other. The phases
-//! themselves are `engine`'s, `acceptance`'s and `record`'s.
+//! Owns the log's side of a streamed run: a [`LogSink`] turns the engine's finished moments,
+//! the analytic records and the kept runs' states into log records, segment by segment, and a
+//! log thread encodes, compresses and writes them while the engine goes on (a bounded queue
+//! between them keeps memory flat); the acceptance tests run while the last records are
+//! written. Records reach the file in the order the sink was called, which depends on nothing
+//! but the run: the log's bytes are the same at any thread count.
 
-use super::{Design, Evidence, Prepared, write_acceptance, write_ensemble};
-use crate::acceptance::AcceptanceReport;
-use crate::engine::{EnsembleResult, Execution, Observer};
+use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
+
+use super::streamed::AnalyticRecords;
+use super::{Design, Evidence, Prepared, write_acceptance, write_checkpoints};
+use crate::acceptance::{AcceptanceConfig, AcceptanceReport, try_evaluate_with};
+use crate::engine::{EnsembleResult, EnsembleSink, Execution, Observer};
 use crate::error::Error;
 use crate::log::LogWriter;
+use crate::moments::Moments;
 use crate::timing;
 
+/// Batches of records the engine may be ahead of the log thread (one batch per segment).
+const QUEUE_BATCHES: usize = 4;
+
+/// One record of the streamed part of the log.
+#[derive(Debug)]
+enum Record {
+    Analytic(Moments),
+    Ensemble(Moments),
+    Measurement(Moments),
+    Kept {
+        run: u64,
+        step: usize,
+        x: Vec<f64>,
+        y: Option<Vec<f64>>,
+    },
+}
+
+/// Writes batches of records in order until the queue closes or a write fails.
+fn write_records(log: &mut LogWriter, rx: Receiver<Vec<Record>>) -> Result<(), Error> {
+    for batch in rx {
+        for r in batch {
+            match r {
+                Record::Analytic(m) => log.write_analytic(m.step as u64, &m.mean, &m.cov)?,
+                Record::Ensemble(m) => {
+                    log.write_ensemble(m.step as u64, m.runs, &m.mean, &m.cov)?
+                }
+                Record::Measurement(m) => {
+                    log.write_measurement_moments(m.step as u64, m.runs, &m.mean, &m.cov)?
+                }
+                Record::Kept { run, step, x, y } => {
+                    log.write_run_state(run, step as u64, &x, y.as_deref())?
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The sink of a logged run: batches of records to the log thread, and the moments the
+/// acceptance tests need kept aside.
+struct LogSink<'a> {
+    tx: Option<SyncSender<Vec<Record>>>,
+    batch: Vec<Record>,
+    analytic: &'a AnalyticRecords,
+    record_every: usize,
+    steps: usize,
+    checkpoints: &'a [usize],
+    /// Ensemble and measurement moments at the checkpoints.
+    at_checkpoints: Vec<Moments>,
+    measurements: Vec<Moments>,
+}
+
+impl LogSink<'_> {
+    fn send(&mut self) -> Result<(), Error> {
+        let batch = std::mem::take(&mut self.batch);
+        if batch.is_empty() {
+            return Ok(());
+        }
+        match &self.tx {
+            Some(tx) if tx.send(batch).is_ok() => Ok(()),
+            // The log thread stopped on an error; it is returned when the thread is joined.
+            _ => Err(Error::io(
+                "writing the log",
+                std::io::Error::other("the log writer stopped"),
+            )),
+        }
+    }
+}
+
+impl EnsembleSink for LogSink<'_> {
+    fn segment_done(&mut self, _k0: usize, k1: usize, _wave: usize) -> Result<(), Error> {
+        // The previous segment's records, then this segment's analytic records (computed when
+        // the segment was fetched, before it ran).
+        self.send()?;
+        let mut q = self
+            .analytic
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        while q.front().is_some_and(|m| m.step <= k1) {
+            let m = q.pop_front().expect("a front record");
+            self.batch.push(Record::Analytic(m));
+        }
+        Ok(())
+    }
+
+    fn epoch(&mut self, m: &Moments) -> Result<(), Error> {
+        if self.checkpoints.binary_search(&m.step).is_ok() {
+            self.at_checkpoints.push(m.clone());
+        }
+        self.batch.push(Record::Ensemble(m.clone()));
+        Ok(())
+    }
+
+    fn measurement(&mut self, m: &Moments) -> Result<(), Error> {
+        if self.checkpoints.binary_search(&m.step).is_ok() {
+            self.measurements.push(m.clone());
+        }
+        self.batch.push(Record::Measurement(m.clone()));
+        Ok(())
+    }
+
+    fn kept(&mut self, run: u64, step: usize, x: &[f64], y: Option<&[f64]>) -> Result<(), Error> {
+        // Kept runs follow the moment topics' cadence, plus every measurement epoch.
+        if step.is_multiple_of(self.record_every) || step == self.steps || y.is_some() {
+            self.batch.push(Record::Kept {
+                run,
+                step,
+                x: x.to_vec(),
+                y: y.map(<[f64]>::to_vec),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// What a logged run produced.
+#[derive(Debug)]
+pub struct LoggedRun {
+    /// The ensemble's counts, checkpoints, joint stack and sample.
+    pub ensemble: EnsembleResult,
+    /// What the acceptance tests read.
+    pub evidence: Evidence,
+    /// The verdict; None for an interrupted run (no tests on a partial ensemble).
+    pub report: Option<AcceptanceReport>,
+}
+
 impl Prepared {
-    /// What `truthsim run` does between creating the log and finishing it:
-    ///
-    /// 1. runs the ensemble while a second thread writes the analytic side into `log` (the
-    ///    analytic moments are known before the first run starts, so their encoding and
-    ///    compression overlap the simulation instead of adding to it);
-    /// 2. writes the ensemble's records while the main thread evaluates the acceptance tests
-    ///    at the scenario's α on `design` (both only read the finished ensemble);
-    /// 3. writes the acceptance records.
-    ///
-    /// The log's bytes are those of doing the three one after the other (nothing else writes to
-    /// `log` meanwhile). An error is returned, the earliest step's first. An interrupted
-    /// ensemble gets no acceptance tests (`None`): its records are written and the caller
-    /// finishes the log as partial.
+    /// What `truthsim run` does between creating the log and finishing it: the streamed run
+    /// (the analytic and ensemble records written by a log thread while the engine goes on),
+    /// the acceptance tests at the scenario's α on `design` while the last records are written,
+    /// then the checkpoint and acceptance records. An interrupted run gets no acceptance tests
+    /// (`report` None): its records are written and the caller finishes the log as partial.
     ///
     /// # Errors
-    /// The ensemble's errors and the log's I/O errors.
+    /// The run's errors and the log's I/O errors.
     pub fn run_logged(
         &self,
         log: &mut LogWriter,
         design: &Design,
         execution: Execution,
         observer: &mut dyn Observer,
-    ) -> Result<(EnsembleResult, Option<AcceptanceReport>), Error> {
-        let (written, result) = alongside(
-            || {
-                let written = self.write_analytic(log);
-                timing::mark("analytic moments logged");
-                written
-            },
-            || {
-                let result = self.simulate(&design.checkpoints, execution, observer);
-                timing::mark("ensemble simulated");
-                result
-            },
-        );
-        written?;
-        let result = result?;
-
-        // The log's JSON is encoded on as many threads as the engine was given.
-        let pool = execution.pool("truthsim-log")?;
-        let (written, report) = alongside(
-            || {
-                let written =
-                    pool.install(|| write_ensemble(log, &result, self.scenario.record_every));
-                timing::mark("ensemble records logged");
-                written
-            },
-            || {
-                (!result.interrupted).then(|| {
-                    let ev = Evidence::from_result(&result);
-                    let input = self.acceptance_input(&ev, design);
-                    let report = crate::acceptance::try_evaluate_with(
-                        &input,
-                        self.scenario.acceptance.alpha,
-                        &crate::acceptance::AcceptanceConfig::default(),
+    ) -> Result<LoggedRun, Error> {
+        let records = AnalyticRecords::default();
+        let (tx, rx) = sync_channel::<Vec<Record>>(QUEUE_BATCHES);
+        let s = &self.scenario;
+        let mut sink = LogSink {
+            tx: Some(tx),
+            batch: Vec::new(),
+            analytic: &records,
+            record_every: s.record_every.max(1),
+            steps: s.grid.steps(),
+            checkpoints: &design.checkpoints,
+            at_checkpoints: Vec::new(),
+            measurements: Vec::new(),
+        };
+        let (written, streamed) = std::thread::scope(|scope| {
+            let writer = std::thread::Builder::new()
+                .name("truthsim-log".into())
+                .spawn_scoped(scope, || write_records(log, rx));
+            let writer = match writer {
+                Ok(h) => h,
+                Err(e) => {
+                    return (
+                        Err(Error::io("starting the log thread", e)),
+                        Err(Error::Interrupted),
                     );
-                    timing::mark("acceptance evaluated");
-                    report
-                })
-            },
-        );
-        written?;
-        let report = report.transpose()?;
-        if let Some(report) = &report {
-            write_acceptance(log, report)?;
-        }
-        timing::mark("acceptance logged");
-        Ok((result, report))
-    }
-}
-
-/// Runs `side` on a second thread (`truthsim-log`) while `main` runs on this one, and returns
-/// both results; when no thread can be had, `side` runs after `main`. A panic of either is
-/// passed on.
-fn alongside<A: Send, B>(side: impl FnOnce() -> A + Send, main: impl FnOnce() -> B) -> (A, B) {
-    // The closure stays here if the thread cannot be spawned, so it can still run.
-    let side = std::sync::Mutex::new(Some(side));
-    let take = || {
-        side.lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
-            .take()
-    };
-    let (a, b) = std::thread::scope(|scope| {
-        let handle = std::thread::Builder::new()
-            .name("truthsim-log".into())
-            .spawn_scoped(scope, || take().map(|f| f()));
-        let b = main();
-        let a = handle.ok().and_then(|h| {
-            h.join()
-                .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+                }
+            };
+            let every = sink.record_every;
+            let streamed = self.stream(design, execution, every, observer, &mut sink, &records);
+            // The last segment's records, then close the queue.
+            let flushed = sink.send();
+            sink.tx = None;
+            let streamed = flushed.and(streamed);
+            timing::mark("ensemble simulated");
+            let written = writer
+                .join()
+                .unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+            (written, streamed)
         });
-        (a, b)
-    });
-    let a = a.unwrap_or_else(|| take().expect("the side work has not run")());
-    (a, b)
+        written?;
+        let streamed = streamed?;
+        timing::mark("ensemble records logged");
+        let evidence = Evidence::from_streamed(
+            &streamed.ensemble,
+            self.n(),
+            std::mem::take(&mut sink.at_checkpoints),
+            std::mem::take(&mut sink.measurements),
+        );
+        write_checkpoints(log, &evidence)?;
+        let report = if streamed.ensemble.interrupted {
+            None
+        } else {
+            let input = self.acceptance_input_with(&evidence, design, &streamed.analytic);
+            let report =
+                try_evaluate_with(&input, s.acceptance.alpha, &AcceptanceConfig::default())?;
+            timing::mark("acceptance evaluated");
+            write_acceptance(log, &report)?;
+            Some(report)
+        };
+        timing::mark("acceptance logged");
+        Ok(LoggedRun {
+            ensemble: streamed.ensemble,
+            evidence,
+            report,
+        })
+    }
 }

@@ -3,12 +3,14 @@
 //! ```text
 //! overrides   flags → a validated Scenario and Execution (each refusal names its flag)
 //! limits      resource bounds checked before any work (memory a request would take)
-//! prepared    Scenario → Prepared: exact and simulated discretizations, analytic moments
+//! prepared    Scenario → Prepared: which model is discretized how (exact, simulated side)
 //! design      which steps the acceptance tests look at (a named Design)
+//! streamed    the run through time in segments: discretize, propagate, simulate (and the
+//!             analytic-only pass of check and analytic)
 //! evidence    engine result | log | another simulator's runs → Evidence
 //! inputs      Evidence + the analytic side → AcceptanceInput
-//! logged      the overlapped logged run of `truthsim run`
-//! record      Prepared / results ⇄ log records and metadata
+//! logged      the logged run of `truthsim run`: records streamed to a log thread
+//! record      Prepared / results ⇄ log metadata and the closing records
 //! ```
 //!
 //! It holds no mathematics of its own (that lives in `discrete`, `propagate`, `engine`,
@@ -22,13 +24,16 @@ mod logged;
 mod overrides;
 mod prepared;
 mod record;
+mod streamed;
 
 pub use design::Design;
 pub use evidence::{Evidence, RowSource};
 pub use inputs::row_major;
-pub use limits::{MAX_KEPT_BYTES, check_kept_memory, check_step_memory};
+pub use limits::{MAX_KEPT_BYTES, MAX_KEPT_RUNS, check_kept_memory, check_kept_runs};
+pub use logged::LoggedRun;
 pub use overrides::{Overrides, check_alpha, execution};
 pub use prepared::{Prepared, ensemble_settings, recorded_steps};
 pub use record::{
-    MEASUREMENTS_SKIPPED, records, scenario_for_log, write_acceptance, write_ensemble,
+    MEASUREMENTS_SKIPPED, records, scenario_for_log, write_acceptance, write_checkpoints,
 };
+pub use streamed::{AnalyticRecords, AnalyticWalk, Streamed, walk_analytic};

@@ -1,16 +1,15 @@
 //! The mapping between a run and its log, both ways.
 //!
-//! Owns what of a [`Prepared`] run goes into the log's metadata ([`RunConfig`]) and records
-//! (analytic and ensemble moments, checkpoints, the joint stack, the bounded sample, the kept
-//! runs, the acceptance results), and the way back: a scenario made to match a log's effective
-//! run ([`scenario_for_log`]). The byte format is `log`'s; the numbers are the engine's and the
-//! tests'. Nothing is computed here.
+//! Owns what of a [`Prepared`] run goes into the log's metadata ([`RunConfig`]) and the records
+//! written after the ensemble (checkpoints, the joint stack, the bounded sample, the acceptance
+//! results), and the way back: a scenario made to match a log's effective run
+//! ([`scenario_for_log`]). The streamed records (moments, kept runs) are `logged`'s; the byte
+//! format is `log`'s; the numbers are the engine's and the tests'. Nothing is computed here.
 
 use super::{Evidence, Prepared};
 use crate::acceptance::AcceptanceReport;
-use crate::engine::EnsembleResult;
 use crate::error::{Error, InputError};
-use crate::log::{AcceptanceRecord, AcceptanceSummary, LogWriter, MomentsAt, RunConfig, RunLog};
+use crate::log::{AcceptanceRecord, AcceptanceSummary, LogWriter, RunConfig, RunLog};
 use crate::scenario::Scenario;
 
 /// How the note of [`scenario_for_log`] begins when it drops the measurement tests.
@@ -75,18 +74,6 @@ pub fn scenario_for_log(
 }
 
 impl Prepared {
-    /// Writes the analytic moments at the recorded epochs (`/analytic/moments`).
-    pub fn write_analytic(&self, log: &mut LogWriter) -> Result<(), Error> {
-        let mut cov = Vec::new();
-        for k in self.recorded_steps() {
-            let p = &self.analytic.cov[k];
-            cov.clear();
-            cov.extend((0..p.nrows()).flat_map(|i| (0..p.ncols()).map(move |j| p[(i, j)])));
-            log.write_analytic(k as u64, &self.analytic.mean[k], &cov)?;
-        }
-        Ok(())
-    }
-
     /// The effective run configuration recorded in the log (`truthsim.run_config`).
     pub fn run_config(&self, checkpoints: &[usize], joint: &[usize]) -> RunConfig {
         let p = self;
@@ -140,63 +127,22 @@ impl Prepared {
     }
 }
 
-/// Writes the engine's output to the log: ensemble and measurement moments, checkpoints, the
-/// joint stack, the bounded sample, and the kept runs at the record cadence (plus every
-/// measurement epoch).
-pub fn write_ensemble(
-    log: &mut LogWriter,
-    r: &EnsembleResult,
-    record_every: usize,
-) -> Result<(), Error> {
-    let record_every = record_every.max(1);
-    let last = r.epochs.last().map_or(0, |e| e.step);
-    let epochs: Vec<MomentsAt<'_>> = r
-        .epochs
-        .iter()
-        .map(|e| MomentsAt {
-            step: e.step as u64,
-            runs: e.runs,
-            mean: &e.mean,
-            cov: &e.cov,
-        })
-        .collect();
-    log.write_ensemble_all(&epochs)?;
-    for e in &r.measurement_epochs {
-        log.write_measurement_moments(e.step as u64, e.runs, &e.mean, &e.cov)?;
+/// Writes the checkpoint records of a finished (or interrupted) ensemble: the moments at each
+/// checkpoint, the joint stack over them and the bounded sample (`/checkpoints/...`).
+pub fn write_checkpoints(log: &mut LogWriter, ev: &Evidence) -> Result<(), Error> {
+    for c in &ev.checkpoints {
+        log.write_checkpoint(c.step as u64, c.runs, &c.mean, &c.cov)?;
     }
-    let ev_n = r.epochs.first().map_or(0, |e| e.mean.len());
-    for &k in &r.checkpoint_steps {
-        if let Some(e) = r.epochs.iter().find(|e| e.step == k) {
-            log.write_checkpoint(k as u64, e.runs, &e.mean, &e.cov)?;
-        }
+    if let Some(j) = &ev.joint
+        && j.runs >= 2
+        && j.steps.len() >= 2
+    {
+        let steps: Vec<u64> = j.steps.iter().map(|&k| k as u64).collect();
+        log.write_joint(&steps, j.runs, &j.mean, &j.cov)?;
     }
-    if r.joint.runs >= 2 && r.joint.steps.len() >= 2 {
-        let steps: Vec<u64> = r.joint.steps.iter().map(|&k| k as u64).collect();
-        log.write_joint(&steps, r.joint.runs, &r.joint.mean, &r.joint.cov)?;
-    }
-    if ev_n > 0 {
-        for s in &Evidence::from_result(r).samples {
-            if !s.states.is_empty() {
-                log.write_samples(s.step as u64, 0, &s.states)?;
-            }
-        }
-    }
-    for kept in &r.kept {
-        let n = ev_n.max(1);
-        let mut y_iter = kept.y.iter().peekable();
-        for (k, x) in kept.x.chunks(n).enumerate() {
-            let y = match y_iter.peek() {
-                Some((ks, y)) if *ks == k => {
-                    let y = y.as_slice();
-                    y_iter.next();
-                    Some(y)
-                }
-                _ => None,
-            };
-            // Kept runs follow the moment topics' cadence, plus every measurement epoch.
-            if k % record_every == 0 || k == last || y.is_some() {
-                log.write_run_state(kept.run, k as u64, x, y)?;
-            }
+    for s in &ev.samples {
+        if !s.states.is_empty() {
+            log.write_samples(s.step as u64, 0, &s.states)?;
         }
     }
     Ok(())

@@ -1,0 +1,362 @@
+//! The streamed run: the discretization, the analytic side and the engine walk through the
+//! steps together, one segment at a time, so nothing grows with the number of steps.
+//!
+//! Owns the [`SegmentSource`] of a run — each segment is discretized once (exactly, and again
+//! for the simulated side when a `[mutation]` changes it), propagated by the analytic side in
+//! the first wave, packed for the kernel, and kept for later waves only when they all fit a
+//! memory budget — and the analytic-only pass of `check` and `analytic`. The policy of waves
+//! and segments is the engine runner's; the mathematics is `discrete`'s and `propagate`'s.
+
+use std::collections::VecDeque;
+use std::sync::{Arc, Mutex};
+
+use super::{Design, Prepared};
+use crate::discrete::{DiscretizationReport, Discretizer, QdMethod, SegmentReport, StepData};
+use crate::engine::kernel::{PackedSegment, PackedStep};
+use crate::engine::runner::{SegmentSource, replay_streamed, run_streamed, step_bytes_estimate};
+use crate::engine::{Collect, EnsembleResult, EnsembleSink, Execution, Flow, Observer};
+use crate::error::Error;
+use crate::moments::Moments;
+use crate::propagate::{AnalyticPlan, AnalyticSide, AnalyticStream};
+use crate::scenario::Scenario;
+
+/// Memory the packed segments may take to be kept for the later waves of a many-wave run
+/// (beyond it they are computed again for each wave).
+const CACHE_BYTES: usize = 256 << 20;
+
+/// Memory one analytic-only segment may take.
+const ANALYTIC_SEGMENT_BYTES: usize = 8 << 20;
+
+/// The analytic records (μ_k, P_k at the recorded epochs) a streamed run produces, in step
+/// order, for the sink to take when their segment is done.
+pub type AnalyticRecords = Mutex<VecDeque<Moments>>;
+
+/// The analytic plan of a run under `design`: record at the scenario's cadence (or not at all),
+/// keep the checkpoints, the joint steps, and the steps k whose k + 1 is a checkpoint too (the
+/// one-step innovations).
+fn analytic_plan(p: &Prepared, design: &Design, record: bool) -> AnalyticPlan {
+    let steps = p.scenario.grid.steps();
+    let c = &design.checkpoints;
+    AnalyticPlan {
+        record_every: if record {
+            p.scenario.record_every.max(1)
+        } else {
+            0
+        },
+        checkpoints: c.clone(),
+        joint: if design.joint.len() >= 2 {
+            design.joint.clone()
+        } else {
+            Vec::new()
+        },
+        innovation_steps: c
+            .iter()
+            .copied()
+            .filter(|&k| k < steps && c.binary_search(&(k + 1)).is_ok())
+            .collect(),
+    }
+}
+
+fn stream_of(p: &Prepared, plan: AnalyticPlan) -> AnalyticStream {
+    let m = &p.scenario.model;
+    AnalyticStream::new(m.x0_mean(), m.p0().as_ref(), p.scenario.grid.steps(), plan)
+}
+
+/// The segments of a run for the engine, with the analytic side on the way.
+struct RunSource<'p> {
+    prepared: &'p Prepared,
+    exact: Discretizer<'p>,
+    sim: Option<Discretizer<'p>>,
+    lti: Option<Arc<PackedStep>>,
+    stream: Option<AnalyticStream>,
+    records: &'p AnalyticRecords,
+    /// Kept packed segments (many waves within the cache budget), in order.
+    cache: Option<Vec<Arc<PackedSegment>>>,
+    /// A segment the engine is done with, whose buffers the next one reuses.
+    spare: Option<PackedSegment>,
+    /// What the exact segments reported so far (the simulated side's go into `sim_done`).
+    done: SegmentReport,
+    sim_done: SegmentReport,
+}
+
+impl SegmentSource for RunSource<'_> {
+    fn n_steps(&self) -> usize {
+        self.exact.n_steps()
+    }
+
+    fn step_bytes(&self) -> usize {
+        if self.exact.is_constant() {
+            0
+        } else {
+            step_bytes_estimate(self.exact.n())
+        }
+    }
+
+    fn waves(&mut self, waves: usize) {
+        let total = self.step_bytes().saturating_mul(self.n_steps());
+        self.cache = (waves > 1 && total <= CACHE_BYTES).then(Vec::new);
+    }
+
+    fn segment(&mut self, k0: usize, k1: usize, wave: usize) -> Result<Arc<PackedSegment>, Error> {
+        if wave > 0
+            && let Some(seg) = self
+                .cache
+                .as_ref()
+                .and_then(|c| c.iter().find(|s| s.k0() == k0 && s.k1() == k1))
+        {
+            return Ok(seg.clone());
+        }
+        let (exact, done) = self.exact.segment(k0, k1)?;
+        self.done.absorb(&done);
+        if wave == 0
+            && let Some(stream) = &mut self.stream
+        {
+            let mut out = Vec::new();
+            stream.advance(&exact, &mut |k, mean, cov| {
+                out.push(Moments {
+                    step: k,
+                    runs: 0,
+                    mean: mean.to_vec(),
+                    cov: cov.to_vec(),
+                })
+            });
+            self.records
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner)
+                .extend(out);
+        }
+        let sim = self.prepared.simulated_segment(&exact, self.sim.as_ref())?;
+        let seg = match sim {
+            Some((s, done)) => {
+                self.sim_done.absorb(&done);
+                s
+            }
+            None => exact,
+        };
+        let packed = Arc::new(PackedSegment::refill(
+            self.spare.take(),
+            &seg,
+            self.lti.as_ref(),
+        ));
+        if seg.is_constant() && self.lti.is_none() {
+            self.lti = Some(Arc::new(PackedStep::of(
+                seg.lti_step().expect("an LTI segment has its step"),
+                seg.n(),
+            )));
+        }
+        if let Some(cache) = &mut self.cache {
+            cache.push(packed.clone());
+        }
+        Ok(packed)
+    }
+
+    fn recycle(&mut self, seg: Arc<PackedSegment>) {
+        if self.cache.is_none()
+            && let Ok(seg) = Arc::try_unwrap(seg)
+        {
+            self.spare = Some(seg);
+        }
+    }
+}
+
+/// What a streamed run hands back: the engine's result, the analytic side the tests need, and
+/// what the segments of the exact and of the simulated discretization reported (the paths the
+/// steps took, the audit methods' positive-part note).
+#[derive(Debug)]
+pub struct Streamed {
+    /// The ensemble (its epochs, measurements and kept runs went to the sink).
+    pub ensemble: EnsembleResult,
+    /// μ_k, P_k at the checkpoints, the joint blocks, the innovation steps.
+    pub analytic: AnalyticSide,
+    /// The exact discretization's segments.
+    pub exact: SegmentReport,
+    /// The simulated side's segments (empty unless a mutation discretizes it otherwise).
+    pub simulated: SegmentReport,
+}
+
+impl Prepared {
+    /// Runs the ensemble streamed through time on the design's checkpoints: the ensemble's
+    /// finished moments and kept states (every `keep_every` epochs, the last one and every
+    /// measurement epoch) go to `sink`, the analytic records (μ_k, P_k at the
+    /// recorded epochs) to `records`, in step order, ready before the sink hears that their
+    /// segment is done.
+    ///
+    /// # Errors
+    /// As [`run_streamed`]: invalid settings, a numerical failure of a segment's
+    /// discretization, the sink's errors.
+    pub fn stream(
+        &self,
+        design: &Design,
+        execution: Execution,
+        keep_every: usize,
+        observer: &mut dyn Observer,
+        sink: &mut dyn EnsembleSink,
+        records: &AnalyticRecords,
+    ) -> Result<Streamed, Error> {
+        let (exact, sim) = self.discretizers()?;
+        let mut source = RunSource {
+            prepared: self,
+            exact,
+            sim,
+            lti: None,
+            stream: Some(stream_of(self, analytic_plan(self, design, true))),
+            records,
+            cache: None,
+            spare: None,
+            done: SegmentReport::default(),
+            sim_done: SegmentReport::default(),
+        };
+        let mut cfg = self.ensemble_settings(&design.checkpoints, execution);
+        cfg.keep_every = keep_every;
+        let ensemble = run_streamed(&self.scenario.model, &mut source, &cfg, sink, observer)?;
+        Ok(Streamed {
+            ensemble,
+            analytic: source
+                .stream
+                .take()
+                .map(AnalyticStream::finish)
+                .unwrap_or_default(),
+            exact: source.done,
+            simulated: source.sim_done,
+        })
+    }
+
+    /// Replays run `run` of the simulated side alone, one segment at a time:
+    /// `visit(k, x_k, y_k)` at every epoch (bit for bit the run inside the ensemble).
+    ///
+    /// # Errors
+    /// A numerical failure of the discretization, `visit`'s errors.
+    pub fn replay(
+        &self,
+        run: u64,
+        visit: &mut dyn FnMut(usize, &[f64], Option<&[f64]>) -> Result<(), Error>,
+    ) -> Result<(), Error> {
+        let (exact, sim) = self.discretizers()?;
+        let records = AnalyticRecords::default();
+        let mut source = RunSource {
+            prepared: self,
+            exact,
+            sim,
+            lti: None,
+            stream: None,
+            records: &records,
+            cache: None,
+            spare: None,
+            done: SegmentReport::default(),
+            sim_done: SegmentReport::default(),
+        };
+        let cfg = self.ensemble_settings(&[], Execution::Serial);
+        replay_streamed(&self.scenario.model, &mut source, &cfg, run, visit)
+    }
+
+    /// Simulates the ensemble streamed through time on the design's checkpoints, collecting its
+    /// recorded moments and kept runs in memory, with the analytic side the tests need.
+    ///
+    /// # Errors
+    /// As [`stream`](Self::stream).
+    pub fn simulate(
+        &self,
+        design: &Design,
+        execution: Execution,
+        observer: &mut dyn Observer,
+    ) -> Result<(EnsembleResult, AnalyticSide), Error> {
+        let mut sink = Collect::new(self.n(), self.scenario.grid.steps());
+        let records = AnalyticRecords::default();
+        let s = self.stream(design, execution, 1, observer, &mut sink, &records)?;
+        Ok((sink.into_result(s.ensemble), s.analytic))
+    }
+
+    /// The analytic side alone (for `check`), one segment at a time, calling
+    /// `emit(k, μ_k, P_k)` at the recorded epochs when `record`; the observer may stop it
+    /// between segments.
+    ///
+    /// # Errors
+    /// A numerical failure of a segment's discretization; [`Error::Interrupted`] when the
+    /// observer stopped it.
+    pub fn analytic_pass(
+        &self,
+        design: &Design,
+        record: bool,
+        emit: &mut dyn FnMut(usize, &[f64], &[f64]),
+        observer: &mut dyn Observer,
+    ) -> Result<AnalyticSide, Error> {
+        let plan = analytic_plan(self, design, record);
+        Ok(walk_analytic(&self.scenario, QdMethod::Exact, plan, emit, observer)?.side)
+    }
+
+    /// The analytic side of `design` alone, with no observer.
+    ///
+    /// # Errors
+    /// As [`analytic_pass`](Self::analytic_pass).
+    pub fn analytic_side(&self, design: &Design) -> Result<AnalyticSide, Error> {
+        self.analytic_pass(design, false, &mut |_, _, _| {}, &mut ())
+    }
+}
+
+/// What [`walk_analytic`] produced.
+#[derive(Debug)]
+pub struct AnalyticWalk {
+    /// The discretization's report (paths, description, notes).
+    pub report: DiscretizationReport,
+    /// The first step's Φ, Qd, L.
+    pub first: StepData,
+    /// What the plan asked to keep.
+    pub side: AnalyticSide,
+}
+
+/// The analytic side of scenario `s` discretized by `method`, walked one segment at a time
+/// (memory independent of the number of steps): `emit(k, μ_k, P_k)` at the plan's recorded
+/// epochs, the plan's checkpoints kept. The observer may stop it between segments.
+///
+/// # Errors
+/// A numerical failure of a segment's discretization; [`Error::Interrupted`] when the observer
+/// stopped it.
+pub fn walk_analytic(
+    s: &Scenario,
+    method: QdMethod,
+    plan: AnalyticPlan,
+    emit: &mut dyn FnMut(usize, &[f64], &[f64]),
+    observer: &mut dyn Observer,
+) -> Result<AnalyticWalk, Error> {
+    let disc = Discretizer::new(&s.model, &s.grid, method)?;
+    let steps = disc.n_steps();
+    let len = if disc.is_constant() {
+        8192
+    } else {
+        (ANALYTIC_SEGMENT_BYTES / step_bytes_estimate(disc.n())).clamp(64, 16_384)
+    };
+    let m = &s.model;
+    let mut stream = AnalyticStream::new(m.x0_mean(), m.p0().as_ref(), steps, plan);
+    if observer.on_start(0) == Flow::Stop {
+        return Err(Error::Interrupted);
+    }
+    let mut first = disc.lti_step().map(|s| (**s).clone());
+    let mut done = SegmentReport::default();
+    let mut k0 = 0;
+    loop {
+        let k1 = (k0 + len).min(steps);
+        let (seg, seg_done) = disc.segment(k0, k1)?;
+        done.absorb(&seg_done);
+        if first.is_none() && !seg.is_empty() {
+            let st = seg.step(0);
+            first = Some(StepData {
+                phi: st.phi.to_vec(),
+                qd: st.qd.to_vec(),
+                factor: st.factor.to_vec(),
+            });
+        }
+        stream.advance(&seg, emit);
+        if k1 == steps {
+            break;
+        }
+        if observer.on_progress(0, 0) == Flow::Stop {
+            return Err(Error::Interrupted);
+        }
+        k0 = k1;
+    }
+    Ok(AnalyticWalk {
+        report: disc.report(Some(&done)),
+        first: first.expect("a grid has at least one step"),
+        side: stream.finish(),
+    })
+}
