@@ -1459,3 +1459,133 @@ fn parallel_time_varying_discretization_reports_the_first_error() {
     let before = TimeGrid::new(1.0, k as f64, Evaluate::Left, 1).unwrap();
     assert!(DiscreteModel::new(&m, &before, QdMethod::Exact).is_ok());
 }
+
+// ------------------------------------------------------------------------------------------------
+// The short-step path of time-varying models against the dense exact path
+// ------------------------------------------------------------------------------------------------
+
+/// A time-varying model's steps (the short-step series in a sparse F, with squarings when
+/// ‖F h‖₁ is larger, the dense series + doubling beyond) equal, step by step, the exact
+/// discretization of F(t_k) held constant (expm and the balanced series + doubling of the LTI
+/// path) to a few units of roundoff, with the same structural zeros — on Example 4.18, the
+/// 15-state INS model of bench W3, and a model whose steps need squarings and the fallback.
+#[test]
+fn short_step_path_equals_the_dense_exact_path() {
+    use truthsim::scenario::Scenario;
+    let mut cases: Vec<(String, LinearModel, TimeGrid)> = Vec::new();
+    let s = Scenario::load("ex4_18_ins_1d").unwrap();
+    cases.push((
+        "ex4_18".into(),
+        s.model.clone(),
+        TimeGrid::new(0.01, 3.0, Evaluate::Left, 1).unwrap(),
+    ));
+    let w3 = Scenario::load(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/benches/scenarios/w3_ins15.toml"
+    ))
+    .unwrap();
+    cases.push((
+        "w3".into(),
+        w3.model.clone(),
+        TimeGrid::new(0.01, 2.0, Evaluate::Left, 1).unwrap(),
+    ));
+    // F(t) = [[−1, a(t)], [0, −2]] with a(t) sweeping 0 … 40 over h = 0.1: ‖F h‖₁ from 0.2 to
+    // 4.2 (squarings), then a step of 1 s (‖F h‖₁ up to 42: the dense fallback).
+    let mut p = parts(
+        mat(&[vec![-1.0, 0.0], vec![0.0, -2.0]]),
+        mat(&[vec![1.0, 0.0], vec![0.3, 1.0]]),
+        diag(&[0.5, 2.0]),
+        diag(&[1.0, 1.0]),
+    );
+    p.f_varying = vec![VaryingEntry {
+        row: 0,
+        col: 1,
+        scale: 1.0,
+        profile: Profile::Table {
+            t_s: vec![0.0, 4.0],
+            value: vec![0.0, 40.0],
+        },
+    }];
+    let sweep = LinearModel::new(p).unwrap();
+    cases.push((
+        "sweep h=0.1".into(),
+        sweep.clone(),
+        TimeGrid::new(0.1, 4.0, Evaluate::Left, 1).unwrap(),
+    ));
+    cases.push((
+        "sweep h=1".into(),
+        sweep,
+        TimeGrid::new(1.0, 4.0, Evaluate::Left, 1).unwrap(),
+    ));
+    for (name, m, grid) in &cases {
+        let dm = DiscreteModel::new(m, grid, QdMethod::Exact).unwrap();
+        let w = m.gqgt();
+        let mut worst = (0.0f64, 0.0f64);
+        for k in 0..grid.steps() {
+            let f = m.f_at(grid.time(k));
+            let (phi, qd, _) = exact_qd(f.as_ref(), w.as_ref(), grid.dt_s(), ExactChoice::Doubling);
+            let s = dm.step(k);
+            let (e_phi, e_qd) = (
+                normrel(s.phi.as_ref(), phi.as_ref()),
+                covrel(s.qd.as_ref(), qd.as_ref()),
+            );
+            worst = (worst.0.max(e_phi), worst.1.max(e_qd));
+            assert_eq!(
+                zero_abs(s.phi.as_ref(), phi.as_ref()),
+                0.0,
+                "{name} Φ zeros, step {k}"
+            );
+            assert_eq!(
+                zero_abs(s.qd.as_ref(), qd.as_ref()),
+                0.0,
+                "{name} Qd zeros, step {k}"
+            );
+        }
+        eprintln!(
+            "{name}: worst normrel Φ {:.2e}, covrel Qd {:.2e}",
+            worst.0, worst.1
+        );
+        assert!(worst.0 <= 1e-14 && worst.1 <= 1e-13, "{name}: {worst:?}");
+    }
+}
+
+/// Parallel segments of a time-varying model are bit for bit the same at any thread count and
+/// whatever the cut into segments.
+#[test]
+fn segments_are_bit_identical_across_threads_and_cuts() {
+    use truthsim::discrete::Discretizer;
+    use truthsim::scenario::Scenario;
+    let s = Scenario::load("ex4_18_ins_1d").unwrap();
+    let grid = TimeGrid::new(0.01, 12.0, Evaluate::Midpoint, 2).unwrap();
+    let d = Discretizer::new(&s.model, &grid, QdMethod::Exact).unwrap();
+    let whole = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap()
+        .install(|| d.segment(0, grid.steps()).unwrap().0);
+    for threads in [2, 4] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        for cut in [1, 7, 500] {
+            let mut k0 = 0;
+            while k0 < grid.steps() {
+                let k1 = (k0 + cut).min(grid.steps());
+                let seg = pool.install(|| d.segment(k0, k1).unwrap().0);
+                for k in k0..k1 {
+                    let (a, b) = (seg.step(k), whole.step(k));
+                    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(
+                        bits(a.phi),
+                        bits(b.phi),
+                        "Φ {k}, {threads} threads, cut {cut}"
+                    );
+                    assert_eq!(bits(a.qd), bits(b.qd), "Qd {k}");
+                    assert_eq!(bits(a.factor), bits(b.factor), "L {k}");
+                }
+                k0 = k1;
+            }
+        }
+    }
+}

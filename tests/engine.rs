@@ -1042,3 +1042,115 @@ fn uniform_process_noise_mutant_is_uniform_with_the_right_variance() {
     serial.execution = Execution::Serial;
     assert_eq!(run(&dm, &model, &serial).epochs, res.epochs);
 }
+
+// ---------------------------------------------------------------------------------------------
+// streaming in time: segments and waves never change a bit
+
+/// Every cut of the same ensemble in time (segment length) and in blocks (wave size, window,
+/// threads) gives the same result, bit for bit: an LTI model with measurements and a known input
+/// and a time-varying one with measurements, each against its run in one segment and one wave.
+#[test]
+fn streaming_is_bit_identical_across_segment_and_wave_sizes() {
+    let (tv_model, tv_dm) = example_4_18(0.05, 130, |t| (0.3 * t).sin());
+    let with_h = |m: &LinearModel| {
+        m.with_parts(|p| {
+            p.h = Some(mat(&[
+                &[1.0, 0.0, 0.0, 0.0, 1.0],
+                &[0.0, 1.0, 0.0, 0.0, 0.0],
+            ]));
+            p.r = Some(mat(&[&[1.0, 0.2], &[0.2, 0.5]]));
+            p.measurement_names = vec!["pos".into(), "vel".into()];
+        })
+        .unwrap()
+    };
+    let tv_model = with_h(&tv_model);
+    // LTI with a known input: the same model frozen at a = 0.4, u(t) through B on the velocity.
+    let lti_model = tv_model
+        .with_parts(|p| {
+            p.f_varying.clear();
+            p.f[(1, 2)] = 0.4;
+            p.input = Some(truthsim::model::KnownInput {
+                b: mat(&[&[0.0], &[1.0], &[0.0], &[0.0], &[0.0]]),
+                u: vec![truthsim::model::Profile::Sinusoid {
+                    amplitude: 0.5,
+                    frequency_hz: 0.1,
+                    phase_rad: 0.0,
+                    offset: 0.2,
+                }],
+                names: vec!["u".into()],
+            });
+        })
+        .unwrap();
+    let grid =
+        truthsim::model::TimeGrid::new(0.05, 6.5, truthsim::model::Evaluate::Left, 1).unwrap();
+    let lti_dm = DiscreteModel::new(&lti_model, &grid, QdMethod::Exact).unwrap();
+    for (what, model, dm) in [
+        ("time-varying", &tv_model, &tv_dm),
+        ("LTI", &lti_model, &lti_dm),
+    ] {
+        let cfg = |segment: usize, wave: usize, threads: usize, window: usize| {
+            let mut c = small_cfg(1500);
+            c.measurement_every = 3;
+            c.checkpoints = vec![1, 2, 5, 64, 65, 129];
+            c.segment_steps = segment;
+            c.wave_blocks = wave;
+            c.window_blocks = window;
+            c.execution = if threads == 0 {
+                Execution::Serial
+            } else {
+                Execution::Parallel { threads }
+            };
+            c
+        };
+        let base = run(dm, model, &cfg(dm.n_steps(), 6, 0, 0));
+        assert_eq!(base.runs_completed, 1500, "{what}");
+        assert!(
+            !base.measurement_epochs.is_empty() && base.kept.len() == 3,
+            "{what}"
+        );
+        for (segment, wave, threads, window) in [
+            (1, 6, 0, 0),
+            (17, 6, 2, 0),
+            (64, 1, 2, 1),
+            (64, 4, 2, 3),
+            (129, 2, 4, 0),
+            (0, 0, 2, 0),
+        ] {
+            let r = run(dm, model, &cfg(segment, wave, threads, window));
+            assert_eq!(
+                r, base,
+                "{what}: segment {segment}, wave {wave}, {threads} threads, window {window}"
+            );
+        }
+    }
+}
+
+/// The streamed pipeline (segments discretized on demand by the Discretizer, the analytic side
+/// on the way) simulates exactly what the engine does on the whole discrete model in memory.
+#[test]
+fn the_streamed_pipeline_equals_the_engine_on_the_whole_model() {
+    use truthsim::pipeline::{Design, Prepared};
+    use truthsim::scenario::Scenario;
+    for name in ["ex4_18_ins_1d", "known_input", "gauss_markov2"] {
+        let mut s = Scenario::load(name).unwrap();
+        s.ensemble.runs = 700;
+        s.ensemble.keep_runs = 2;
+        let p = Prepared::new(s).unwrap();
+        let design = Design::of(&p.scenario);
+        let (streamed, side) = p
+            .simulate(&design, Execution::Parallel { threads: 2 }, &mut ())
+            .unwrap();
+        let cfg = p.ensemble_settings(&design.checkpoints, Execution::Serial);
+        let whole = run(p.simulated(), &p.scenario.model, &cfg);
+        assert_eq!(streamed, whole, "{name}");
+        // The streamed analytic side is the analytic side held in memory.
+        let an = p.analytic();
+        for (&k, (mean, cov)) in &side.checkpoints {
+            assert_eq!(mean, &an.mean[k], "{name} μ at {k}");
+            let p_k: Vec<f64> = (0..p.n() * p.n())
+                .map(|i| an.cov[k][(i / p.n(), i % p.n())])
+                .collect();
+            assert_eq!(cov, &p_k, "{name} P at {k}");
+        }
+    }
+}

@@ -677,3 +677,95 @@ proptest! {
         let _ = parse(&text);
     }
 }
+
+/// A multi-column CSV (a trajectory file) drives several F entries, one column each: read and
+/// attached once, interpolated linearly between rows (held outside), and every malformed file
+/// is an input error naming the profile's key, the file, the line and the column.
+#[test]
+fn multi_column_csv_profiles_drive_f_entries_and_reject_bad_files() {
+    let scenario = |csv: &'static str| {
+        let text = r#"
+name = "traj"
+[time]
+dt_s = 0.5
+duration_s = 2.0
+[profiles]
+fa = { kind = "csv", file = "traj.csv", column = "f_a" }
+fb = { kind = "csv", file = "traj.csv", column = "f_b" }
+[model]
+states = ["x", "v"]
+F = [[0.0, 1.0], [0.0, 0.0]]
+G = [[0.0], [1.0]]
+Q = [[0.01]]
+P0 = [[1.0, 0.0], [0.0, 1.0]]
+[[model.F_varying]]
+row = "v"
+col = "x"
+profile = "fa"
+[[model.F_varying]]
+row = "v"
+col = "v"
+scale = -1.0
+profile = "fb"
+[ensemble]
+runs = 10
+seed = 1
+"#;
+        let files = move |name: &str| -> Result<Vec<u8>, String> {
+            if name == "traj.csv" {
+                Ok(csv.as_bytes().to_vec())
+            } else {
+                Err(format!("no file {name}"))
+            }
+        };
+        Scenario::from_str(text, "traj.toml", &files)
+    };
+    // A byte-order mark and CRLF line ends are fine; `#` lines are skipped.
+    let good = "\u{feff}t_s,f_a,f_b\r\n# comment\r\n0,1,0\r\n1,3,2\r\n2,3,4\r\n";
+    let s = scenario(good).expect("a good trajectory file");
+    assert_eq!(s.source.attachments.len(), 1, "the file is attached once");
+    assert!(s.model.is_time_varying());
+    // Linear between rows, held after the last.
+    let f = s.model.f_at(0.5);
+    assert_eq!((f[(1, 0)], f[(1, 1)]), (2.0, -1.0));
+    let f = s.model.f_at(7.0);
+    assert_eq!((f[(1, 0)], f[(1, 1)]), (3.0, -4.0));
+    for (csv, needles) in [
+        ("x,f_a,f_b\n0,1,2\n", &["traj.csv", "line 1", "`t_s`"][..]),
+        (
+            "t_s,f_a\n0,1\n",
+            &["profiles.fb.column", "traj.csv", "f_b"][..],
+        ),
+        (
+            "t_s,f_a,f_a\n0,1,2\n",
+            &["traj.csv", "line 1", "named twice"][..],
+        ),
+        (
+            "t_s,f_a,f_b\n0,1,2\n1,2\n",
+            &["traj.csv", "line 3", "2 columns", "header has 3"][..],
+        ),
+        (
+            "t_s,f_a,f_b\n0,1,2\n1,,2\n",
+            &["traj.csv", "line 3", "column f_a", "missing"][..],
+        ),
+        (
+            "t_s,f_a,f_b\n0,1,2\n1,x,2\n",
+            &["traj.csv", "line 3", "column f_a", "not a finite"][..],
+        ),
+        (
+            "t_s,f_a,f_b\n0,1,2\n1,nan,2\n",
+            &["traj.csv", "line 3", "column f_a"][..],
+        ),
+        (
+            "t_s,f_a,f_b\n0,1,2\n0,2,2\n",
+            &["traj.csv", "line 3", "column t_s", "increasing"][..],
+        ),
+        ("t_s,f_a,f_b\n", &["traj.csv", "no data rows"][..]),
+    ] {
+        let e = scenario(csv).expect_err(csv).to_string();
+        for needle in needles {
+            assert!(e.contains(needle), "{csv:?}: {e} lacks {needle:?}");
+        }
+        assert!(e.contains("traj.toml"), "{e}");
+    }
+}
