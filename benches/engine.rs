@@ -4,7 +4,7 @@
 //!
 //! `cargo bench --bench engine` runs everything once (best of a few repetitions);
 //! `cargo bench --bench engine -- w1 w2` runs only the named groups
-//! (normals, w1, w2, general, matmul, memory).
+//! (normals, w1, w2, w3, general, dense, segments, matmul, memory).
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -296,6 +296,59 @@ fn bench_workload(name: &str, dm: &DiscreteModel, model: &LinearModel, runs: u64
     );
 }
 
+/// The time-varying discretization alone: CPU µs per step and the 1 → 2 thread speed-up of
+/// `Discretizer::segment` for W2 (n = 5) and W3 (n = 15), at 10⁴ and 3.6·10⁵ steps.
+fn bench_segments() {
+    use truthsim::discrete::Discretizer;
+    use truthsim::scenario::Scenario;
+    let root = env!("CARGO_MANIFEST_DIR");
+    for (name, file) in [
+        ("W2 (n=5)", "w2_ins_1d.toml"),
+        ("W3 (n=15)", "w3_ins15.toml"),
+    ] {
+        let base = Scenario::load(&format!("{root}/benches/scenarios/{file}")).expect("scenario");
+        for duration in [100.0, 3600.0] {
+            let s = base.with_duration(duration).expect("duration");
+            let d = Discretizer::new(&s.model, &s.grid, QdMethod::Exact).expect("discretizer");
+            let steps = s.grid.steps();
+            let mut walls = Vec::new();
+            for threads in [1usize, 2] {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                let mut cpu = f64::INFINITY;
+                let (t, _) = best_of(5, || {
+                    let c0 = truthsim::platform::process_cpu_ms().unwrap_or(0.0);
+                    pool.install(|| {
+                        // Segments of 4096 steps into recycled buffers, as a streamed run does.
+                        let mut k0 = 0;
+                        let mut spare = None;
+                        while k0 < steps {
+                            let k1 = (k0 + 4096).min(steps);
+                            let (seg, _) = d.segment_into(k0, k1, spare.take()).unwrap();
+                            spare = Some(black_box(seg));
+                            k0 = k1;
+                        }
+                    });
+                    let c = truthsim::platform::process_cpu_ms().unwrap_or(0.0) - c0;
+                    cpu = cpu.min(c * 1e-3);
+                });
+                walls.push(t);
+                println!(
+                    "discretization {name} {steps:>7} steps, {threads} thr: {:.3} s wall, {:.2} µs CPU per step",
+                    t,
+                    cpu / steps as f64 * 1e6
+                );
+            }
+            println!(
+                "discretization {name} {steps:>7} steps: 1 → 2 threads ×{:.2}",
+                walls[0] / walls[1]
+            );
+        }
+    }
+}
+
 fn bench_matmul() {
     println!(
         "## block update x ← Φx + Lz over 256 lanes: hand-written kernel vs faer matmul (1 thread)"
@@ -414,6 +467,48 @@ fn main() {
             let name = format!("dense n={n} {}", if tv { "TV" } else { "LTI" });
             bench_workload(&name, &dm, &model, runs, 2);
         }
+    }
+    if want("w3") {
+        let s = truthsim::scenario::Scenario::load(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/benches/scenarios/w3_ins15.toml"
+        ))
+        .expect("W3");
+        let (t_disc, dm) = best_of(1, || {
+            DiscreteModel::new(&s.model, &s.grid, QdMethod::Exact).unwrap()
+        });
+        println!(
+            "W3 DiscreteModel::new: {:.1} ms for {} steps",
+            t_disc * 1e3,
+            dm.n_steps()
+        );
+        let mut cfg = EnsembleSettings::new(s.ensemble.runs, 1);
+        cfg.record_every = s.record_every;
+        for threads in [1usize, 2] {
+            cfg.execution = if threads == 1 {
+                Execution::Serial
+            } else {
+                Execution::Parallel { threads }
+            };
+            let (t, r) = best_of(2, || run_ensemble(&dm, &s.model, &cfg, &mut ()).unwrap());
+            black_box(&r);
+            println!(
+                "W3 (INS n=15, TV, record every {}) runs {} steps {}: {threads} thr {:.3e} run-steps/s",
+                s.record_every,
+                s.ensemble.runs,
+                dm.n_steps(),
+                s.ensemble.runs as f64 * dm.n_steps() as f64 / t
+            );
+        }
+    }
+    if want("dense") {
+        for n in [50usize, 100] {
+            let (model, dm) = dense(n, 1_000, false);
+            bench_workload(&format!("dense n={n} LTI"), &dm, &model, 1_000, 1);
+        }
+    }
+    if want("segments") {
+        bench_segments();
     }
     if want("matmul") {
         bench_matmul();

@@ -87,6 +87,22 @@ fn process(arg: &str, out: &PathBuf) -> f64 {
     dt
 }
 
+/// Normals a run-step of scenario `s` draws: the nonzero columns of its first step's factor.
+fn normals_per_step(s: &Scenario) -> usize {
+    let grid = truthsim::model::TimeGrid::new(
+        s.grid.dt_s(),
+        s.grid.dt_s(),
+        s.grid.evaluate(),
+        s.grid.substeps(),
+    )
+    .expect("one step");
+    let dm = DiscreteModel::new(&s.model, &grid, QdMethod::Exact).expect("discretize");
+    let l = &dm.step(0).factor;
+    (0..l.ncols())
+        .filter(|&j| (0..l.nrows()).any(|i| l[(i, j)] != 0.0))
+        .count()
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let reps = args
@@ -103,6 +119,10 @@ fn main() {
             format!("{root}/benches/scenarios/w1_gauss_markov.toml"),
         ),
         ("W2", format!("{root}/benches/scenarios/w2_ins_1d.toml")),
+        (
+            "W3 (600 s)",
+            format!("{root}/benches/scenarios/w3_ins15.toml"),
+        ),
     ];
     let out = std::env::temp_dir().join(format!("truthsim-bench-{}.mcap", std::process::id()));
     println!(
@@ -116,6 +136,9 @@ fn main() {
         "process/engine",
         "log share"
     );
+    // The W1 engine rate of this run: W1 draws one normal per run-step, so it is the rate the
+    // engine's generator sustains with everything else a run-step does.
+    let mut w1_rate = None;
     for (label, arg) in &workloads {
         let s = Scenario::load(arg).expect("scenario");
         let run_steps = s.ensemble.runs as f64 * s.grid.steps() as f64;
@@ -138,6 +161,18 @@ fn main() {
             run_steps / e,
             run_steps / p
         );
+        if label.starts_with("W1") {
+            w1_rate = Some(run_steps / e);
+        }
+        if let (true, Some(rate)) = (label.starts_with("W3"), w1_rate) {
+            let normals = run_steps * normals_per_step(&s) as f64;
+            let t_normals = normals / rate;
+            println!(
+                "{:<26} {normals:.3e} normals at the W1 rate: {t_normals:.3} s; process / that = {:.2}",
+                "",
+                p / t_normals
+            );
+        }
     }
     let _ = std::fs::remove_file(&out);
 }

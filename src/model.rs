@@ -104,8 +104,13 @@ impl Profile {
                     ));
                 }
                 for (i, (&t, &v)) in t_s.iter().zip(value).enumerate() {
-                    finite_scalar(&format!("t_s[{i}]"), t)?;
-                    finite_scalar(&format!("value[{i}]"), v)?;
+                    // The key is formatted only for an error: a table may have millions of rows.
+                    if !t.is_finite() {
+                        finite_scalar(&format!("t_s[{i}]"), t)?;
+                    }
+                    if !v.is_finite() {
+                        finite_scalar(&format!("value[{i}]"), v)?;
+                    }
                     if i > 0 && t <= t_s[i - 1] {
                         return Err(InputError::at(
                             format!("t_s[{i}]"),

@@ -672,9 +672,14 @@ pub fn steady_state(model: &LinearModel) -> Result<Mat<f64>, NumericalError> {
 /// Solves the continuous Lyapunov equation F P + P Fᵀ + W = 0 for symmetric P.
 ///
 /// # Algorithm
-/// Vectorized over the n(n+1)/2 unknowns P_ij, i ≤ j: row (i, j) of the linear system is
-/// Σ_k F_ik P_kj + Σ_k P_ik F_jk = −W_ij. Solved by LU with full pivoting (faer). The cost is
-/// O(n⁶), fine for the n ≲ 30 of truth models.
+/// For a Hurwitz F the solution is the steady-state covariance P∞ = ∫₀^∞ e^{Fs} W e^{Fᵀs} ds,
+/// the limit of the exact Qd(T) as T grows: P∞ − Qd(T) = e^{FT} P∞ e^{FᵀT}. With λ the slowest
+/// decay rate (the smallest |Re| of F's eigenvalues) and T = 40/λ, that remainder is below
+/// e^{−80} ≈ 10⁻³⁵ of P∞ (times F's transient growth): Qd(T) is P∞ to double precision. Qd(T)
+/// comes from the exact path of the discretization (balanced series on T/2ˢ, then s doublings
+/// with Φ from expm at each level: `docs/models.md` §2.2), which sums positive semi-definite
+/// terms only. Cost O(n³ log(‖F‖/λ)) — n = 100 in a fraction of a second — where the
+/// vectorized solve of the n(n+1)/2 unknowns would be O(n⁶).
 ///
 /// # Correctness
 /// A unique solution exists when no two eigenvalues of F sum to zero; for a Hurwitz F it is the
@@ -705,26 +710,11 @@ pub fn lyapunov(f: MatRef<'_, f64>, w: MatRef<'_, f64>) -> Result<Mat<f64>, Nume
             ),
         ));
     }
-    let idx = |i: usize, j: usize| {
-        let (a, b) = if i <= j { (i, j) } else { (j, i) };
-        a * n - a * (a + 1) / 2 + b
-    };
-    let m = n * (n + 1) / 2;
-    let mut sys = Mat::<f64>::zeros(m, m);
-    let mut rhs = Mat::<f64>::zeros(m, 1);
-    for i in 0..n {
-        for j in i..n {
-            let row = idx(i, j);
-            for k in 0..n {
-                sys[(row, idx(k, j))] += f[(i, k)];
-                sys[(row, idx(i, k))] += f[(j, k)];
-            }
-            rhs[(row, 0)] = -0.5 * (w[(i, j)] + w[(j, i)]);
-        }
-    }
-    use faer::linalg::solvers::Solve;
-    let sol = sys.full_piv_lu().solve(&rhs);
-    let p = Mat::from_fn(n, n, |i, j| sol[(idx(i, j), 0)]);
+    let t = 40.0 / -worst;
+    let mut ws = Dense::from_mat(w);
+    ws.symmetrize();
+    let (q, _) = crate::discrete::steady_state_integral(&Dense::from_mat(f), &ws, t);
+    let p = q.to_mat();
     // Residual check, relative to the size of the terms.
     let fp = f * &p;
     let mut res = 0.0_f64;

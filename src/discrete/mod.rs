@@ -49,6 +49,16 @@ pub use exact::{
 pub use segment::{Discretizer, Segment, SegmentReport, StepData, StepRef};
 pub use structure::Structure;
 
+/// ∫₀ᵀ e^{Fs} W e^{Fᵀs} ds by the exact path (balanced series and doublings), with the number of
+/// doublings: for the steady state of a stable model at a T long against its slowest mode.
+pub(crate) fn steady_state_integral(
+    f: &crate::linalg::Dense,
+    w: &crate::linalg::Dense,
+    t: f64,
+) -> (crate::linalg::Dense, u32) {
+    exact::doubling_dense(f, w, t)
+}
+
 use crate::error::NumericalError;
 use crate::model::{LinearModel, TimeGrid};
 

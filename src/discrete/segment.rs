@@ -541,12 +541,38 @@ impl<'m> Discretizer<'m> {
         k0: usize,
         k1: usize,
     ) -> Result<(Segment, SegmentReport), NumericalError> {
+        self.segment_into(k0, k1, None)
+    }
+
+    /// [`segment`](Self::segment) into the buffers of `reuse` (a segment that is done): a long
+    /// run computes its segments in the same memory instead of faulting fresh pages in for each.
+    ///
+    /// # Errors
+    /// As [`segment`](Self::segment).
+    pub fn segment_into(
+        &self,
+        k0: usize,
+        k1: usize,
+        reuse: Option<Segment>,
+    ) -> Result<(Segment, SegmentReport), NumericalError> {
         assert!(
             k0 <= k1 && k1 <= self.grid.steps(),
             "segment {k0}..{k1} is out of range"
         );
         let (n, len) = (self.n, k1 - k0);
-        let mut input = self.input.as_ref().map(|_| vec![0.0; len * n]);
+        let (phi, qd, factor, old_input) = match reuse {
+            Some(r) => (r.phi, r.qd, r.factor, r.input),
+            None => (Vec::new(), Vec::new(), Vec::new(), None),
+        };
+        let sized = |mut v: Vec<f64>, len: usize| {
+            // Every entry is written below: only the length matters.
+            v.resize(len, 0.0);
+            v
+        };
+        let mut input = self
+            .input
+            .as_ref()
+            .map(|_| sized(old_input.unwrap_or_default(), len * n));
         if let Some(lti) = &self.lti {
             if let Some(g) = &mut input {
                 self.lti_inputs(k0, g)?;
@@ -563,9 +589,9 @@ impl<'m> Discretizer<'m> {
         }
         let nn = n * n;
         let (mut phi, mut qd, mut factor) = (
-            vec![0.0; len * nn],
-            vec![0.0; len * nn],
-            vec![0.0; len * nn],
+            sized(phi, len * nn),
+            sized(qd, len * nn),
+            sized(factor, len * nn),
         );
         let mut g_dummy = Vec::new();
         let g_rows: &mut [f64] = match &mut input {

@@ -134,8 +134,10 @@ impl<'m> SparseF<'m> {
             for e in self.row_ptr[i]..self.row_ptr[i + 1] {
                 let a = c * vals[e];
                 let src = &xd[self.col[e] * n..(self.col[e] + 1) * n];
+                // A product and a sum, not a fused multiply-add: this code is compiled for the
+                // baseline instruction set, where `mul_add` is a library call.
                 for (o, s) in row.iter_mut().zip(src) {
-                    *o = a.mul_add(*s, *o);
+                    *o += a * s;
                 }
             }
         }

@@ -11,7 +11,9 @@ use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
 
 use super::{Design, Prepared};
-use crate::discrete::{DiscretizationReport, Discretizer, QdMethod, SegmentReport, StepData};
+use crate::discrete::{
+    DiscretizationReport, Discretizer, QdMethod, Segment, SegmentReport, StepData,
+};
 use crate::engine::kernel::{PackedSegment, PackedStep};
 use crate::engine::runner::{SegmentSource, replay_streamed, run_streamed, step_bytes_estimate};
 use crate::engine::{Collect, EnsembleResult, EnsembleSink, Execution, Flow, Observer};
@@ -74,6 +76,8 @@ struct RunSource<'p> {
     cache: Option<Vec<Arc<PackedSegment>>>,
     /// A segment the engine is done with, whose buffers the next one reuses.
     spare: Option<PackedSegment>,
+    /// The last exact segment, whose buffers the next one reuses.
+    spare_exact: Option<Segment>,
     /// What the exact segments reported so far (the simulated side's go into `sim_done`).
     done: SegmentReport,
     sim_done: SegmentReport,
@@ -106,7 +110,7 @@ impl SegmentSource for RunSource<'_> {
         {
             return Ok(seg.clone());
         }
-        let (exact, done) = self.exact.segment(k0, k1)?;
+        let (exact, done) = self.exact.segment_into(k0, k1, self.spare_exact.take())?;
         self.done.absorb(&done);
         if wave == 0
             && let Some(stream) = &mut self.stream
@@ -126,12 +130,12 @@ impl SegmentSource for RunSource<'_> {
                 .extend(out);
         }
         let sim = self.prepared.simulated_segment(&exact, self.sim.as_ref())?;
-        let seg = match sim {
+        let (seg, exact) = match sim {
             Some((s, done)) => {
                 self.sim_done.absorb(&done);
-                s
+                (s, Some(exact))
             }
-            None => exact,
+            None => (exact, None),
         };
         let packed = Arc::new(PackedSegment::refill(
             self.spare.take(),
@@ -147,6 +151,7 @@ impl SegmentSource for RunSource<'_> {
         if let Some(cache) = &mut self.cache {
             cache.push(packed.clone());
         }
+        self.spare_exact = Some(exact.unwrap_or(seg));
         Ok(packed)
     }
 
@@ -203,6 +208,7 @@ impl Prepared {
             records,
             cache: None,
             spare: None,
+            spare_exact: None,
             done: SegmentReport::default(),
             sim_done: SegmentReport::default(),
         };
@@ -242,6 +248,7 @@ impl Prepared {
             records: &records,
             cache: None,
             spare: None,
+            spare_exact: None,
             done: SegmentReport::default(),
             sim_done: SegmentReport::default(),
         };
