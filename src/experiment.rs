@@ -7,7 +7,7 @@
 //! simulates and tests; [`simulate`] and [`check`] are the two halves, so an ensemble of one
 //! experiment can be checked against another's analytic side (a must-fail variant against the
 //! correct model). Errors are values, never panics: bad input is an
-//! [`InputError`](crate::error::InputError) naming its key.
+//! [`InputError`] naming its key.
 //!
 //! [`run`]: Experiment::run
 //! [`simulate`]: Experiment::simulate

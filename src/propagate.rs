@@ -1,4 +1,4 @@
-//! Analytic mean and covariance of a discretized model (SPEC §1.3, Farrell 4.97–4.100).
+//! Analytic mean and covariance of a discretized model (docs/models.md §7, Farrell 4.97–4.100).
 //!
 //! Owns three deterministic routes to the moments, which the acceptance tests and the
 //! cross-checks hold against each other:
@@ -20,6 +20,9 @@ use crate::discrete::{DiscreteModel, Segment, StepData, StepRef};
 use crate::error::NumericalError;
 use crate::linalg::Dense;
 use crate::model::{LinearModel, TimeGrid};
+
+/// The callback of an analytic walk: `emit(k, μ_k, P_k)` at each recorded epoch.
+pub type MomentVisitor<'a> = dyn FnMut(usize, &[f64], &[f64]) + 'a;
 
 /// Mean and covariance at the epochs t_0 = 0, …, t_K.
 #[derive(Debug, Clone)]
@@ -272,7 +275,7 @@ pub fn joint_cross_covariances<'p>(
 }
 
 /// Cov(x_to, x_from) = E[(x_to − μ_to)(x_from − μ_from)ᵀ] = Φ(t_to, t_from) P_from, the
-/// off-diagonal block of the joint-in-time covariance (SPEC §2.3).
+/// off-diagonal block of the joint-in-time covariance (docs/statistics.md).
 pub fn cross_covariance(
     dm: &DiscreteModel,
     p_from: MatRef<'_, f64>,
@@ -297,7 +300,9 @@ pub fn cross_covariance(
 /// mean and variance are still zero.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct OdeOptions {
+    /// Relative tolerance (on the scale s_i above).
     pub rtol: f64,
+    /// Absolute tolerance, in the model's units.
     pub atol: f64,
     /// Upper bound on the number of attempted steps over the whole integration.
     pub max_steps: usize,
@@ -1041,7 +1046,7 @@ impl AnalyticStream {
     }
 
     /// What happens at epoch k before its step: emit, keep, close the joint blocks ending here.
-    fn visit(&mut self, emit: &mut dyn FnMut(usize, &[f64], &[f64])) {
+    fn visit(&mut self, emit: &mut MomentVisitor<'_>) {
         let k = self.prop.epoch();
         let r = self.plan.record_every;
         if r > 0 && (k.is_multiple_of(r) || k == self.steps) {
@@ -1072,7 +1077,7 @@ impl AnalyticStream {
 
     /// Advances through the steps of `seg` (which must start at the stream's epoch), calling
     /// `emit(k, μ_k, P_k)` at each recorded epoch, epoch 0 included.
-    pub fn advance(&mut self, seg: &Segment, emit: &mut dyn FnMut(usize, &[f64], &[f64])) {
+    pub fn advance(&mut self, seg: &Segment, emit: &mut MomentVisitor<'_>) {
         assert_eq!(
             seg.k0(),
             self.epoch(),

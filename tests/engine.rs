@@ -694,6 +694,72 @@ fn interruption_returns_whole_block_prefix() {
     assert!(r.interrupted && r.runs_completed == 0 && r.epochs.is_empty());
 }
 
+/// Stops once the observer has seen `0` run equivalents of progress.
+struct StopAtProgress(u64);
+impl Observer for StopAtProgress {
+    fn on_progress(&mut self, done: u64, _total: u64) -> Flow {
+        if done >= self.0 {
+            Flow::Stop
+        } else {
+            Flow::Continue
+        }
+    }
+}
+
+#[test]
+fn a_stop_after_whole_waves_keeps_those_waves_over_every_step() {
+    // 20 blocks in waves of 2, 10 segments each: a stop part-way keeps the finished waves,
+    // bit-identical to the ensemble of that many runs (docs/reproducibility.md).
+    let (model, dm) = gauss_markov(0.1, 0.2, 1.0, 0.01, 2000);
+    let mut cfg = EnsembleSettings::new(5000, 4);
+    cfg.execution = Execution::Serial;
+    cfg.record_every = 250;
+    cfg.checkpoints = vec![700, 2000];
+    cfg.segment_steps = 200;
+    cfg.wave_blocks = 2;
+    let r = run_ensemble(&dm, &model, &cfg, &mut StopAtProgress(1300)).unwrap();
+    assert!(r.interrupted);
+    assert_eq!(r.steps_completed, 2000);
+    assert!(
+        r.runs_completed >= 1024 && r.runs_completed.is_multiple_of(512) && r.runs_completed < 5000,
+        "whole waves of 512 runs, got {}",
+        r.runs_completed
+    );
+    let mut small = cfg.clone();
+    small.runs = r.runs_completed;
+    let full = run(&dm, &model, &small);
+    assert_eq!(r.epochs, full.epochs);
+    assert_eq!(r.joint, full.joint);
+    assert_eq!(r.sample, full.sample);
+}
+
+#[test]
+fn a_stop_in_the_first_wave_keeps_a_time_prefix() {
+    // One wave over 20 segments: a stop part-way through time keeps every run through the last
+    // finished segment, bit-identical to the same ensemble over that shorter duration.
+    let (model, dm) = gauss_markov(0.1, 0.2, 1.0, 0.01, 2000);
+    let mut cfg = EnsembleSettings::new(3000, 5);
+    cfg.execution = Execution::Serial;
+    cfg.record_every = 100;
+    cfg.keep_runs = 3;
+    cfg.segment_steps = 100;
+    let r = run_ensemble(&dm, &model, &cfg, &mut StopAtProgress(1000)).unwrap();
+    assert!(r.interrupted);
+    assert_eq!(r.runs_completed, 3000);
+    let through = r.steps_completed;
+    assert!(
+        through > 0 && through < 2000 && through.is_multiple_of(100),
+        "a whole number of segments, got {through}"
+    );
+    let (short_model, short_dm) = gauss_markov(0.1, 0.2, 1.0, 0.01, through);
+    let short = run(&short_dm, &short_model, &cfg);
+    assert_eq!(r.epochs, short.epochs);
+    assert_eq!(r.kept, short.kept);
+    // A stop before any segment finished keeps nothing.
+    let r = run_ensemble(&dm, &model, &cfg, &mut StopAtProgress(0)).unwrap();
+    assert!(r.interrupted && r.runs_completed == 0 && r.epochs.is_empty());
+}
+
 #[test]
 fn bad_settings_are_input_errors() {
     let (model, dm) = gauss_markov(0.1, 0.2, 1.0, 0.01, 10);

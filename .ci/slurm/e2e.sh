@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# End to end on a real (local, one-node) Slurm cluster: truthsim's shards and merge (SPEC §3.6,
+# End to end on a real (local, one-node) Slurm cluster: truthsim's shards and merge (docs/distributed.md,
 # docs/distributed.md) through examples/slurm/, against a single-machine run.
 #
 #   .ci/slurm/e2e.sh TRUTHSIM [LOG_MESSAGES]
@@ -63,7 +63,7 @@ if ((EUID != 0)) && ! "$CLUSTER" status >/dev/null 2>&1; then
 fi
 # The contract under test must be there: fail loudly rather than test something else.
 if ! "$TRUTHSIM" run --help 2>&1 | grep -q -- '--shard' || ! "$TRUTHSIM" merge --help >/dev/null 2>&1; then
-  echo "e2e.sh: $TRUTHSIM has no \`run --shard\` or no \`merge\` (SPEC §3.6): nothing to test" >&2
+  echo "e2e.sh: $TRUTHSIM has no \`run --shard\` or no \`merge\` (docs/distributed.md): nothing to test" >&2
   exit 1
 fi
 
@@ -94,7 +94,7 @@ submit_args=()
 for a in "${run_args[@]}"; do submit_args+=(--run-arg "$a"); done
 
 # digest LOG OUT: the log's records, the merge's own "merged_from" removed from the run_config
-# (the one difference SPEC §3.6 allows), sorted. Fails if a merged log lacks merged_from.
+# (the one difference docs/distributed.md allows), sorted. Fails if a merged log lacks merged_from.
 digest() {
   local log=$1 out=$2 raw=$2.raw
   "$LOG_MESSAGES" "$log" >"$raw" || fail "log_messages could not read $log"

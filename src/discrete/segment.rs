@@ -23,12 +23,21 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use rayon::prelude::*;
 
 use super::exact::{ExactChoice, exact_dense, expm_scaled, gamma_dense, qd_series};
-use super::short_step::{SparseF, Workspace, short_step, squarings};
+use super::short_step::{ShortStep, SparseF, Workspace, short_step, squarings};
 use super::structure::{Structure, gqgt_exact};
 use super::{DiscretizationReport, ExactPath, QdMethod};
 use crate::error::NumericalError;
 use crate::linalg::{Dense, cholesky_semidefinite_into, psd_factor_dense, psd_part_factor};
 use crate::model::{Evaluate, LinearModel, TimeGrid};
+
+/// One step's output slices, as the parallel loop hands them out: (index, ((Φ, Qd), (L, Γ))).
+type StepSlices<'a> = (
+    usize,
+    (
+        (&'a mut [f64], &'a mut [f64]),
+        (&'a mut [f64], &'a mut [f64]),
+    ),
+);
 
 /// Fewest steps a rayon task of a segment takes (a step costs a few µs).
 const PAR_MIN_STEPS: usize = 64;
@@ -606,11 +615,7 @@ impl<'m> Discretizer<'m> {
         let used = std::sync::Mutex::new(Vec::<(ExactPath, usize)>::new());
         let g_chunk = if self.input.is_some() { n } else { 0 };
         let work = || self.step_work();
-        let body = |ws: &mut StepWork,
-                    (i, ((p, q), (l, g))): (
-            usize,
-            ((&mut [f64], &mut [f64]), (&mut [f64], &mut [f64])),
-        )| {
+        let body = |ws: &mut StepWork, (i, ((p, q), (l, g))): StepSlices<'_>| {
             let k = k0 + i;
             if k > failed.load(Ordering::Relaxed) {
                 return;
@@ -754,7 +759,7 @@ impl<'m> Discretizer<'m> {
         g_out: &mut [f64],
         used: &std::sync::Mutex<Vec<(ExactPath, usize)>>,
     ) -> Result<Option<String>, NumericalError> {
-        let mut note_path = |path: ExactPath, w: &mut StepWork| {
+        let note_path = |path: ExactPath, w: &mut StepWork| {
             // This worker's first step on this path is the only one that can be a new minimum.
             if !w.seen.contains(&path) {
                 w.seen.push(path);
@@ -788,7 +793,18 @@ impl<'m> Discretizer<'m> {
                     last_norm = theta;
                     match squarings(theta) {
                         Some(s) => {
-                            short_step(sparse, &w.vals, theta, &self.w, h, s, has_input, &mut w.ws);
+                            short_step(
+                                sparse,
+                                &w.vals,
+                                theta,
+                                &self.w,
+                                ShortStep {
+                                    h,
+                                    s,
+                                    want_psi: has_input,
+                                },
+                                &mut w.ws,
+                            );
                             note_path(ExactPath::ShortStep { squarings: s }, w);
                             true
                         }

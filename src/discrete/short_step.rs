@@ -207,6 +207,17 @@ fn phi_terms(theta: f64) -> usize {
     j - 1
 }
 
+/// One step's length, squarings and whether Ψ is wanted (the arguments of [`short_step`]).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct ShortStep {
+    /// Step length (s).
+    pub h: f64,
+    /// Squarings (from [`squarings`]).
+    pub s: u32,
+    /// Whether to form Ψ too.
+    pub want_psi: bool,
+}
+
 /// Φ = e^{F h}, Qd and (when `want_psi`) Ψ = ∫₀ʰ e^{Fs} ds of one step with F given by
 /// `vals` on `f`'s pattern and W = `w`, with `s` squarings (from [`squarings`]). The results
 /// are left in `ws.phi`, `ws.qd` (exactly symmetric) and `ws.psi`. No structural masking here.
@@ -215,11 +226,10 @@ pub(crate) fn short_step(
     vals: &[f64],
     theta: f64,
     w: &Dense,
-    h: f64,
-    s: u32,
-    want_psi: bool,
+    step: ShortStep,
     ws: &mut Workspace,
 ) {
+    let ShortStep { h, s, want_psi } = step;
     let n = f.n;
     let hs = h * 2f64.powi(-(s as i32));
     let theta_s = theta * 2f64.powi(-(s as i32));

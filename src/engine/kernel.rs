@@ -1,5 +1,5 @@
 //! The simulation kernel: one block of runs (lanes = runs, structure of arrays) through every
-//! step of a [`DiscreteModel`], into buffers the caller owns.
+//! step of a [`DiscreteModel`](crate::discrete::DiscreteModel), into buffers the caller owns.
 //!
 //! Owns the per-run recursion and what a block hands back (block moments at recorded epochs,
 //! checkpoint states, kept trajectories). It must not know about threads, scheduling, merging

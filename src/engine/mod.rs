@@ -33,8 +33,9 @@ pub mod stats;
 
 pub use kernel::{KeptRun, NoiseDistribution};
 pub use runner::{
-    Collect, DEFAULT_SAMPLE_CAP, EnsembleResult, EnsembleSettings, EnsembleSink, Execution, Flow,
-    Observer, SegmentSource, replay_run, replay_streamed, run_ensemble, run_streamed,
+    Collect, DEFAULT_SAMPLE_CAP, EnsembleResult, EnsembleSettings, EnsembleSink, EpochVisitor,
+    Execution, Flow, Observer, SegmentSource, replay_run, replay_streamed, run_ensemble,
+    run_streamed,
 };
 pub use simd::SimdPath;
 pub use stats::{

@@ -2,7 +2,7 @@
 //!
 //! Owns the transformation (Box–Muller with full-precision polynomial `ln`, `sin`, `cos`
 //! kernels) and the lane-parallel stream state of a group of runs ([`LaneNormals`]); the
-//! instruction-set copies it runs in come from [`super::simd`]. It must not depend on anything but the
+//! instruction-set copies it runs in come from `super::simd`. It must not depend on anything but the
 //! stream: the normals of run i are the same whichever block, lane, thread or instruction set
 //! computes them. It does no statistics and no model arithmetic.
 //!
@@ -205,6 +205,7 @@ pub struct NormalStream {
 }
 
 impl NormalStream {
+    /// The stream `id` of run `run` under the master `seed`.
     pub fn new(seed: u64, run: u64, id: StreamId) -> Self {
         NormalStream {
             rng: Xoshiro256pp::for_stream(seed, run, id),

@@ -81,7 +81,10 @@ pub enum Execution {
     /// On the calling thread.
     Serial,
     /// On a local rayon pool of `threads` threads (0 = all cores).
-    Parallel { threads: usize },
+    Parallel {
+        /// Pool size; 0 uses every core.
+        threads: usize,
+    },
 }
 
 impl Default for Execution {
@@ -406,7 +409,7 @@ impl Collect {
     }
 
     /// Fills `r`'s epochs, measurement epochs and kept runs with what was collected (the kept
-    /// runs of an interrupted result limited to its runs).
+    /// runs of an interrupted result limited to its runs and its steps).
     pub fn into_result(self, mut r: EnsembleResult) -> EnsembleResult {
         let done = r.runs_completed > 0;
         r.epochs = if done { self.epochs } else { Vec::new() };
@@ -414,6 +417,12 @@ impl Collect {
         r.kept = self.kept.into_values().collect();
         if r.interrupted {
             r.kept.retain(|k| k.run < r.runs_completed);
+            // A time prefix: the kept states end where the result does.
+            let end = r.steps_completed;
+            for k in &mut r.kept {
+                k.x.truncate((end + 1) * self.n);
+                k.y.retain(|(step, _)| *step <= end);
+            }
         }
         r
     }
@@ -1196,6 +1205,9 @@ pub fn replay_run(
         .expect("the replayed run is kept"))
 }
 
+/// The callback of a replay: `visit(k, x_k, y_k)`, y only at measurement epochs.
+pub type EpochVisitor<'a> = dyn FnMut(usize, &[f64], Option<&[f64]>) -> Result<(), Error> + 'a;
+
 /// [`replay_run`] on the steps of `source`, one segment at a time: `visit(k, x_k, y_k)` at every
 /// epoch, with y at the measurement epochs.
 ///
@@ -1206,7 +1218,7 @@ pub fn replay_streamed(
     source: &mut dyn SegmentSource,
     cfg: &EnsembleSettings,
     run: u64,
-    visit: &mut dyn FnMut(usize, &[f64], Option<&[f64]>) -> Result<(), Error>,
+    visit: &mut EpochVisitor<'_>,
 ) -> Result<(), Error> {
     if cfg.measurement_every == 0 {
         return Err(InputError::at("ensemble.measurement_every", "must be >= 1, got 0").into());

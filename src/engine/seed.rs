@@ -1,8 +1,8 @@
-//! The seed contract (SPEC §2.1): every random number is a function of
+//! The seed contract (docs/reproducibility.md): every random number is a function of
 //! (master seed, run index, stream id) and of nothing else.
 //!
 //! Owns the derivation of a generator state from that tuple and the raw generator
-//! (xoshiro256++). It does not turn integers into normals (that is [`crate::normal`]) and knows
+//! (xoshiro256++). It does not turn integers into normals (that is [`crate::engine::normal`]) and knows
 //! nothing about threads, blocks or scheduling: a stream is the same whichever thread or batch
 //! asks for it.
 //!
@@ -66,7 +66,9 @@ pub enum Purpose {
 /// added or removed); the engine uses source 0, one stream per purpose.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct StreamId {
+    /// What the stream's normals are for.
     pub purpose: Purpose,
+    /// Which source of that purpose (0 for the engine's own streams).
     pub source: u32,
 }
 
@@ -147,9 +149,11 @@ impl Xoshiro256pp {
         assert!(s != [0; 4], "xoshiro256++ state must not be all zero");
         Xoshiro256pp { s }
     }
+    /// The generator's 256-bit state.
     pub fn state(&self) -> [u64; 4] {
         self.s
     }
+    /// The next 64 random bits (xoshiro256++ output, then the state advances).
     #[inline]
     pub fn next_u64(&mut self) -> u64 {
         xoshiro_next(&mut self.s)

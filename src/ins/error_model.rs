@@ -60,6 +60,7 @@ impl InsStates {
 /// Options of the block.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct InsOptions {
+    /// Which error states the block carries (9, 15 or 21).
     pub states: InsStates,
     /// Earth rate Ω in the kinematics (Coriolis, ω_ie in ψ̇, ω_ib); default WGS-84's. 0 gives the
     /// non-rotating Earth of the textbook closed forms. Normal gravity keeps its WGS-84 form.
@@ -181,12 +182,15 @@ impl InsModel {
         })
     }
 
+    /// The block's name (state names are prefixed with it).
     pub fn name(&self) -> &str {
         &self.name
     }
+    /// The block's options.
     pub fn options(&self) -> &InsOptions {
         &self.options
     }
+    /// The IMU's error parameters, in SI units.
     pub fn imu(&self) -> &ImuSpec {
         &self.imu
     }

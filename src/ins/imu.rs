@@ -25,7 +25,9 @@ use crate::units::{STANDARD_GRAVITY_MPS2, Unit, fmt_num};
 /// A datasheet value: a number and the unit it is written in.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Quantity {
+    /// The number as written.
     pub value: f64,
+    /// Its unit, as written (e.g. `deg/hr`).
     pub unit: String,
 }
 
@@ -105,6 +107,7 @@ impl SensorDatasheet {
 /// A sensor triad's datasheet: values for all axes, and per-axis overrides.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct TriadDatasheet {
+    /// Values for every axis.
     pub all: SensorDatasheet,
     /// Overrides for the x, y, z body axes.
     pub axes: [SensorDatasheet; 3],
@@ -113,7 +116,9 @@ pub struct TriadDatasheet {
 /// The datasheet of an IMU: accelerometer and gyro triads, and the value of the unit `g`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ImuDatasheet {
+    /// The accelerometer triad.
     pub accel: TriadDatasheet,
+    /// The gyro triad.
     pub gyro: TriadDatasheet,
     /// The value of the units `g`, `mg`, `ug` (m/s²).
     pub g_mps2: f64,
@@ -133,9 +138,17 @@ impl Default for ImuDatasheet {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum BiasModel {
     /// ḃ = −b/τ + w, stationary σ (Q = 2σ²/τ).
-    GaussMarkov { sigma: f64, tau_s: f64 },
+    GaussMarkov {
+        /// Stationary σ.
+        sigma: f64,
+        /// Correlation time τ (s).
+        tau_s: f64,
+    },
     /// ḃ = w with density √Q = `density` (0: a random constant).
-    RandomWalk { density: f64 },
+    RandomWalk {
+        /// √Q of the driving noise.
+        density: f64,
+    },
 }
 
 impl BiasModel {
@@ -162,6 +175,7 @@ impl BiasModel {
 pub struct AxisSpec {
     /// √Q of the white measurement noise.
     pub noise_density: f64,
+    /// The bias process.
     pub bias: BiasModel,
     /// σ of the bias at t = 0.
     pub turn_on_sigma: f64,
@@ -172,7 +186,9 @@ pub struct AxisSpec {
 /// An IMU in SI units, per axis (index 0, 1, 2 = body x, y, z).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ImuSpec {
+    /// The accelerometer triad.
     pub accel: [AxisSpec; 3],
+    /// The gyro triad.
     pub gyro: [AxisSpec; 3],
     /// One line per converted value: key, value as written, SI value (and Q where it matters).
     pub notes: Vec<String>,

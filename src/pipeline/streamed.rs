@@ -16,10 +16,12 @@ use crate::discrete::{
 };
 use crate::engine::kernel::{PackedSegment, PackedStep};
 use crate::engine::runner::{SegmentSource, replay_streamed, run_streamed, step_bytes_estimate};
-use crate::engine::{Collect, EnsembleResult, EnsembleSink, Execution, Flow, Observer};
+use crate::engine::{
+    Collect, EnsembleResult, EnsembleSink, EpochVisitor, Execution, Flow, Observer,
+};
 use crate::error::Error;
 use crate::moments::Moments;
-use crate::propagate::{AnalyticPlan, AnalyticSide, AnalyticStream};
+use crate::propagate::{AnalyticPlan, AnalyticSide, AnalyticStream, MomentVisitor};
 use crate::scenario::Scenario;
 
 /// Memory the packed segments may take to be kept for the later waves of a many-wave run
@@ -232,11 +234,7 @@ impl Prepared {
     ///
     /// # Errors
     /// A numerical failure of the discretization, `visit`'s errors.
-    pub fn replay(
-        &self,
-        run: u64,
-        visit: &mut dyn FnMut(usize, &[f64], Option<&[f64]>) -> Result<(), Error>,
-    ) -> Result<(), Error> {
+    pub fn replay(&self, run: u64, visit: &mut EpochVisitor<'_>) -> Result<(), Error> {
         let (exact, sim) = self.discretizers()?;
         let records = AnalyticRecords::default();
         let mut source = RunSource {
@@ -284,7 +282,7 @@ impl Prepared {
         &self,
         design: &Design,
         record: bool,
-        emit: &mut dyn FnMut(usize, &[f64], &[f64]),
+        emit: &mut MomentVisitor<'_>,
         observer: &mut dyn Observer,
     ) -> Result<AnalyticSide, Error> {
         let plan = analytic_plan(self, design, record);
@@ -322,7 +320,7 @@ pub fn walk_analytic(
     s: &Scenario,
     method: QdMethod,
     plan: AnalyticPlan,
-    emit: &mut dyn FnMut(usize, &[f64], &[f64]),
+    emit: &mut MomentVisitor<'_>,
     observer: &mut dyn Observer,
 ) -> Result<AnalyticWalk, Error> {
     let disc = Discretizer::new(&s.model, &s.grid, method)?;

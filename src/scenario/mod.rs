@@ -71,6 +71,7 @@ pub use crate::engine::NoiseDistribution;
 /// the acceptance tests keep the scenario's correct model), for must-fail variants.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Mutation {
+    /// What is wrong with the simulated side, in words (logged and reported).
     pub description: String,
     /// Simulate with this Qd method instead of the exact one.
     pub qd_method: Option<QdMethod>,
@@ -81,6 +82,7 @@ pub struct Mutation {
     /// Apply a white-noise density as a per-sample σ (σ_k = √Q instead of √(Q·dt) scaling):
     /// the "wrong dt scaling" bug.
     pub noise_per_sample: bool,
+    /// Draw the simulated noise from this distribution (unit variance) instead of the normal.
     pub distribution: NoiseDistribution,
 }
 
@@ -113,22 +115,30 @@ pub struct ScenarioSource {
 /// A validated scenario: the model, its time grid and the run settings.
 #[derive(Debug, Clone)]
 pub struct Scenario {
+    /// `[scenario].name`.
     pub name: String,
+    /// `[scenario].description`.
     pub description: String,
+    /// The continuous model (F, G, Q, H, R, inputs, x̂₀, P₀), in SI units.
     pub model: LinearModel,
+    /// The time grid: uniform step or explicit times.
     pub grid: TimeGrid,
     /// Moments are recorded every `record_every` steps (checkpoints always).
     pub record_every: usize,
     /// Steps between measurements (1 = every step).
     pub measurement_every: usize,
+    /// `[ensemble]`: runs, seed, kept runs, noise.
     pub ensemble: EnsembleSpec,
+    /// `[acceptance]`: α, the tests, their checkpoints.
     pub acceptance: AcceptanceSpec,
+    /// `[mutation]`, for must-fail variants.
     pub mutation: Option<Mutation>,
     /// The value of one g used by unit conversions (m/s²).
     pub g_mps2: f64,
     /// Every unit conversion and derived value, one line each, e.g.
     /// `model.blocks[1].density = 4 deg/sqrt(hr) → 0.066667 deg/√s → PSD Q = 0.004444 deg²/s`.
     pub notes: Vec<String>,
+    /// The text and files the scenario was built from.
     pub source: ScenarioSource,
     record_every_explicit: bool,
 }
