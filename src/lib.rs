@@ -66,3 +66,8 @@ pub use moments::{Moments, StackedMoments};
 pub use pipeline::{Design, Evidence, Overrides, Prepared};
 pub use propagate::Analytic;
 pub use scenario::Scenario;
+
+/// The README's examples are compiled and run as doctests.
+#[cfg(doctest)]
+#[doc = include_str!("../README.md")]
+pub struct ReadmeDoctests;
