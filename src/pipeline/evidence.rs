@@ -103,19 +103,7 @@ impl Evidence {
             .iter()
             .filter_map(|&k| r.epochs.iter().find(|e| e.step == k).cloned())
             .collect();
-        let joint = (r.joint.runs >= 2 && !r.joint.steps.is_empty()).then(|| r.joint.clone());
-        let samples = if r.sample.runs > 0 && !r.checkpoint_steps.is_empty() && n > 0 {
-            split_checkpoint_sample(&r.checkpoint_steps, n, &r.sample.states)
-        } else {
-            Vec::new()
-        };
-        Evidence {
-            runs: r.runs_completed,
-            checkpoints,
-            joint,
-            samples,
-            measurements: r.measurement_epochs.clone(),
-        }
+        Evidence::from_streamed(r, n, checkpoints, r.measurement_epochs.clone())
     }
 
     /// From a streamed run of an n-state model: its result (the joint stack, the sample) and the
