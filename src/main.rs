@@ -19,6 +19,7 @@ use cli::{Cli, Command};
 /// pages a W2 run was another 8 % faster, but the peak RSS of the same W1 run varied between 52
 /// and 64 MB (memory is committed in 2 MiB pages, wherever a thread first touches it), against a
 /// steady 26 MB with 4 KiB pages — and the peak memory must not depend on the number of runs.
+#[cfg(feature = "mimalloc")]
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 

@@ -264,6 +264,13 @@ fn finite(xs: &[f64], field: &str, context: impl FnOnce() -> String) -> Result<(
     }
 }
 
+/// A generous size of one f64 in the log's JSON (ryu's shortest form is at most 24 bytes, the
+/// comma one more; typical values take 18–22).
+const JSON_BYTES_PER_NUMBER: usize = 25;
+
+/// Capacity the reused JSON buffer keeps after an unusually large message.
+const JSON_KEEP_BYTES: usize = 1 << 20;
+
 /// Serializes `msg` into the reused buffer `json`.
 fn to_json<T: Serialize>(json: &mut Vec<u8>, msg: &T) {
     json.clear();
@@ -763,8 +770,15 @@ impl LogWriter {
             mean,
             cov,
         };
+        // The stack is the one large message of a run ((C·n)² numbers: 1.4 M at n = 100 over
+        // 12 checkpoints): sized up front rather than by doubling, and released afterwards.
+        self.json.clear();
+        self.json
+            .reserve(JSON_BYTES_PER_NUMBER * (mean.len() + cov.len()) + 256);
         to_json(&mut self.json, &msg);
-        self.emit_fixed(Fixed::CheckpointJoint, step)
+        let r = self.emit_fixed(Fixed::CheckpointJoint, step);
+        self.json.shrink_to(JSON_KEEP_BYTES);
+        r
     }
 
     /// `/checkpoints/samples` at checkpoint `step`: raw states of runs `first_run ..` (`x` is
