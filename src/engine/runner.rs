@@ -343,11 +343,21 @@ pub trait SegmentSource: Send {
     fn recycle(&mut self, _seg: Arc<PackedSegment>) {}
 }
 
-/// Where a streamed ensemble's results go, in a fixed order: per segment of the last wave
-/// (all of them with one wave) first [`segment_done`](Self::segment_done), then the epoch
+/// Where a streamed ensemble's results go, in a fixed order: per segment and wave
+/// [`segment_started`](Self::segment_started); per segment of the last wave (all of them with
+/// one wave) [`segment_done`](Self::segment_done), then the epoch
 /// moments, then the measurement moments, then the kept runs' states (run by run, in step
 /// order). Every method defaults to doing nothing.
 pub trait EnsembleSink {
+    /// The runs of wave `wave` are about to go through steps k0 … k1 − 1 (the segment has been
+    /// fetched from the source). Called once per segment and wave, before its
+    /// [`segment_done`](Self::segment_done); a stopped run may not reach that.
+    ///
+    /// # Errors
+    /// As [`segment_done`](Self::segment_done).
+    fn segment_started(&mut self, _k0: usize, _k1: usize, _wave: usize) -> Result<(), Error> {
+        Ok(())
+    }
     /// The steps k0 … k1 − 1 are done for every run of wave `wave`.
     ///
     /// # Errors
@@ -953,6 +963,7 @@ pub fn run_streamed(
                     None => source.segment(k0, k1, wave)?,
                 },
             };
+            sink.segment_started(k0, k1, wave)?;
             let fetch = match segments.get(si + 1) {
                 Some(&(a, b)) => Some((a, b, wave)),
                 None if wave + 1 < n_waves => Some((segments[0].0, segments[0].1, wave + 1)),

@@ -88,9 +88,9 @@ impl LogSink<'_> {
 }
 
 impl EnsembleSink for LogSink<'_> {
-    fn segment_done(&mut self, _k0: usize, k1: usize, _wave: usize) -> Result<(), Error> {
+    fn segment_started(&mut self, _k0: usize, k1: usize, _wave: usize) -> Result<(), Error> {
         // The previous segment's records, then this segment's analytic records (computed when
-        // the segment was fetched, before it ran).
+        // the segment was fetched), so the log thread writes them while the engine runs it.
         self.send()?;
         let mut q = self
             .analytic
@@ -100,7 +100,8 @@ impl EnsembleSink for LogSink<'_> {
             let m = q.pop_front().expect("a front record");
             self.batch.push(Record::Analytic(m));
         }
-        Ok(())
+        drop(q);
+        self.send()
     }
 
     fn epoch(&mut self, m: &Moments) -> Result<(), Error> {
@@ -173,7 +174,7 @@ impl Prepared {
             at_checkpoints: Vec::new(),
             measurements: Vec::new(),
         };
-        let (written, streamed) = std::thread::scope(|scope| {
+        let (written, run) = std::thread::scope(|scope| {
             let writer = std::thread::Builder::new()
                 .name("truthsim-log".into())
                 .spawn_scoped(scope, || write_records(log, rx));
@@ -191,38 +192,42 @@ impl Prepared {
             // The last segment's records, then close the queue.
             let flushed = sink.send();
             sink.tx = None;
-            let streamed = flushed.and(streamed);
             timing::mark("ensemble simulated");
+            // The evidence and the verdict while the log thread writes the last records.
+            let run = flushed.and(streamed).and_then(|streamed| {
+                let evidence = Evidence::from_streamed(
+                    &streamed.ensemble,
+                    self.n(),
+                    std::mem::take(&mut sink.at_checkpoints),
+                    std::mem::take(&mut sink.measurements),
+                );
+                let report = if streamed.ensemble.interrupted {
+                    None
+                } else {
+                    let input = self.acceptance_input_with(&evidence, design, &streamed.analytic);
+                    let config = AcceptanceConfig::default();
+                    Some(try_evaluate_with(&input, s.acceptance.alpha, &config)?)
+                };
+                timing::mark("acceptance evaluated");
+                Ok(LoggedRun {
+                    ensemble: streamed.ensemble,
+                    evidence,
+                    report,
+                })
+            });
             let written = writer
                 .join()
                 .unwrap_or_else(|panic| std::panic::resume_unwind(panic));
-            (written, streamed)
+            (written, run)
         });
         written?;
-        let streamed = streamed?;
+        let run = run?;
         timing::mark("ensemble records logged");
-        let evidence = Evidence::from_streamed(
-            &streamed.ensemble,
-            self.n(),
-            std::mem::take(&mut sink.at_checkpoints),
-            std::mem::take(&mut sink.measurements),
-        );
-        write_checkpoints(log, &evidence)?;
-        let report = if streamed.ensemble.interrupted {
-            None
-        } else {
-            let input = self.acceptance_input_with(&evidence, design, &streamed.analytic);
-            let report =
-                try_evaluate_with(&input, s.acceptance.alpha, &AcceptanceConfig::default())?;
-            timing::mark("acceptance evaluated");
-            write_acceptance(log, &report)?;
-            Some(report)
-        };
+        write_checkpoints(log, &run.evidence)?;
+        if let Some(report) = &run.report {
+            write_acceptance(log, report)?;
+        }
         timing::mark("acceptance logged");
-        Ok(LoggedRun {
-            ensemble: streamed.ensemble,
-            evidence,
-            report,
-        })
+        Ok(run)
     }
 }
