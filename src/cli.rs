@@ -22,6 +22,8 @@ pub struct Cli {
 pub enum Command {
     /// Simulate an ensemble, compare it with the analytic covariance, log everything to MCAP.
     Run(RunArgs),
+    /// Merge the shard logs of one ensemble into its log, identical to a single-machine run.
+    Merge(MergeArgs),
     /// Re-run the acceptance tests on a finished log, or on another simulator's samples.
     Check(CheckArgs),
     /// Print the discretization and the analytic mean and covariance of a scenario.
@@ -65,6 +67,32 @@ pub struct RunArgs {
     /// Replay run I alone and print its trajectory as CSV (no ensemble, no log).
     #[arg(long = "replay-run", allow_negative_numbers = true)]
     pub replay_run: Option<u64>,
+    /// Run shard I of K (0-based) of the ensemble and write a shard log for `truthsim merge`;
+    /// `auto` takes I and K from a Slurm array task or a Kubernetes indexed job
+    /// (docs/distributed.md).
+    #[arg(long, value_name = "I/K|auto")]
+    pub shard: Option<String>,
+    /// K for `--shard auto` where the environment does not give it (a Kubernetes indexed job,
+    /// a resubmitted Slurm index).
+    #[arg(long, value_name = "K", allow_negative_numbers = true)]
+    pub shards: Option<usize>,
+}
+
+#[derive(Debug, Args)]
+pub struct MergeArgs {
+    /// The shard logs of one ensemble (`truthsim run --shard`), in any order.
+    #[arg(required = true)]
+    pub shards: Vec<PathBuf>,
+    /// The merged log.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Merge the shards that are there into a log marked `partial` (missing or interrupted
+    /// shards left out) instead of refusing.
+    #[arg(long = "allow-partial")]
+    pub allow_partial: bool,
+    /// No progress bar and no summary table.
+    #[arg(long)]
+    pub quiet: bool,
 }
 
 #[derive(Debug, Args)]

@@ -14,9 +14,10 @@ use truthsim::log::{LogWriter, RunLog, Status};
 use truthsim::pipeline::{self, AnalyticWalk, Design, Evidence, Overrides, Prepared};
 use truthsim::propagate::AnalyticPlan;
 use truthsim::scenario::{self, Scenario};
+use truthsim::shard::{MergeOptions, ShardArg, parse_shard_arg, shard_from_env};
 use truthsim::timing;
 
-use crate::cli::{AnalyticArgs, CheckArgs, InspectArgs, PlotArgs, Progress, RunArgs};
+use crate::cli::{AnalyticArgs, CheckArgs, InspectArgs, MergeArgs, PlotArgs, Progress, RunArgs};
 
 /// Raised by the Ctrl-C handler; the progress observer turns it into [`Flow::Stop`].
 static STOP: AtomicBool = AtomicBool::new(false);
@@ -330,13 +331,41 @@ pub fn run(args: RunArgs) -> Outcome {
     }
 
     timing::mark("scenario loaded");
-    let prepared = Prepared::new(s)?;
+    let mut prepared = Prepared::new(s)?;
     if let Some(run) = args.replay_run {
+        if args.shard.is_some() {
+            return Err(InputError::at("--replay-run", "replays one run: no --shard with it").into());
+        }
         return replay(&prepared, run);
+    }
+    match (&args.shard, args.shards) {
+        (Some(text), shards) => {
+            let spec = match parse_shard_arg(text).map_err(|r| InputError::at("--shard", r))? {
+                ShardArg::Fixed(spec) => {
+                    if shards.is_some_and(|k| k != spec.count) {
+                        return Err(InputError::at(
+                            "--shards",
+                            format!("says {} shards, --shard {text} says {}", shards.unwrap_or(0), spec.count),
+                        )
+                        .into());
+                    }
+                    spec
+                }
+                ShardArg::Auto => shard_from_env(&|k| std::env::var(k).ok(), shards)?,
+            };
+            prepared = prepared.with_shard(spec, "--shard")?;
+        }
+        (None, Some(_)) => {
+            return Err(InputError::at("--shards", "goes with --shard auto").into());
+        }
+        (None, None) => {}
     }
     let s = &prepared.scenario;
     let design = Design::of(s);
-    let out = args.out.clone().unwrap_or_else(|| default_out(s));
+    let out = args.out.clone().unwrap_or_else(|| match prepared.shard() {
+        Some(sh) => PathBuf::from(format!("{}.shard-{}-of-{}.mcap", s.name, sh.index, sh.count)),
+        None => default_out(s),
+    });
     let config = prepared.run_config(&design.checkpoints, &design.joint);
     let mut log = LogWriter::create(&out, &config)?;
     log.attach("scenario.toml", s.source.text.as_bytes())?;
@@ -345,7 +374,10 @@ pub fn run(args: RunArgs) -> Outcome {
     }
 
     timing::mark("log created");
-    let progress = Progress::new(s.ensemble.runs, args.quiet);
+    let total = prepared
+        .ensemble_settings(&[], truthsim::engine::Execution::Serial)
+        .range_runs();
+    let progress = Progress::new(total, args.quiet);
     let mut bar = Bar(progress);
     let run = prepared.run_logged(&mut log, &design, execution, &mut bar);
     bar.0.finish();
@@ -385,8 +417,18 @@ pub fn run(args: RunArgs) -> Outcome {
     log.finish(Status::Complete, result.runs_completed)?;
     timing::mark("log finished");
     if !args.quiet {
+        let shard = prepared.shard().map_or(String::new(), |sh| {
+            format!(
+                " (shard {} of {}: blocks {}…{} of the {}-run ensemble)",
+                sh.index,
+                sh.count,
+                sh.blocks.start,
+                sh.blocks.end - 1,
+                s.ensemble.runs
+            )
+        });
         emit(&format!(
-            "{} — {} runs × {} steps, seed {}, {}\n",
+            "{} — {} runs{shard} × {} steps, seed {}, {}\n",
             s.name,
             result.runs_completed,
             s.grid.steps(),
@@ -456,6 +498,55 @@ fn replay(p: &Prepared, run: u64) -> Outcome {
     })?;
     emit(&out);
     Ok(0)
+}
+
+/// Progress of a merge: shards folded.
+struct MergeBar(Progress);
+
+impl Observer for MergeBar {
+    fn on_start(&mut self, _total: u64) -> Flow {
+        flow()
+    }
+
+    fn on_progress(&mut self, done: u64, _total: u64) -> Flow {
+        self.0.set(done);
+        flow()
+    }
+}
+
+/// `truthsim merge`.
+pub fn merge(args: MergeArgs) -> Outcome {
+    install_ctrlc();
+    let options = MergeOptions {
+        allow_partial: args.allow_partial,
+    };
+    let mut bar = MergeBar(Progress::new(args.shards.len() as u64, args.quiet));
+    let outcome = truthsim::shard::merge(&args.shards, &args.out, &options, &mut bar);
+    bar.0.finish();
+    let o = outcome?;
+    if !args.quiet {
+        emit(&format!(
+            "{} — merged {} of {} shards: {} of {} runs{}\n",
+            o.scenario,
+            o.merged,
+            o.shards,
+            o.runs,
+            o.runs_requested,
+            if o.missing.is_empty() {
+                String::new()
+            } else {
+                let m: Vec<String> = o
+                    .missing
+                    .iter()
+                    .map(|r| format!("{}…{}", r.start, r.end - 1))
+                    .collect();
+                format!(" (PARTIAL: blocks {} missing)", m.join(", "))
+            }
+        ));
+        emit(&o.report.table());
+        emit(&format!("log: {}\n", o.out.display()));
+    }
+    Ok(if o.report.accepted() { 0 } else { 1 })
 }
 
 pub fn inspect(args: InspectArgs) -> Outcome {

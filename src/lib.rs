@@ -52,6 +52,7 @@ pub mod plot;
 pub mod propagate;
 pub mod samples;
 pub mod scenario;
+pub mod shard;
 pub mod timing;
 pub mod units;
 

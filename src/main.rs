@@ -52,6 +52,7 @@ fn main() {
     };
     let outcome = match cli.command {
         Command::Run(args) => commands::run(args),
+        Command::Merge(args) => commands::merge(args),
         Command::Check(args) => commands::check(args),
         Command::Analytic(args) => commands::analytic(args),
         Command::Inspect(args) => commands::inspect(args),

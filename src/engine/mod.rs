@@ -9,7 +9,8 @@
 //! seed      (seed, run, purpose) → xoshiro256++ state                    the seed contract
 //! normal    raw integers → N(0,1), lanes = runs                          Box–Muller, exact kernels
 //! kernel    one block of runs × the steps → block moments, kept runs     no threads, no I/O
-//! stats     block moments → Chan's merge in block order                  the statistics contract
+//! stats     block moments, Chan's merge                                  the statistics contract
+//! fold      block moments → ensemble statistics, in block order          runner and shard merge
 //! runner    blocks on a rayon pool, reorder buffer, Observer, replay     the only code with threads
 //! simd      the instruction-set copies and their token                   the only unsafe code
 //! ```
@@ -24,6 +25,7 @@
 //! whole reduction blocks — are stated in `docs/reproducibility.md` and tested in
 //! `tests/engine.rs`.
 
+pub mod fold;
 pub mod kernel;
 pub mod normal;
 pub mod runner;
@@ -31,6 +33,7 @@ pub mod seed;
 mod simd;
 pub mod stats;
 
+pub use fold::{BlockSegment, BlockTotals, EpochAccumulators, TotalsFold};
 pub use kernel::{KeptRun, NoiseDistribution};
 pub use runner::{
     Collect, DEFAULT_SAMPLE_CAP, EnsembleResult, EnsembleSettings, EnsembleSink, EpochVisitor,

@@ -7,7 +7,7 @@
 //! way to stop a run), what an interrupted ensemble keeps, and the replay of one run. It is the
 //! only code of the engine that knows threads. The arithmetic lives in [`super::kernel`] (one
 //! block through one segment) and [`super::stats`] (moments); this module never adds floats
-//! across blocks except through [`MomentAccumulator::merge_parts`] in block order.
+//! across blocks except through [`super::fold`] (Chan's merge in block order).
 //!
 //! # Algorithm
 //!
@@ -51,9 +51,8 @@ use super::kernel::{
     finish_block, start_block,
 };
 use super::simd::SimdPath;
-use super::stats::{
-    CheckpointSample, MomentAccumulator, Moments, REDUCTION_BLOCK_RUNS, StackedMoments,
-};
+use super::fold::{BlockSegment, BlockTotals, EpochAccumulators, TotalsFold};
+use super::stats::{CheckpointSample, Moments, REDUCTION_BLOCK_RUNS, StackedMoments};
 use crate::discrete::DiscreteModel;
 use crate::error::{Error, InputError};
 use crate::model::LinearModel;
@@ -154,6 +153,11 @@ pub struct EnsembleSettings {
     /// Distribution of the process-noise draws (anything but the default simulates a
     /// deliberately wrong model).
     pub process_noise: NoiseDistribution,
+    /// Only these reduction blocks of the ensemble of `runs` runs (a shard,
+    /// `docs/distributed.md`); None = all of them. The runs keep their seeds and indices; the
+    /// checkpoint sample is the range's first runs (at most `sample_cap`), the kept runs stay
+    /// runs 0 … keep_runs − 1 of the whole ensemble (those inside the range).
+    pub blocks: Option<std::ops::Range<usize>>,
 }
 
 impl EnsembleSettings {
@@ -175,7 +179,25 @@ impl EnsembleSettings {
             wave_blocks: 0,
             simd: None,
             process_noise: NoiseDistribution::Normal,
+            blocks: None,
         }
+    }
+
+    /// The number of reduction blocks of the whole ensemble.
+    pub fn n_blocks(&self) -> usize {
+        (self.runs as usize).div_ceil(REDUCTION_BLOCK_RUNS)
+    }
+
+    /// The reduction blocks this ensemble runs (all of them unless a shard's).
+    pub fn block_range(&self) -> std::ops::Range<usize> {
+        self.blocks.clone().unwrap_or(0..self.n_blocks())
+    }
+
+    /// The runs of [`block_range`](Self::block_range).
+    pub fn range_runs(&self) -> u64 {
+        let r = self.block_range();
+        let first = (r.start * REDUCTION_BLOCK_RUNS) as u64;
+        ((r.end * REDUCTION_BLOCK_RUNS) as u64).min(self.runs) - first.min(self.runs)
     }
 
     fn validate(&self, steps: usize) -> Result<Vec<usize>, InputError> {
@@ -204,6 +226,20 @@ impl EnsembleSettings {
         if let Execution::Parallel { threads } = self.execution {
             check_threads(threads).map_err(|r| InputError::at("ensemble.threads", r))?;
         }
+        if let Some(r) = &self.blocks {
+            let nb = self.n_blocks();
+            if r.start >= r.end || r.end > nb {
+                return Err(InputError::at(
+                    "ensemble.blocks",
+                    format!(
+                        "{}..{} is not a non-empty range of the {nb} reduction blocks",
+                        r.start, r.end
+                    ),
+                ));
+            }
+            check_runs(self.range_runs())
+                .map_err(|reason| InputError::at("ensemble.blocks", format!("its runs {reason}")))?;
+        }
         for (i, &c) in self.checkpoints.iter().enumerate() {
             if c > steps {
                 return Err(InputError::at(
@@ -216,6 +252,26 @@ impl EnsembleSettings {
         ck.sort_unstable();
         ck.dedup();
         Ok(ck)
+    }
+
+    /// The recorded epochs, the recorded measurement epochs and the sorted checkpoints of an
+    /// ensemble of these settings over `steps` steps (a model with H when `has_h`): the epochs
+    /// whose accumulators the fold fills.
+    ///
+    /// # Errors
+    /// As [`run_streamed`]'s validation of the settings.
+    pub fn recorded_epochs(
+        &self,
+        steps: usize,
+        has_h: bool,
+    ) -> Result<(Vec<usize>, Vec<usize>, Vec<usize>), InputError> {
+        let checkpoints = self.validate(steps)?;
+        let rec = self.recording(steps, checkpoints, has_h);
+        Ok((
+            rec.epochs(0..=steps),
+            rec.meas_epochs(0..=steps),
+            rec.checkpoints,
+        ))
     }
 
     fn recording(&self, steps: usize, checkpoints: Vec<usize>, has_h: bool) -> Recording {
@@ -377,6 +433,21 @@ pub trait EnsembleSink {
     /// # Errors
     /// As [`segment_done`](Self::segment_done).
     fn measurement(&mut self, _moments: &Moments) -> Result<(), Error> {
+        Ok(())
+    }
+    /// One block's moments over one segment, as they are merged: per segment, the blocks in
+    /// block order, before [`segment_done`](Self::segment_done). What a shard log records.
+    ///
+    /// # Errors
+    /// As [`segment_done`](Self::segment_done).
+    fn block_segment(&mut self, _part: &BlockSegment<'_>) -> Result<(), Error> {
+        Ok(())
+    }
+    /// One block's joint moments and sample after its last segment, in block order.
+    ///
+    /// # Errors
+    /// As [`segment_done`](Self::segment_done).
+    fn block_totals(&mut self, _totals: &BlockTotals<'_>) -> Result<(), Error> {
         Ok(())
     }
     /// Kept run `run` at epoch `step`: its state and, at measurement epochs, its measurement.
@@ -563,58 +634,14 @@ fn block_request(b: usize, cfg: &EnsembleSettings) -> BlockRequest {
     let first = (b * REDUCTION_BLOCK_RUNS) as u64;
     let runs = (cfg.runs - first).min(REDUCTION_BLOCK_RUNS as u64) as usize;
     let lanes_below = |limit: u64| limit.saturating_sub(first).min(runs as u64) as usize;
+    // The sample is the first runs of the range (of the ensemble when it is all of it).
+    let range_first = (cfg.block_range().start * REDUCTION_BLOCK_RUNS) as u64;
     BlockRequest {
         first_run: first,
         runs,
         keep: lanes_below(cfg.keep_runs as u64),
-        sample: lanes_below(cfg.sample_cap as u64),
+        sample: lanes_below(range_first.saturating_add(cfg.sample_cap as u64)),
         stats: true,
-    }
-}
-
-/// Accumulators of a set of recorded epochs (a segment's, or all of them), in step order.
-#[derive(Debug, Clone)]
-struct Accumulators {
-    epochs: Vec<usize>,
-    acc: Vec<MomentAccumulator>,
-}
-
-impl Accumulators {
-    fn new(epochs: Vec<usize>, dim: usize) -> Self {
-        let acc = (0..epochs.len())
-            .map(|_| MomentAccumulator::new(dim))
-            .collect();
-        Accumulators { epochs, acc }
-    }
-
-    /// Merges one block's moments at the epochs `epochs[offset..]` (as many as `mean` holds).
-    fn merge(&mut self, offset: usize, dim: usize, runs: u64, mean: &[f64], m2: &[f64]) {
-        let dp = dim * (dim + 1) / 2;
-        for (e, acc) in self.acc[offset..]
-            .iter_mut()
-            .enumerate()
-            .take(mean.len() / dim.max(1))
-        {
-            acc.merge_parts(
-                runs,
-                &mean[e * dim..(e + 1) * dim],
-                &m2[e * dp..(e + 1) * dp],
-            );
-        }
-    }
-
-    /// Hands every epoch's moments at or before `through` to `emit`, in step order.
-    fn emit(
-        &self,
-        through: usize,
-        emit: &mut dyn FnMut(&Moments) -> Result<(), Error>,
-    ) -> Result<(), Error> {
-        for (&k, a) in self.epochs.iter().zip(&self.acc) {
-            if k <= through && a.count() > 0 {
-                emit(&a.moments_at(k))?;
-            }
-        }
-        Ok(())
     }
 }
 
@@ -622,11 +649,8 @@ impl Accumulators {
 #[derive(Debug, Clone)]
 struct Merged {
     /// Every recorded epoch (several waves only): ensemble, measurements.
-    all: Option<(Accumulators, Accumulators)>,
-    joint: MomentAccumulator,
-    sample: Vec<f64>,
-    sample_runs: usize,
-    runs: u64,
+    all: Option<(EpochAccumulators, EpochAccumulators)>,
+    totals: TotalsFold,
 }
 
 /// What an interrupted ensemble keeps (see the module doc).
@@ -816,7 +840,8 @@ fn pass(
 }
 
 /// The joint moments and samples of the first `blocks` blocks of a wave over their first
-/// `reached` checkpoints, merged in block order.
+/// `reached` checkpoints, merged in block order (and handed to the sink, block by block).
+#[allow(clippy::too_many_arguments)]
 fn finish_blocks(
     path: SimdPath,
     plan: &ModelPlan,
@@ -825,21 +850,27 @@ fn finish_blocks(
     states: &[Option<BlockState>],
     reached: usize,
     cfg: &EnsembleSettings,
-) {
+    sink: &mut dyn EnsembleSink,
+) -> Result<(), Error> {
     let mut fin = BlockFinal::default();
     for (&b, st) in blocks.iter().zip(states) {
         let Some(st) = st else {
             continue;
         };
         finish_block(path, plan, st, reached, &mut fin);
-        let c = fin.runs as u64;
-        if merged.joint.dim() > 0 && !fin.joint_mean.is_empty() {
-            merged.joint.merge_parts(c, &fin.joint_mean, &fin.joint_m2);
-        }
-        merged.sample.extend_from_slice(&fin.sample);
-        merged.sample_runs += block_request(b, cfg).sample;
-        merged.runs += c;
+        let totals = BlockTotals {
+            block: b,
+            runs: fin.runs as u64,
+            checkpoints: reached,
+            joint_mean: &fin.joint_mean,
+            joint_m2: &fin.joint_m2,
+            sample_runs: block_request(b, cfg).sample,
+            sample: &fin.sample,
+        };
+        merged.totals.add(&totals);
+        sink.block_totals(&totals)?;
     }
+    Ok(())
 }
 
 /// Runs the ensemble of `cfg` on the simulated steps of `source`, with x(0) ~ N(μ0, P0) and the
@@ -880,7 +911,9 @@ pub fn run_streamed(
         Execution::Parallel { .. } => Some(cfg.execution.pool("truthsim")?),
     };
     let path = cfg.simd.unwrap_or_else(SimdPath::detect);
-    let n_blocks = (cfg.runs as usize).div_ceil(REDUCTION_BLOCK_RUNS);
+    let range = cfg.block_range();
+    let n_blocks = range.len();
+    let runs_total = cfg.range_runs();
     let sz = sizes(cfg, &plan, &rec, source.step_bytes(), n_blocks, threads);
     let n_waves = n_blocks.div_ceil(sz.wave_blocks);
     let segments: Vec<(usize, usize)> = (0..steps.div_ceil(sz.segment_steps).max(1))
@@ -895,14 +928,11 @@ pub fn run_streamed(
     let mut merged = Merged {
         all: (n_waves > 1).then(|| {
             (
-                Accumulators::new(rec.epochs(0..=steps), n),
-                Accumulators::new(rec.meas_epochs(0..=steps), m),
+                EpochAccumulators::new(rec.epochs(0..=steps), n),
+                EpochAccumulators::new(rec.meas_epochs(0..=steps), m),
             )
         }),
-        joint: MomentAccumulator::new(rec.checkpoints.len() * n),
-        sample: Vec::new(),
-        sample_runs: 0,
-        runs: 0,
+        totals: TotalsFold::new(n, rec.checkpoints.len(), cfg.sample_cap),
     };
     // Raised once the observer said stop; running blocks poll it.
     let stop = AtomicBool::new(false);
@@ -911,7 +941,7 @@ pub fn run_streamed(
             stop.store(true, Ordering::Relaxed);
         }
     };
-    ask(observer.on_start(cfg.runs));
+    ask(observer.on_start(runs_total));
     crate::timing::mark("engine: planned");
     // Progress in run equivalents: each (wave, segment) unit is worth N runs over all units, and
     // the runs merged in the running unit count in proportion (with one wave and one segment:
@@ -922,7 +952,7 @@ pub fn run_streamed(
             .iter()
             .map(|&b| block_request(b, cfg).runs as u128)
             .sum();
-        let done = (wave * segments.len() + seg) as u128 * cfg.runs as u128
+        let done = (wave * segments.len() + seg) as u128 * runs_total as u128
             + merged_runs * n_waves as u128;
         (done / units) as u64
     };
@@ -948,8 +978,9 @@ pub fn run_streamed(
             };
             break;
         }
-        let blocks: Vec<usize> =
-            (wave * sz.wave_blocks..((wave + 1) * sz.wave_blocks).min(n_blocks)).collect();
+        let blocks: Vec<usize> = (range.start + wave * sz.wave_blocks
+            ..(range.start + (wave + 1) * sz.wave_blocks).min(range.end))
+            .collect();
         if n_waves > 1 {
             snapshot = Some(merged.clone());
         }
@@ -971,16 +1002,16 @@ pub fn run_streamed(
             };
             let srec = SegmentRecording::new(&rec, k0, k1);
             let mut seg_acc = (
-                Accumulators::new(srec.epochs.clone(), n),
-                Accumulators::new(srec.meas_epochs.clone(), m),
+                EpochAccumulators::new(srec.epochs.clone(), n),
+                EpochAccumulators::new(srec.meas_epochs.clone(), m),
             );
             let mut kept: Vec<(u64, KeptState)> = Vec::new();
             let epoch_offset = merged.all.as_ref().map(|(a, _)| {
-                a.epochs
+                a.epochs()
                     .partition_point(|&k| k < srec.epochs.first().copied().unwrap_or(usize::MAX))
             });
             let meas_offset = merged.all.as_ref().map(|(_, a)| {
-                a.epochs.partition_point(|&k| {
+                a.epochs().partition_point(|&k| {
                     k < srec.meas_epochs.first().copied().unwrap_or(usize::MAX)
                 })
             });
@@ -995,28 +1026,39 @@ pub fn run_streamed(
                 checkpoints: rec.checkpoints.len(),
                 stop: &stop,
             };
+            let mut sink_error: Option<Error> = None;
             let mut merge = |b: usize, out: &SegmentOut| {
                 let runs = out.runs as u64;
                 match &mut merged.all {
                     Some((all, meas)) => {
                         all.merge(
                             epoch_offset.unwrap_or(0),
-                            n,
                             runs,
                             &out.epoch_mean,
                             &out.epoch_m2,
                         );
-                        meas.merge(
-                            meas_offset.unwrap_or(0),
-                            m,
-                            runs,
-                            &out.meas_mean,
-                            &out.meas_m2,
-                        );
+                        meas.merge(meas_offset.unwrap_or(0), runs, &out.meas_mean, &out.meas_m2);
                     }
                     None => {
-                        seg_acc.0.merge(0, n, runs, &out.epoch_mean, &out.epoch_m2);
-                        seg_acc.1.merge(0, m, runs, &out.meas_mean, &out.meas_m2);
+                        seg_acc.0.merge(0, runs, &out.epoch_mean, &out.epoch_m2);
+                        seg_acc.1.merge(0, runs, &out.meas_mean, &out.meas_m2);
+                    }
+                }
+                if sink_error.is_none() {
+                    let part = BlockSegment {
+                        block: b,
+                        runs,
+                        epochs: &srec.epochs,
+                        mean: &out.epoch_mean,
+                        m2: &out.epoch_m2,
+                        meas_epochs: &srec.meas_epochs,
+                        meas_mean: &out.meas_mean,
+                        meas_m2: &out.meas_m2,
+                    };
+                    if let Err(e) = sink.block_segment(&part) {
+                        // Ends the run once the pass is back.
+                        sink_error = Some(e);
+                        stop.store(true, Ordering::Relaxed);
                     }
                 }
                 let first = (b * REDUCTION_BLOCK_RUNS) as u64;
@@ -1027,7 +1069,7 @@ pub fn run_streamed(
                 );
             };
             let mut progress = |done: usize| {
-                ask(observer.on_progress(equivalent(wave, si, &blocks[..done]), cfg.runs))
+                ask(observer.on_progress(equivalent(wave, si, &blocks[..done]), runs_total))
             };
             let (done, next) = pass(
                 &p,
@@ -1038,6 +1080,9 @@ pub fn run_streamed(
                 source,
                 fetch,
             )?;
+            if let Some(e) = sink_error {
+                return Err(e);
+            }
             fetched = next;
             source.recycle(seg);
             if done < blocks.len() {
@@ -1061,13 +1106,14 @@ pub fn run_streamed(
                         &states[..j],
                         rec.checkpoints.len(),
                         cfg,
-                    );
+                        sink,
+                    )?;
                 } else if let Kept::Steps(through) = kept_what
                     && si > 0
                 {
                     // The first wave's runs over the completed segments (none before the first).
                     let reached_now = rec.checkpoints.partition_point(|&k| k <= through);
-                    finish_blocks(path, &plan, &mut merged, &blocks, &states, reached_now, cfg);
+                    finish_blocks(path, &plan, &mut merged, &blocks, &states, reached_now, cfg, sink)?;
                 }
                 break 'waves;
             }
@@ -1085,12 +1131,12 @@ pub fn run_streamed(
                     Kept::Steps(k1)
                 };
                 if wave == 0 {
-                    finish_blocks(path, &plan, &mut merged, &blocks, &states, reached, cfg);
+                    finish_blocks(path, &plan, &mut merged, &blocks, &states, reached, cfg, sink)?;
                 }
                 break 'waves;
             }
         }
-        finish_blocks(path, &plan, &mut merged, &blocks, &states, reached, cfg);
+        finish_blocks(path, &plan, &mut merged, &blocks, &states, reached, cfg, sink)?;
         snapshot = None;
         if stop.load(Ordering::Relaxed) && wave + 1 < n_waves {
             kept_what = Kept::Waves;
@@ -1108,8 +1154,9 @@ pub fn run_streamed(
         Kept::Steps(through) => through,
         _ => steps,
     };
+    let runs_completed = merged.totals.runs();
     if let Some((all, meas)) = &merged.all
-        && merged.runs > 0
+        && runs_completed > 0
     {
         all.emit(steps_completed, &mut |mo| sink.epoch(mo))?;
         meas.emit(steps_completed, &mut |mo| sink.measurement(mo))?;
@@ -1117,39 +1164,17 @@ pub fn run_streamed(
     crate::timing::mark("engine: blocks merged");
     let mut checkpoint_steps = rec.checkpoints.clone();
     checkpoint_steps.retain(|&k| k <= steps_completed);
-    let done = merged.runs > 0;
-    let cn = checkpoint_steps.len() * n;
-    let joint = StackedMoments {
-        steps: checkpoint_steps.clone(),
-        runs: merged.joint.count(),
-        mean: if done && cn > 0 {
-            merged.joint.mean()[..cn].to_vec()
-        } else {
-            Vec::new()
-        },
-        cov: if done && cn > 0 {
-            let full = merged.joint.covariance();
-            let d = merged.joint.dim();
-            (0..cn)
-                .flat_map(|i| full[i * d..i * d + cn].iter().copied())
-                .collect()
-        } else {
-            Vec::new()
-        },
-    };
+    let (joint, sample) = merged.totals.finish(&checkpoint_steps);
     Ok(EnsembleResult {
-        runs_requested: cfg.runs,
-        runs_completed: merged.runs,
+        runs_requested: runs_total,
+        runs_completed,
         steps_completed,
         interrupted: kept_what != Kept::All,
         seed: cfg.seed,
         epochs: Vec::new(),
         checkpoint_steps,
         joint,
-        sample: CheckpointSample {
-            runs: merged.sample_runs,
-            states: merged.sample,
-        },
+        sample,
         measurement_epochs: Vec::new(),
         kept: Vec::new(),
         simd: path,

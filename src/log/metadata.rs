@@ -457,14 +457,19 @@ pub enum Status {
     Complete,
     /// Stopped by Ctrl-C (`interrupted`): the log holds the runs that finished.
     Interrupted,
+    /// A merge of some of the shards of an ensemble (`truthsim merge --allow-partial`,
+    /// `partial`): every step of the shards it holds; the run config's `shards_missing` lists
+    /// the blocks it lacks.
+    Partial,
 }
 
 impl Status {
-    /// The metadata spelling: `complete` or `interrupted`.
+    /// The metadata spelling: `complete`, `interrupted` or `partial`.
     pub fn as_str(&self) -> &'static str {
         match self {
             Status::Complete => "complete",
             Status::Interrupted => "interrupted",
+            Status::Partial => "partial",
         }
     }
 
@@ -473,6 +478,7 @@ impl Status {
         match s {
             "complete" => Some(Status::Complete),
             "interrupted" => Some(Status::Interrupted),
+            "partial" => Some(Status::Partial),
             _ => None,
         }
     }
@@ -506,7 +512,7 @@ impl Status {
         let status = Status::parse(&s).ok_or_else(|| {
             InputError::at(
                 format!("{RUN_STATUS}.status"),
-                format!("is `{s}`, expected `complete` or `interrupted`"),
+                format!("is `{s}`, expected `complete`, `interrupted` or `partial`"),
             )
         })?;
         let steps = m

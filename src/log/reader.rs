@@ -484,22 +484,74 @@ fn by_step<T>(topic: &str, mut v: Vec<T>, step: impl Fn(&T) -> u64) -> Result<Ve
     Ok(v)
 }
 
-impl RunLog {
-    /// Reads and checks a truthsim log.
-    pub fn open(path: impl AsRef<Path>) -> Result<RunLog, InputError> {
-        let path = path.as_ref();
-        let shown = path.display().to_string();
-        let bytes = std::fs::read(path)
-            .map_err(|e| InputError::at("", format!("cannot read the log: {e}")).in_file(&shown))?;
-        Self::from_bytes(&bytes, &shown)
+/// `shard I of K, blocks a…b (runs …)` from the run config's `shard` value (as written, when it
+/// does not parse).
+fn shard_line(text: &str) -> String {
+    #[derive(Deserialize)]
+    struct Shard {
+        index: u64,
+        count: u64,
+        blocks: [u64; 2],
     }
-
-    /// Reads and checks a truthsim log held in memory; `name` is used in error messages.
-    pub fn from_bytes(bytes: &[u8], name: &str) -> Result<RunLog, InputError> {
-        Self::parse(bytes, name).map_err(|e| e.in_file(name))
+    match serde_json::from_str::<Shard>(text) {
+        Ok(sh) => format!(
+            "{} of {} (0-based), reduction blocks {}…{} = runs {}…",
+            sh.index, sh.count, sh.blocks[0], sh.blocks[1], sh.blocks[0] * 256
+        ),
+        Err(_) => text.to_string(),
     }
+}
 
-    fn parse(bytes: &[u8], name: &str) -> Result<RunLog, InputError> {
+/// The `merged from` lines of `inspect`: one per shard (file, index, blocks).
+fn merged_lines(text: &str) -> String {
+    #[derive(Deserialize)]
+    struct From {
+        file: String,
+        index: u64,
+        blocks: [u64; 2],
+    }
+    let mut out = String::new();
+    match serde_json::from_str::<Vec<From>>(text) {
+        Ok(list) => {
+            let _ = writeln!(out, "  merged from   {} shard log(s):", list.len());
+            for f in &list {
+                let _ = writeln!(
+                    out,
+                    "    shard {:>4}  blocks {}…{}  {}",
+                    f.index, f.blocks[0], f.blocks[1], f.file
+                );
+            }
+        }
+        Err(_) => {
+            let _ = writeln!(out, "  merged from   {text}");
+        }
+    }
+    out
+}
+
+/// The metadata and attachments of a truthsim log, without its messages.
+#[derive(Debug, Clone)]
+pub struct LogHeader {
+    /// The effective run configuration (`truthsim.run_config`).
+    pub config: RunConfig,
+    /// How the run ended (`truthsim.run_status`).
+    pub status: Status,
+    /// Runs in the statistics.
+    pub runs_completed: u64,
+    /// The last step an interrupted run covers, when fewer than the config's.
+    pub steps_completed: Option<u64>,
+    /// `truthsim.acceptance`, when the tests ran.
+    pub acceptance_summary: Option<AcceptanceSummary>,
+    /// Attachments in file order.
+    pub attachments: Vec<AttachmentData>,
+    /// Every metadata record, by name.
+    pub metadata: BTreeMap<String, BTreeMap<String, String>>,
+}
+
+impl LogHeader {
+    /// Reads and checks the header of a truthsim log held in memory (errors without the file
+    /// name: the caller adds it).
+    pub(crate) fn parse(bytes: &[u8]) -> Result<(mcap::Summary, LogHeader), InputError> {
         let whole = |reason: String| InputError::at("", reason);
         if !bytes.starts_with(mcap::MAGIC) {
             return Err(whole(
@@ -570,6 +622,65 @@ impl RunLog {
                 data: a.data.into_owned(),
             });
         }
+        Ok((
+            summary,
+            LogHeader {
+                config,
+                status,
+                runs_completed,
+                steps_completed,
+                acceptance_summary,
+                attachments,
+                metadata,
+            },
+        ))
+    }
+
+    /// Reads the header of the log in `bytes`; `name` is used in error messages.
+    ///
+    /// # Errors
+    /// As [`RunLog::from_bytes`], for the metadata and attachments.
+    pub fn from_bytes(bytes: &[u8], name: &str) -> Result<LogHeader, InputError> {
+        Self::parse(bytes).map(|(_, h)| h).map_err(|e| e.in_file(name))
+    }
+}
+
+/// Calls `each(channel, header, payload)` for every message of the log in `bytes`, in file
+/// order, checking chunk and section CRCs (errors without the file name).
+pub(crate) fn for_each_message(
+    bytes: &[u8],
+    summary: &mcap::Summary,
+    each: impl FnMut(&mcap::Channel, &MessageHeader, &[u8]) -> Result<(), InputError>,
+) -> Result<(), InputError> {
+    read_messages(bytes, summary, each)
+}
+
+impl RunLog {
+    /// Reads and checks a truthsim log.
+    pub fn open(path: impl AsRef<Path>) -> Result<RunLog, InputError> {
+        let path = path.as_ref();
+        let shown = path.display().to_string();
+        let bytes = std::fs::read(path)
+            .map_err(|e| InputError::at("", format!("cannot read the log: {e}")).in_file(&shown))?;
+        Self::from_bytes(&bytes, &shown)
+    }
+
+    /// Reads and checks a truthsim log held in memory; `name` is used in error messages.
+    pub fn from_bytes(bytes: &[u8], name: &str) -> Result<RunLog, InputError> {
+        Self::parse(bytes, name).map_err(|e| e.in_file(name))
+    }
+
+    fn parse(bytes: &[u8], name: &str) -> Result<RunLog, InputError> {
+        let (summary, h) = LogHeader::parse(bytes)?;
+        let LogHeader {
+            config,
+            status,
+            runs_completed,
+            steps_completed,
+            acceptance_summary,
+            attachments,
+            metadata,
+        } = h;
 
         let mut got = Collected::default();
         read_messages(bytes, &summary, |channel, header, data| {
@@ -682,6 +793,15 @@ impl RunLog {
             self.runs_completed,
             c.runs
         );
+        if let Some(shard) = c.extra.get("shard") {
+            let _ = writeln!(s, "  shard         {}", shard_line(shard));
+        }
+        if let Some(from) = c.extra.get("merged_from") {
+            let _ = write!(s, "{}", merged_lines(from));
+        }
+        if let Some(missing) = c.extra.get("shards_missing") {
+            let _ = writeln!(s, "  missing       blocks {missing} (a partial merge)");
+        }
         let _ = writeln!(s, "  scenario      {}", c.scenario);
         let _ = writeln!(s, "  seed          {}", c.seed);
         let _ = writeln!(

@@ -229,6 +229,8 @@ pub struct LogWriter {
     schema_ids: [Option<u16>; schema::ALL.len()],
     fixed: [Option<Channel>; Fixed::COUNT],
     runs: BTreeMap<u64, Channel>,
+    /// Schema-less channels ([`LogWriter::write_raw`]).
+    raw: BTreeMap<&'static str, Channel>,
     attachments: BTreeMap<String, Vec<u8>>,
     acceptance_written: bool,
     /// A partial `/checkpoints/samples` block waiting for the rest of its runs.
@@ -430,6 +432,7 @@ impl LogWriter {
             schema_ids: [None; schema::ALL.len()],
             fixed: [None; Fixed::COUNT],
             runs: BTreeMap::new(),
+            raw: BTreeMap::new(),
             attachments: BTreeMap::new(),
             acceptance_written: false,
             pending: None,
@@ -911,6 +914,46 @@ impl LogWriter {
         r
     }
 
+    /// A `/runs/<run>/state` message already encoded by a truthsim writer with the same run
+    /// config (what a merge copies from a shard log): the bytes as they are, at `step`.
+    pub fn write_run_state_bytes(&mut self, run: u64, step: u64, payload: &[u8]) -> Result<()> {
+        assert!(
+            run < self.config.keep_runs,
+            "run {run} is not a kept run (keep_runs = {})",
+            self.config.keep_runs
+        );
+        let mut channel = match self.runs.get(&run) {
+            Some(c) => *c,
+            None => self.add_channel(&schema::run_topic(run))?,
+        };
+        let r = self.emit_bytes(&mut channel, step, payload);
+        self.runs.insert(run, channel);
+        r
+    }
+
+    /// A record of a schema-less channel `topic` with message encoding `encoding` at `step`
+    /// (the shard records of `docs/log-format.md`; the reader lists such topics and skips
+    /// them).
+    pub fn write_raw(
+        &mut self,
+        topic: &'static str,
+        encoding: &'static str,
+        step: u64,
+        payload: &[u8],
+    ) -> Result<()> {
+        let mut channel = match self.raw.get(topic) {
+            Some(c) => *c,
+            None => {
+                let r = self.mcap().add_channel(0, topic, encoding, &BTreeMap::new());
+                let id = r.map_err(|e| self.err("adding a channel to", e))?;
+                Channel { id, sequence: 0 }
+            }
+        };
+        let r = self.emit_bytes(&mut channel, step, payload);
+        self.raw.insert(topic, channel);
+        r
+    }
+
     /// `/acceptance/results` (one message per test, at its step) and the `truthsim.acceptance`
     /// metadata. Called at most once.
     pub fn write_acceptance(
@@ -1010,7 +1053,7 @@ impl LogWriter {
     /// asked for the run there and the log says it is partial). Any error leaves the final path
     /// untouched and removes the temporary file.
     pub fn finish(mut self, status: Status, runs_completed: u64) -> Result<()> {
-        if status == Status::Complete {
+        if status != Status::Interrupted {
             self.steps_completed = None;
         }
         self.flush_samples()?;

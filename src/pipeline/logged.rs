@@ -12,7 +12,8 @@ use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use super::streamed::AnalyticRecords;
 use super::{Design, Evidence, Prepared, write_acceptance, write_checkpoints};
 use crate::acceptance::{AcceptanceConfig, AcceptanceReport, try_evaluate_with};
-use crate::engine::{EnsembleResult, EnsembleSink, Execution, Observer};
+use crate::engine::{BlockSegment, BlockTotals, EnsembleResult, EnsembleSink, Execution, Observer};
+use crate::shard::record::{self, SHARD_ENCODING};
 use crate::error::Error;
 use crate::log::LogWriter;
 use crate::moments::Moments;
@@ -20,6 +21,10 @@ use crate::timing;
 
 /// Batches of records the engine may be ahead of the log thread (one batch per segment).
 const QUEUE_BATCHES: usize = 4;
+
+/// Shard records a batch may hold before it is sent on within a segment (so a shard of many
+/// blocks keeps its memory bounded).
+const SHARD_BATCH_BYTES: usize = 8 << 20;
 
 /// One record of the streamed part of the log.
 #[derive(Debug)]
@@ -32,6 +37,12 @@ enum Record {
         step: usize,
         x: Vec<f64>,
         y: Option<Vec<f64>>,
+    },
+    /// A shard record (`crate::shard::record`).
+    Shard {
+        topic: &'static str,
+        step: usize,
+        bytes: Vec<u8>,
     },
 }
 
@@ -49,6 +60,9 @@ fn write_records(log: &mut LogWriter, rx: Receiver<Vec<Record>>) -> Result<(), E
                 }
                 Record::Kept { run, step, x, y } => {
                     log.write_run_state(run, step as u64, &x, y.as_deref())?
+                }
+                Record::Shard { topic, step, bytes } => {
+                    log.write_raw(topic, SHARD_ENCODING, step as u64, &bytes)?
                 }
             }
         }
@@ -68,10 +82,15 @@ struct LogSink<'a> {
     /// Ensemble and measurement moments at the checkpoints.
     at_checkpoints: Vec<Moments>,
     measurements: Vec<Moments>,
+    /// Whether the blocks' moments are recorded for a merge (a shard's log).
+    shard: bool,
+    /// Bytes of shard records in `batch`.
+    shard_bytes: usize,
 }
 
 impl LogSink<'_> {
     fn send(&mut self) -> Result<(), Error> {
+        self.shard_bytes = 0;
         let batch = std::mem::take(&mut self.batch);
         if batch.is_empty() {
             return Ok(());
@@ -117,6 +136,37 @@ impl EnsembleSink for LogSink<'_> {
             self.measurements.push(m.clone());
         }
         self.batch.push(Record::Measurement(m.clone()));
+        Ok(())
+    }
+
+    fn block_segment(&mut self, part: &BlockSegment<'_>) -> Result<(), Error> {
+        let first = part.epochs.first().or(part.meas_epochs.first());
+        if let (true, Some(&step)) = (self.shard, first) {
+            let mut bytes = Vec::new();
+            record::encode_segment(part, &mut bytes);
+            self.shard_bytes += bytes.len();
+            self.batch.push(Record::Shard {
+                topic: record::TOPIC_SHARD_SEGMENTS,
+                step,
+                bytes,
+            });
+            if self.shard_bytes > SHARD_BATCH_BYTES {
+                return self.send();
+            }
+        }
+        Ok(())
+    }
+
+    fn block_totals(&mut self, totals: &BlockTotals<'_>) -> Result<(), Error> {
+        if self.shard {
+            let mut bytes = Vec::new();
+            record::encode_totals(totals, &mut bytes);
+            self.batch.push(Record::Shard {
+                topic: record::TOPIC_SHARD_BLOCKS,
+                step: self.steps,
+                bytes,
+            });
+        }
         Ok(())
     }
 
@@ -173,6 +223,8 @@ impl Prepared {
             checkpoints: &design.checkpoints,
             at_checkpoints: Vec::new(),
             measurements: Vec::new(),
+            shard: self.shard().is_some(),
+            shard_bytes: 0,
         };
         let (written, run) = std::thread::scope(|scope| {
             let writer = std::thread::Builder::new()

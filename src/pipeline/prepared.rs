@@ -17,10 +17,11 @@ use crate::discrete::{
     StepData,
 };
 use crate::engine::{EnsembleSettings, Execution};
-use crate::error::{Error, NumericalError};
+use crate::error::{Error, InputError, NumericalError};
 use crate::linalg::{Dense, psd_factor};
 use crate::propagate::{Analytic, propagate};
 use crate::scenario::{Mutation, Scenario};
+use crate::shard::{ShardPlan, ShardSpec};
 use crate::timing;
 
 /// A scenario ready to simulate.
@@ -35,6 +36,8 @@ pub struct Prepared {
     dm: OnceLock<DiscreteModel>,
     dm_sim: OnceLock<DiscreteModel>,
     analytic: OnceLock<Analytic>,
+    /// The shard this run is (None: the whole ensemble).
+    shard: Option<ShardPlan>,
 }
 
 impl Clone for Prepared {
@@ -46,6 +49,7 @@ impl Clone for Prepared {
             dm: self.dm.clone(),
             dm_sim: self.dm_sim.clone(),
             analytic: self.analytic.clone(),
+            shard: self.shard.clone(),
         }
     }
 }
@@ -76,6 +80,7 @@ impl Prepared {
             dm: OnceLock::new(),
             dm_sim: OnceLock::new(),
             analytic: OnceLock::new(),
+            shard: None,
         })
     }
 
@@ -185,7 +190,41 @@ impl Prepared {
         checkpoints: &[usize],
         execution: Execution,
     ) -> EnsembleSettings {
-        ensemble_settings(&self.scenario, checkpoints, execution)
+        let mut cfg = ensemble_settings(&self.scenario, checkpoints, execution);
+        cfg.blocks = self.shard.as_ref().map(|s| s.blocks.clone());
+        cfg
+    }
+
+    /// This run as shard `spec` of the ensemble (`docs/distributed.md`): only the shard's
+    /// reduction blocks are simulated and its log carries the shard records of an exact merge.
+    ///
+    /// # Errors
+    /// K = 0, I ≥ K or K above the ensemble's number of reduction blocks (`key` names the
+    /// flag), or a shard of fewer than two runs.
+    pub fn with_shard(mut self, spec: ShardSpec, key: &str) -> Result<Self, InputError> {
+        let cfg = ensemble_settings(&self.scenario, &[], Execution::Serial);
+        let plan = ShardPlan::new(spec, cfg.n_blocks(), key)?;
+        let mut probe = cfg;
+        probe.blocks = Some(plan.blocks.clone());
+        if probe.range_runs() < 2 {
+            return Err(InputError::at(
+                key,
+                format!(
+                    "shard {}/{} would hold {} run (the last, short reduction block alone): a \
+                     shard needs two runs; use fewer shards",
+                    spec.index,
+                    spec.count,
+                    probe.range_runs()
+                ),
+            ));
+        }
+        self.shard = Some(plan);
+        Ok(self)
+    }
+
+    /// The shard this run is, if it is one.
+    pub fn shard(&self) -> Option<&ShardPlan> {
+        self.shard.as_ref()
     }
 
     /// The epochs the moment topics carry: 0, r, 2r, … and K.

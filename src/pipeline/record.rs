@@ -92,6 +92,9 @@ impl Prepared {
             "alpha".to_string(),
             serde_json::to_string(&s.acceptance.alpha).unwrap_or_default(),
         );
+        if let Some(shard) = p.shard() {
+            extra.insert("shard".to_string(), shard.to_json());
+        }
         RunConfig {
             scenario: s.name.clone(),
             seed: s.ensemble.seed,
