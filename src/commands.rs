@@ -334,7 +334,9 @@ pub fn run(args: RunArgs) -> Outcome {
     let mut prepared = Prepared::new(s)?;
     if let Some(run) = args.replay_run {
         if args.shard.is_some() {
-            return Err(InputError::at("--replay-run", "replays one run: no --shard with it").into());
+            return Err(
+                InputError::at("--replay-run", "replays one run: no --shard with it").into(),
+            );
         }
         return replay(&prepared, run);
     }
@@ -345,7 +347,11 @@ pub fn run(args: RunArgs) -> Outcome {
                     if shards.is_some_and(|k| k != spec.count) {
                         return Err(InputError::at(
                             "--shards",
-                            format!("says {} shards, --shard {text} says {}", shards.unwrap_or(0), spec.count),
+                            format!(
+                                "says {} shards, --shard {text} says {}",
+                                shards.unwrap_or(0),
+                                spec.count
+                            ),
                         )
                         .into());
                     }
@@ -363,7 +369,10 @@ pub fn run(args: RunArgs) -> Outcome {
     let s = &prepared.scenario;
     let design = Design::of(s);
     let out = args.out.clone().unwrap_or_else(|| match prepared.shard() {
-        Some(sh) => PathBuf::from(format!("{}.shard-{}-of-{}.mcap", s.name, sh.index, sh.count)),
+        Some(sh) => PathBuf::from(format!(
+            "{}.shard-{}-of-{}.mcap",
+            s.name, sh.index, sh.count
+        )),
         None => default_out(s),
     });
     let config = prepared.run_config(&design.checkpoints, &design.joint);

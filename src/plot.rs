@@ -266,10 +266,7 @@ fn header(svg: &mut String, log: &RunLog, bands: &Bands, runs: u64) {
             "INTERRUPTED after {} of {} runs",
             log.runs_completed, cfg.runs
         ),
-        Status::Partial => format!(
-            "PARTIAL merge: {} of {} runs",
-            log.runs_completed, cfg.runs
-        ),
+        Status::Partial => format!("PARTIAL merge: {} of {} runs", log.runs_completed, cfg.runs),
     };
     let _ = writeln!(
         svg,

@@ -26,10 +26,10 @@ const BIN: &str = env!("CARGO_BIN_EXE_truthsim");
 // ---------------------------------------------------------------------------------------------
 
 /// A fresh folder under the system temp dir, removed with everything in it on drop.
-struct TempDir(PathBuf);
+pub(crate) struct TempDir(pub(crate) PathBuf);
 
 impl TempDir {
-    fn new(tag: &str) -> TempDir {
+    pub(crate) fn new(tag: &str) -> TempDir {
         static COUNTER: AtomicU64 = AtomicU64::new(0);
         let k = COUNTER.fetch_add(1, Ordering::Relaxed);
         let p = std::env::temp_dir().join(format!("truthsim-cli-{}-{tag}-{k}", std::process::id()));
@@ -38,16 +38,16 @@ impl TempDir {
         TempDir(p)
     }
 
-    fn join(&self, name: &str) -> PathBuf {
+    pub(crate) fn join(&self, name: &str) -> PathBuf {
         self.0.join(name)
     }
 
-    fn s(&self, name: &str) -> String {
+    pub(crate) fn s(&self, name: &str) -> String {
         self.join(name).display().to_string()
     }
 
     /// Names of the entries of the folder (hidden ones included), sorted.
-    fn entries(&self) -> Vec<String> {
+    pub(crate) fn entries(&self) -> Vec<String> {
         let mut v: Vec<String> = std::fs::read_dir(&self.0)
             .expect("read the temp dir")
             .map(|e| {
@@ -62,7 +62,7 @@ impl TempDir {
     }
 
     /// Leftover temporary logs `.<name>.tmp-<pid>-<k>`.
-    fn temp_logs(&self) -> Vec<String> {
+    pub(crate) fn temp_logs(&self) -> Vec<String> {
         self.entries()
             .into_iter()
             .filter(|n| n.starts_with('.') && n.contains(".tmp-"))
@@ -78,14 +78,14 @@ impl Drop for TempDir {
 
 /// What a finished process left.
 #[derive(Debug)]
-struct Out {
+pub(crate) struct Out {
     /// `None` when a signal ended it.
-    code: Option<i32>,
-    stdout: String,
-    stderr: String,
+    pub(crate) code: Option<i32>,
+    pub(crate) stdout: String,
+    pub(crate) stderr: String,
 }
 
-fn command(dir: &Path, args: &[&str]) -> Command {
+pub(crate) fn command(dir: &Path, args: &[&str]) -> Command {
     let mut c = Command::new(BIN);
     c.args(args)
         .current_dir(dir)
@@ -95,7 +95,7 @@ fn command(dir: &Path, args: &[&str]) -> Command {
 }
 
 /// Runs `truthsim ARGS` in `dir` with RUST_BACKTRACE unset, stdout and stderr piped.
-fn truthsim(dir: &Path, args: &[&str]) -> Out {
+pub(crate) fn truthsim(dir: &Path, args: &[&str]) -> Out {
     finish_output(command(dir, args).output().expect("spawn truthsim"))
 }
 
@@ -115,7 +115,7 @@ fn finish_output(o: std::process::Output) -> Out {
 }
 
 /// Asserts success (exit 0) and returns stdout.
-fn ok(dir: &Path, args: &[&str]) -> String {
+pub(crate) fn ok(dir: &Path, args: &[&str]) -> String {
     let o = truthsim(dir, args);
     assert_eq!(
         o.code,
@@ -128,7 +128,7 @@ fn ok(dir: &Path, args: &[&str]) -> String {
 
 /// Bad input per `docs/cli.md` ("Errors and output files"): exit 2, nothing on stdout, one
 /// paragraph (here: one line) on stderr that contains every needle, and no trace of a panic.
-fn assert_input_error(o: &Out, args: &[&str], needles: &[&str]) {
+pub(crate) fn assert_input_error(o: &Out, args: &[&str], needles: &[&str]) {
     let ctx = format!("truthsim {args:?} → {o:?}");
     assert_eq!(o.code, Some(2), "exit code, {ctx}");
     assert!(o.stdout.is_empty(), "stdout must stay empty, {ctx}");
@@ -145,7 +145,7 @@ fn assert_input_error(o: &Out, args: &[&str], needles: &[&str]) {
 }
 
 /// Spawns a long run with stdout/stderr piped (small outputs only) for the signal tests.
-fn spawn(dir: &Path, args: &[&str]) -> Child {
+pub(crate) fn spawn(dir: &Path, args: &[&str]) -> Child {
     command(dir, args)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -153,7 +153,7 @@ fn spawn(dir: &Path, args: &[&str]) -> Child {
         .expect("spawn truthsim")
 }
 
-fn wait_timeout(mut child: Child, limit: Duration) -> Out {
+pub(crate) fn wait_timeout(mut child: Child, limit: Duration) -> Out {
     let t0 = Instant::now();
     let status = loop {
         if let Some(s) = child.try_wait().expect("wait for truthsim") {
@@ -181,7 +181,7 @@ fn wait_timeout(mut child: Child, limit: Duration) -> Out {
     }
 }
 
-fn signal(child: &Child, sig: &str) {
+pub(crate) fn signal(child: &Child, sig: &str) {
     let st = Command::new("kill")
         .args([sig, &child.id().to_string()])
         .status()
@@ -190,7 +190,7 @@ fn signal(child: &Child, sig: &str) {
 }
 
 /// Waits until the run has its temporary log open (it is past loading and discretizing).
-fn wait_for_temp_log(dir: &TempDir, child: &mut Child) {
+pub(crate) fn wait_for_temp_log(dir: &TempDir, child: &mut Child) {
     let t0 = Instant::now();
     while dir.temp_logs().is_empty() {
         if let Some(s) = child.try_wait().expect("poll truthsim") {
@@ -204,7 +204,7 @@ fn wait_for_temp_log(dir: &TempDir, child: &mut Child) {
     }
 }
 
-fn manifest(rel: &str) -> PathBuf {
+pub(crate) fn manifest(rel: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(rel)
 }
 

@@ -10,3 +10,4 @@ mod log;
 mod must_fail;
 mod propagation;
 mod scenarios;
+mod shard;

@@ -151,7 +151,9 @@ impl TotalsFold {
         if self.joint.dim() > 0 && !t.joint_mean.is_empty() {
             self.joint.merge_parts(t.runs, t.joint_mean, t.joint_m2);
         }
-        let take = t.sample_runs.min(self.sample_cap - self.sample_runs.min(self.sample_cap));
+        let take = t
+            .sample_runs
+            .min(self.sample_cap - self.sample_runs.min(self.sample_cap));
         let per_run = t.checkpoints * self.n;
         self.sample.extend_from_slice(&t.sample[..take * per_run]);
         self.sample_runs += take;

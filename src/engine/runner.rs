@@ -45,13 +45,13 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
+use super::fold::{BlockSegment, BlockTotals, EpochAccumulators, TotalsFold};
 use super::kernel::{
     BlockFinal, BlockRequest, BlockState, KeptRun, KeptState, ModelPlan, NoiseDistribution,
     PackedSegment, PackedStep, Recording, Scratch, SegmentOut, SegmentRecording, advance_block,
     finish_block, start_block,
 };
 use super::simd::SimdPath;
-use super::fold::{BlockSegment, BlockTotals, EpochAccumulators, TotalsFold};
 use super::stats::{CheckpointSample, Moments, REDUCTION_BLOCK_RUNS, StackedMoments};
 use crate::discrete::DiscreteModel;
 use crate::error::{Error, InputError};
@@ -237,8 +237,9 @@ impl EnsembleSettings {
                     ),
                 ));
             }
-            check_runs(self.range_runs())
-                .map_err(|reason| InputError::at("ensemble.blocks", format!("its runs {reason}")))?;
+            check_runs(self.range_runs()).map_err(|reason| {
+                InputError::at("ensemble.blocks", format!("its runs {reason}"))
+            })?;
         }
         for (i, &c) in self.checkpoints.iter().enumerate() {
             if c > steps {
@@ -1113,7 +1114,16 @@ pub fn run_streamed(
                 {
                     // The first wave's runs over the completed segments (none before the first).
                     let reached_now = rec.checkpoints.partition_point(|&k| k <= through);
-                    finish_blocks(path, &plan, &mut merged, &blocks, &states, reached_now, cfg, sink)?;
+                    finish_blocks(
+                        path,
+                        &plan,
+                        &mut merged,
+                        &blocks,
+                        &states,
+                        reached_now,
+                        cfg,
+                        sink,
+                    )?;
                 }
                 break 'waves;
             }
@@ -1131,12 +1141,30 @@ pub fn run_streamed(
                     Kept::Steps(k1)
                 };
                 if wave == 0 {
-                    finish_blocks(path, &plan, &mut merged, &blocks, &states, reached, cfg, sink)?;
+                    finish_blocks(
+                        path,
+                        &plan,
+                        &mut merged,
+                        &blocks,
+                        &states,
+                        reached,
+                        cfg,
+                        sink,
+                    )?;
                 }
                 break 'waves;
             }
         }
-        finish_blocks(path, &plan, &mut merged, &blocks, &states, reached, cfg, sink)?;
+        finish_blocks(
+            path,
+            &plan,
+            &mut merged,
+            &blocks,
+            &states,
+            reached,
+            cfg,
+            sink,
+        )?;
         snapshot = None;
         if stop.load(Ordering::Relaxed) && wave + 1 < n_waves {
             kept_what = Kept::Waves;

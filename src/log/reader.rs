@@ -496,7 +496,11 @@ fn shard_line(text: &str) -> String {
     match serde_json::from_str::<Shard>(text) {
         Ok(sh) => format!(
             "{} of {} (0-based), reduction blocks {}…{} = runs {}…",
-            sh.index, sh.count, sh.blocks[0], sh.blocks[1], sh.blocks[0] * 256
+            sh.index,
+            sh.count,
+            sh.blocks[0],
+            sh.blocks[1],
+            sh.blocks[0] * 256
         ),
         Err(_) => text.to_string(),
     }
@@ -641,7 +645,9 @@ impl LogHeader {
     /// # Errors
     /// As [`RunLog::from_bytes`], for the metadata and attachments.
     pub fn from_bytes(bytes: &[u8], name: &str) -> Result<LogHeader, InputError> {
-        Self::parse(bytes).map(|(_, h)| h).map_err(|e| e.in_file(name))
+        Self::parse(bytes)
+            .map(|(_, h)| h)
+            .map_err(|e| e.in_file(name))
     }
 }
 

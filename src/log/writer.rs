@@ -944,7 +944,9 @@ impl LogWriter {
         let mut channel = match self.raw.get(topic) {
             Some(c) => *c,
             None => {
-                let r = self.mcap().add_channel(0, topic, encoding, &BTreeMap::new());
+                let r = self
+                    .mcap()
+                    .add_channel(0, topic, encoding, &BTreeMap::new());
                 let id = r.map_err(|e| self.err("adding a channel to", e))?;
                 Channel { id, sequence: 0 }
             }

@@ -13,10 +13,10 @@ use super::streamed::AnalyticRecords;
 use super::{Design, Evidence, Prepared, write_acceptance, write_checkpoints};
 use crate::acceptance::{AcceptanceConfig, AcceptanceReport, try_evaluate_with};
 use crate::engine::{BlockSegment, BlockTotals, EnsembleResult, EnsembleSink, Execution, Observer};
-use crate::shard::record::{self, SHARD_ENCODING};
 use crate::error::Error;
 use crate::log::LogWriter;
 use crate::moments::Moments;
+use crate::shard::record::{self, SHARD_ENCODING};
 use crate::timing;
 
 /// Batches of records the engine may be ahead of the log thread (one batch per segment).

@@ -29,13 +29,11 @@ use crate::engine::{
 };
 use crate::error::{Error, InputError};
 use crate::log::reader::{LogHeader, for_each_message};
+use crate::log::schema;
 use crate::log::{LogWriter, RunConfig, Status};
 use crate::moments::Moments;
-use crate::pipeline::{
-    Design, Evidence, Overrides, Prepared, write_acceptance, write_checkpoints,
-};
+use crate::pipeline::{Design, Evidence, Overrides, Prepared, write_acceptance, write_checkpoints};
 use crate::scenario::Scenario;
-use crate::log::schema;
 
 /// How to merge.
 #[derive(Debug, Clone, Default)]
@@ -95,8 +93,8 @@ fn shard_file(path: &Path) -> Result<ShardFile, Error> {
              --shard I/K`)",
         ));
     };
-    let plan = ShardPlan::from_json(text)
-        .map_err(|r| refuse(&shown, "truthsim.run_config.shard", r))?;
+    let plan =
+        ShardPlan::from_json(text).map_err(|r| refuse(&shown, "truthsim.run_config.shard", r))?;
     Ok(ShardFile {
         path: path.to_path_buf(),
         shown,
@@ -118,14 +116,22 @@ fn check_same_ensemble(r: &ShardFile, f: &ShardFile) -> Result<(), Error> {
     let (a, b) = (&r.header.config, &f.header.config);
     let first = [
         ("version", a.version == b.version, &a.version, &b.version),
-        ("scenario", a.scenario == b.scenario, &a.scenario, &b.scenario),
+        (
+            "scenario",
+            a.scenario == b.scenario,
+            &a.scenario,
+            &b.scenario,
+        ),
     ];
     for (key, same, x, y) in first {
         if !same {
             return Err(refuse(
                 &f.shown,
                 &format!("truthsim.run_config.{key}"),
-                format!("is `{y}`, but `{x}` in {}: not a shard of the same ensemble", r.shown),
+                format!(
+                    "is `{y}`, but `{x}` in {}: not a shard of the same ensemble",
+                    r.shown
+                ),
             ));
         }
     }
@@ -368,7 +374,10 @@ pub fn merge(
     let mut rebuilt = prepared.run_config(&design.checkpoints, &design.joint);
     rebuilt.extra.insert(
         "scenario_origin".into(),
-        cfg0.extra.get("scenario_origin").cloned().unwrap_or_default(),
+        cfg0.extra
+            .get("scenario_origin")
+            .cloned()
+            .unwrap_or_default(),
     );
     let (want, got) = (common_config(&cfg0), common_config(&rebuilt));
     if let Some((key, v)) = want.iter().find(|(key, v)| got.get(*key) != Some(*v)) {
@@ -468,9 +477,7 @@ pub fn merge(
             return Err(refuse(
                 &f.shown,
                 TOPIC_SHARD_SEGMENTS,
-                format!(
-                    "lacks block moments at recorded epoch #{e}: the shard log is incomplete"
-                ),
+                format!("lacks block moments at recorded epoch #{e}: the shard log is incomplete"),
             ));
         }
         ask(observer, done + 1, use_files.len())?;
@@ -593,7 +600,8 @@ fn fold_shard(f: &ShardFile, st: &mut FoldState<'_>) -> Result<(), Error> {
     let mut next_totals = f.plan.blocks.start;
     let mut io: Result<(), Error> = Ok(());
     let blocks = f.plan.blocks.clone();
-    let damaged = |topic: &str, why: String| InputError::at(topic, format!("a damaged shard record: {why}"));
+    let damaged =
+        |topic: &str, why: String| InputError::at(topic, format!("a damaged shard record: {why}"));
     for_each_message(&bytes, &summary, |channel, header, data| {
         if io.is_err() {
             return Ok(());

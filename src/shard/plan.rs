@@ -25,7 +25,10 @@ pub struct ShardPlan {
 /// # Panics
 /// If `index >= count` or `count > n_blocks` (see [`ShardPlan::new`] for the checked form).
 pub fn shard_blocks(index: usize, count: usize, n_blocks: usize) -> Range<usize> {
-    assert!(index < count && count <= n_blocks, "shard {index}/{count} of {n_blocks} blocks");
+    assert!(
+        index < count && count <= n_blocks,
+        "shard {index}/{count} of {n_blocks} blocks"
+    );
     let at = |i: usize| (i as u128 * n_blocks as u128 / count as u128) as usize;
     at(index)..at(index + 1)
 }
@@ -92,8 +95,9 @@ impl ShardPlan {
             count: usize,
             blocks: [usize; 2],
         }
-        let r: Raw = serde_json::from_str(text)
-            .map_err(|e| format!("is not {{\"index\", \"count\", \"blocks\": [first, last]}}: {e}"))?;
+        let r: Raw = serde_json::from_str(text).map_err(|e| {
+            format!("is not {{\"index\", \"count\", \"blocks\": [first, last]}}: {e}")
+        })?;
         if r.index >= r.count || r.blocks[0] > r.blocks[1] {
             return Err(format!("is not a valid shard: {text}"));
         }
@@ -265,9 +269,15 @@ mod tests {
         );
         assert_eq!(
             shard_from_env(&slurm, Some(10)).unwrap(),
-            ShardSpec { index: 5, count: 10 }
+            ShardSpec {
+                index: 5,
+                count: 10
+            }
         );
-        let count = env(&[("SLURM_ARRAY_TASK_ID", "1"), ("SLURM_ARRAY_TASK_COUNT", "4")]);
+        let count = env(&[
+            ("SLURM_ARRAY_TASK_ID", "1"),
+            ("SLURM_ARRAY_TASK_COUNT", "4"),
+        ]);
         assert_eq!(
             shard_from_env(&count, None).unwrap(),
             ShardSpec { index: 1, count: 4 }

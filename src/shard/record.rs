@@ -232,7 +232,11 @@ pub fn decode_segment(
 ///
 /// # Errors
 /// Lengths that do not fit, or bytes left over.
-pub fn decode_totals(bytes: &[u8], n: usize, checkpoints: usize) -> Result<TotalsRecord, InputError> {
+pub fn decode_totals(
+    bytes: &[u8],
+    n: usize,
+    checkpoints: usize,
+) -> Result<TotalsRecord, InputError> {
     let mut w = Words {
         bytes,
         topic: TOPIC_SHARD_BLOCKS,
@@ -282,7 +286,12 @@ mod tests {
         encode_segment(&seg.view(), &mut bytes);
         let back = decode_segment(&bytes, 2, 1, 10).unwrap();
         assert_eq!(back, seg);
-        assert!(back.mean.iter().zip(&seg.mean).all(|(a, b)| a.to_bits() == b.to_bits()));
+        assert!(
+            back.mean
+                .iter()
+                .zip(&seg.mean)
+                .all(|(a, b)| a.to_bits() == b.to_bits())
+        );
         for cut in [0, 7, 8, bytes.len() - 1] {
             assert!(decode_segment(&bytes[..cut], 2, 1, 10).is_err());
         }
