@@ -194,8 +194,11 @@ JobCompType=jobcomp/none
 MpiDefault=none
 MailProg=/bin/true
 ReturnToService=2
-# Schedule as soon as a job is submitted or ends (the default batches submissions for a while).
-SchedulerParameters=batch_sched_delay=0
+# Schedule as soon as a job is submitted or ends (the default batches submissions for a while,
+# and rate-limits the scheduler: a 4-task array of 3 s sleeps on one 2-CPU node took 8.9 s with
+# batch_sched_delay=0 alone, 7.5 s with sched_min_interval=0 too; the 1 s left between a task's
+# end and the next one's start is slurmctld's background cycle).
+SchedulerParameters=batch_sched_delay=0,sched_min_interval=0
 # scancel: SIGKILL 5 s after SIGTERM instead of 30 s.
 KillWait=5
 # Finished jobs stay visible to scontrol for 10 min (there is no accounting database).
