@@ -270,14 +270,30 @@ pub fn merge(
         return Err(Error::Interrupted);
     }
     // 1. Headers: one file at a time, checked against the first.
+    // The first file is the reference; the others keep only what the merge needs (their
+    // attachments and metadata are dropped once checked, so memory does not grow with K).
     let mut files: Vec<ShardFile> = Vec::with_capacity(paths.len());
+    let mut first: Option<ShardFile> = None;
     for p in paths {
-        let f = shard_file(p)?;
-        if let Some(r) = files.first() {
-            check_same_ensemble(r, &f)?;
+        let mut f = shard_file(p)?;
+        match &first {
+            None => {
+                first = Some(ShardFile {
+                    path: f.path.clone(),
+                    shown: f.shown.clone(),
+                    header: f.header.clone(),
+                    plan: f.plan.clone(),
+                });
+            }
+            Some(r) => check_same_ensemble(r, &f)?,
         }
+        f.header.attachments = Vec::new();
+        f.header.metadata = BTreeMap::new();
+        f.header.config.extra = BTreeMap::new();
+        f.header.acceptance_summary = None;
         files.push(f);
     }
+    let reference = first.expect("at least one file");
     files.sort_by_key(|f| f.plan.index);
     for w in files.windows(2) {
         if w[0].plan.index == w[1].plan.index {
@@ -291,7 +307,7 @@ pub fn merge(
             ));
         }
     }
-    let reference = &files[0];
+    let reference = &reference;
     let k = reference.plan.count;
     let cfg0 = reference.header.config.clone();
     let n_blocks = (cfg0.runs as usize).div_ceil(crate::engine::REDUCTION_BLOCK_RUNS);
