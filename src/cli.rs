@@ -111,6 +111,10 @@ pub struct CheckArgs {
     /// Print the report as one JSON object.
     #[arg(long)]
     pub json: bool,
+    /// Check a log even though it lacks CRCs (truthsim writes them; a log without them was
+    /// changed after it was written and its numbers cannot be verified).
+    #[arg(long = "allow-missing-crc")]
+    pub allow_missing_crc: bool,
 }
 
 #[derive(Debug, Args)]

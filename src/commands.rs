@@ -87,8 +87,9 @@ pub fn analytic(args: AnalyticArgs) -> Outcome {
         method,
         plan,
         &mut |k, mean, cov| recorded.push((k, mean.to_vec(), cov.to_vec())),
-        &mut (),
+        &mut StopOnCtrlC,
     )?;
+    timing::mark("analytic walked");
     if args.json {
         let text = analytic_json(&s, &walk, &recorded)?;
         emit(&format!("{text}\n"));
@@ -297,12 +298,27 @@ impl Observer for Bar {
     }
 }
 
-fn install_ctrlc() {
-    // A second Ctrl-C while the first is being handled ends the process at once.
+/// How long a phase may go on after the first Ctrl-C before the process ends anyway.
+const STOP_GRACE: std::time::Duration = std::time::Duration::from_millis(1500);
+
+/// The Ctrl-C (and SIGTERM) handler of every command. The first signal raises [`STOP`]: the
+/// engine, the analytic walk and the merge stop at their next poll and the command finishes
+/// what it has (a valid log marked `interrupted`, exit 130). A phase that does not poll — a
+/// discretization, the acceptance tests, the log's last records — gets [`STOP_GRACE`]; then, as
+/// on a second signal, the process ends with 130 after removing every unfinished log's
+/// temporary file: what is left on disk is finished logs only.
+pub fn install_ctrlc() {
     let _ = ctrlc::set_handler(|| {
         if STOP.swap(true, Ordering::SeqCst) {
-            std::process::exit(130);
+            truthsim::log::exit_removing_unfinished(130);
         }
+        let _ = std::thread::Builder::new()
+            .name("truthsim-stop".into())
+            .spawn(|| {
+                std::thread::sleep(STOP_GRACE);
+                eprintln!("interrupted: the running phase did not stop in time; no log written");
+                truthsim::log::exit_removing_unfinished(130);
+            });
     });
 }
 
@@ -312,10 +328,6 @@ fn default_out(s: &Scenario) -> PathBuf {
 
 /// `truthsim run`.
 pub fn run(args: RunArgs) -> Outcome {
-    // First of all: a Ctrl-C from here on sets STOP (the engine then returns at once with no
-    // runs, and the partial log is still written), instead of killing the process with its
-    // temporary log half-written.
-    install_ctrlc();
     let base = load(args.scenario.as_deref())?;
     let overrides = Overrides {
         runs: args.runs,
@@ -382,6 +394,10 @@ pub fn run(args: RunArgs) -> Outcome {
         log.attach(name, bytes)?;
     }
 
+    // Once the run starts (so no note precedes an input error's one paragraph).
+    for note in s.notes.iter().filter(|n| n.ends_with("every run is kept")) {
+        eprintln!("note: {note}");
+    }
     timing::mark("log created");
     let total = prepared
         .ensemble_settings(&[], truthsim::engine::Execution::Serial)
@@ -509,6 +525,19 @@ fn replay(p: &Prepared, run: u64) -> Outcome {
     Ok(0)
 }
 
+/// An observer that only stops the work once Ctrl-C was pressed.
+struct StopOnCtrlC;
+
+impl Observer for StopOnCtrlC {
+    fn on_start(&mut self, _total: u64) -> Flow {
+        flow()
+    }
+
+    fn on_progress(&mut self, _done: u64, _total: u64) -> Flow {
+        flow()
+    }
+}
+
 /// Progress of a merge: shards folded.
 struct MergeBar(Progress);
 
@@ -525,7 +554,6 @@ impl Observer for MergeBar {
 
 /// `truthsim merge`.
 pub fn merge(args: MergeArgs) -> Outcome {
-    install_ctrlc();
     let options = MergeOptions {
         allow_partial: args.allow_partial,
     };
@@ -600,6 +628,19 @@ pub fn check(args: CheckArgs) -> Outcome {
         }
         (Some(path), None) => {
             let log = RunLog::open(path)?;
+            if !log.missing_crcs.is_empty() && !args.allow_missing_crc {
+                return Err(InputError::at(
+                    "",
+                    format!(
+                        "has no CRC for {}: truthsim writes every CRC, so this log was changed \
+                         after it was written and its numbers cannot be verified (check it anyway \
+                         with --allow-missing-crc)",
+                        log.missing_crcs.join(", ")
+                    ),
+                )
+                .in_file(path.display().to_string())
+                .into());
+            }
             if log.status == Status::Interrupted {
                 partial = Some((log.runs_completed, log.config.runs));
             }
@@ -676,6 +717,7 @@ pub fn check(args: CheckArgs) -> Outcome {
              with %.17g or in shortest round-trip form)"
         );
     }
+    timing::mark("check evaluated");
     let report = acceptance::try_evaluate_with(&input, alpha, &config)?;
     if args.json {
         let v = serde_json::to_value(&report).map_err(|e| {

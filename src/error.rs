@@ -28,7 +28,7 @@ impl InputError {
         InputError {
             file: String::new(),
             key: key.into(),
-            reason: reason.into(),
+            reason: compact_numbers(&reason.into()),
         }
     }
 
@@ -54,6 +54,45 @@ impl InputError {
         };
         self
     }
+}
+
+/// Longest plain decimal a message keeps as written; longer ones (Rust prints an f64 such as
+/// 1e-308 with all its 300 zeros) are rewritten in shortest round-trip form with an exponent.
+const MAX_PLAIN_DIGITS: usize = 21;
+
+/// `text` with every over-long decimal number (an f64 printed by `{}`) in shortest round-trip
+/// exponent form: `-0.000…01` (300 digits) becomes `-1e-308`. The number is the same double.
+pub fn compact_numbers(text: &str) -> String {
+    let b = text.as_bytes();
+    let mut out = String::with_capacity(text.len());
+    let mut i = 0;
+    let mut copied = 0;
+    while i < b.len() {
+        let starts = b[i].is_ascii_digit()
+            && (i == 0 || !(b[i - 1].is_ascii_alphanumeric() || b[i - 1] == b'.'));
+        if !starts {
+            i += 1;
+            continue;
+        }
+        let mut j = i;
+        while j < b.len() && (b[j].is_ascii_digit() || b[j] == b'.') {
+            j += 1;
+        }
+        let token = &text[i..j];
+        let digits = token.bytes().filter(u8::is_ascii_digit).count();
+        if digits > MAX_PLAIN_DIGITS
+            && token.bytes().filter(|&c| c == b'.').count() <= 1
+            && let Ok(v) = token.parse::<f64>()
+            && v.is_finite()
+        {
+            out.push_str(&text[copied..i]);
+            out.push_str(&serde_json::to_string(&v).unwrap_or_else(|_| token.to_string()));
+            copied = j;
+        }
+        i = j;
+    }
+    out.push_str(&text[copied..]);
+    out
 }
 
 impl fmt::Display for InputError {
@@ -136,3 +175,21 @@ impl Error {
 
 /// `Result` with the library's [`Error`] as the default error type.
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+#[cfg(test)]
+mod compact_tests {
+    use super::compact_numbers;
+
+    #[test]
+    fn long_decimals_become_shortest_exponent_form() {
+        let tiny = format!("must be >= 0, got {}", -1e-308);
+        assert!(tiny.len() > 300);
+        assert_eq!(compact_numbers(&tiny), "must be >= 0, got -1e-308");
+        assert_eq!(
+            compact_numbers(&format!("got {} after 2", 1e300)),
+            "got 1e+300 after 2"
+        );
+        let keep = "step 10000 of 1.5, seed 18446744073709551615, v2.0.1";
+        assert_eq!(compact_numbers(keep), keep);
+    }
+}

@@ -131,6 +131,7 @@ impl Experiment {
     /// # Errors
     /// A step past the last step K, a joint or normality step that is not a checkpoint.
     pub fn with_design(mut self, design: Design) -> Result<Experiment, Error> {
+        crate::pipeline::check_design(&self.prepared.scenario, &design.checkpoints)?;
         let steps = self.prepared.scenario.grid.steps();
         let check = |key: &str, list: &[usize], within: Option<&[usize]>| {
             for (i, &k) in list.iter().enumerate() {

@@ -41,6 +41,7 @@ pub mod distributions;
 pub mod engine;
 pub mod error;
 pub mod experiment;
+pub mod files;
 pub mod ins;
 pub mod linalg;
 pub mod log;

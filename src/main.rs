@@ -50,6 +50,8 @@ fn main() {
             std::process::exit(2);
         }
     };
+    // Before any work: a Ctrl-C from here on stops the command cleanly (commands::install_ctrlc).
+    commands::install_ctrlc();
     let outcome = match cli.command {
         Command::Run(args) => commands::run(args),
         Command::Merge(args) => commands::merge(args),

@@ -183,6 +183,9 @@ pub struct TimeGrid {
     substeps: usize,
 }
 
+/// Most substeps of one step (`[time] substeps`).
+pub const MAX_SUBSTEPS: usize = 10_000;
+
 impl TimeGrid {
     /// Validates dt > 0, dt a whole number of nanoseconds, K·dt = duration within 1e-9 relative,
     /// K ≥ 1, substeps ≥ 1. Keys are reported under `time`.
@@ -206,7 +209,11 @@ impl TimeGrid {
         }
         let ns = dt_s * 1e9;
         let dt_ns = ns.round();
-        if dt_ns < 1.0 || (ns - dt_ns).abs() > 1e-6 * dt_ns.max(1.0) {
+        // Whole nanoseconds up to the rounding of dt_s · 1e9 itself (a few ulps), not to a
+        // relative tolerance: 0.1000000005 s is 100 000 000.5 ns, not a whole number.
+        if !(1.0..=1e18).contains(&dt_ns)
+            || (ns - dt_ns).abs() > 1e-6_f64.max(4.0 * f64::EPSILON * ns)
+        {
             return Err(InputError::at(
                 "time.dt_s",
                 format!("must be a whole number of nanoseconds, got {dt_s} s"),
@@ -236,6 +243,25 @@ impl TimeGrid {
         }
         if substeps == 0 {
             return Err(InputError::at("time.substeps", "must be >= 1, got 0"));
+        }
+        if substeps > MAX_SUBSTEPS {
+            return Err(InputError::at(
+                "time.substeps",
+                format!(
+                    "{substeps} substeps is more than the supported {MAX_SUBSTEPS} (each step \
+                     evaluates F(t) and G Q Gᵀ that many times)"
+                ),
+            ));
+        }
+        if (substeps as f64) * k > 1e10 {
+            return Err(InputError::at(
+                "time.substeps",
+                format!(
+                    "{substeps} substeps × {k} steps = {:e} sub-steps is more than the supported \
+                     1e10",
+                    substeps as f64 * k
+                ),
+            ));
         }
         Ok(TimeGrid {
             dt_s,
@@ -377,6 +403,8 @@ impl LinearModel {
                 ),
             ));
         }
+        check_names("model.noise", "noise channel", &parts.noise_names)?;
+        check_names("model.H", "measurement", &parts.measurement_names)?;
         check_shape("model.P0", &parts.p0, n, n)?;
         check_sym_psd("model.P0", &mut parts.p0)?;
         if parts.x0_mean.len() != n {
@@ -454,6 +482,7 @@ impl LinearModel {
                 u.validate()
                     .map_err(|err| err.under(&format!("model.input.u[{i}]")))?;
             }
+            check_names("model.input.names", "input", &inp.names)?;
         }
         Ok(LinearModel { parts })
     }
@@ -567,15 +596,56 @@ pub fn symmetrized(a: &Mat<f64>) -> Mat<f64> {
     Mat::from_fn(a.nrows(), a.ncols(), |i, j| 0.5 * (a[(i, j)] + a[(j, i)]))
 }
 
-fn finite_scalar(key: &str, v: f64) -> Result<(), InputError> {
-    if v.is_finite() {
-        Ok(())
-    } else {
-        Err(InputError::at(
+/// Largest magnitude of any number of a model (a mean, a σ, an entry of F, G, Q, H, R, P0, an
+/// input): its square — a variance, a second moment — must still be a double, so nothing built
+/// from finite input overflows to ±∞ in the moments (`docs/scenario-format.md`, resource limits).
+pub const MAX_MAGNITUDE: f64 = 1e150;
+
+/// `v` finite and at most [`MAX_MAGNITUDE`] in magnitude, or the error at `key`.
+///
+/// # Errors
+/// A NaN, an infinity or a magnitude above the bound.
+pub fn check_magnitude(key: &str, v: f64) -> Result<(), InputError> {
+    if !v.is_finite() {
+        return Err(InputError::at(
             key,
             format!("must be a finite number, got {v}"),
-        ))
+        ));
     }
+    if v.abs() > MAX_MAGNITUDE {
+        return Err(InputError::at(
+            key,
+            format!(
+                "{v:e} is beyond the supported magnitude 1e150 (its square, a variance or a \
+                 second moment, must be a finite double)"
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// No empty name and no name twice among `names` (the noise channels, the measurements, the
+/// inputs: each names a log field or a column).
+fn check_names(key: &str, what: &str, names: &[String]) -> Result<(), InputError> {
+    for (i, name) in names.iter().enumerate() {
+        if name.trim().is_empty() {
+            return Err(InputError::at(
+                format!("{key}[{i}]"),
+                format!("empty {what} name"),
+            ));
+        }
+        if let Some(j) = names[..i].iter().position(|o| o == name) {
+            return Err(InputError::at(
+                format!("{key}[{i}]"),
+                format!("duplicate {what} name {name:?} (also #{j})"),
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn finite_scalar(key: &str, v: f64) -> Result<(), InputError> {
+    check_magnitude(key, v)
 }
 
 fn check_shape(key: &str, a: &Mat<f64>, rows: usize, cols: usize) -> Result<(), InputError> {
@@ -591,13 +661,7 @@ fn check_shape(key: &str, a: &Mat<f64>, rows: usize, cols: usize) -> Result<(), 
 fn check_finite(key: &str, a: &Mat<f64>) -> Result<(), InputError> {
     for i in 0..a.nrows() {
         for j in 0..a.ncols() {
-            let v = a[(i, j)];
-            if !v.is_finite() {
-                return Err(InputError::at(
-                    format!("{key}[{i}][{j}]"),
-                    format!("must be a finite number, got {v}"),
-                ));
-            }
+            check_magnitude(&format!("{key}[{i}][{j}]"), a[(i, j)])?;
         }
     }
     Ok(())

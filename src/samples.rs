@@ -66,6 +66,11 @@ pub fn read(
     checkpoints: &[usize],
 ) -> Result<Samples, InputError> {
     let shown = path.display().to_string();
+    crate::files::check_regular(
+        path,
+        crate::files::MAX_TEXT_BYTES.max(crate::files::MAX_LOG_BYTES),
+    )
+    .map_err(|e| InputError::at("", format!("the samples file {e}")).in_file(&shown))?;
     let mut head = [0u8; 8];
     let is_mcap = std::fs::File::open(path)
         .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head))
@@ -105,7 +110,7 @@ pub fn read(
     } else {
         let mut digits = 0;
         Evidence::from_trajectories(n, checkpoints, SAMPLE_CAP, &mut |visit| {
-            read_csv(path, scenario, &mut digits, visit)
+            read_csv(path, scenario, checkpoints, &mut digits, visit)
         })
         .map(|evidence| Samples {
             evidence,
@@ -118,6 +123,7 @@ pub fn read(
 fn read_csv(
     path: &Path,
     scenario: &Scenario,
+    checkpoints: &[usize],
     digits: &mut usize,
     visit: &mut dyn FnMut(u64, usize, &[f64]),
 ) -> Result<(), InputError> {
@@ -134,6 +140,25 @@ fn read_csv(
             ));
         }
     };
+    // A spreadsheet's "CSV UTF-8" export starts with a byte-order mark.
+    let header = header
+        .strip_prefix('\u{feff}')
+        .unwrap_or(&header)
+        .to_string();
+    if header.trim_end_matches('\r').contains('\r') {
+        return Err(InputError::at(
+            "line 1",
+            "the file uses CR-only line endings (classic Mac OS): save it with LF or CRLF line \
+             endings",
+        ));
+    }
+    if !header.contains(',') && header.contains(';') {
+        return Err(InputError::at(
+            "line 1",
+            "the fields are separated by `;` (a spreadsheet's export for a locale with decimal \
+             commas): truthsim reads comma-separated values with `.` as the decimal point",
+        ));
+    }
     let cols: Vec<String> = header.split(',').map(|c| c.trim().to_string()).collect();
     let find = |name: &str| cols.iter().position(|c| c == name);
     let run_col =
@@ -162,8 +187,10 @@ fn read_csv(
             ));
         }
     }
+    let t_col = find("t");
     let steps = scenario.grid.steps();
     let mut x = vec![0.0; names.len()];
+    let mut seen = Seen::new(used_steps(checkpoints), steps);
     for (i, line) in lines.enumerate() {
         let lineno = i + 2;
         let line = line
@@ -173,9 +200,18 @@ fn read_csv(
         }
         let fields: Vec<&str> = line.split(',').map(str::trim).collect();
         if fields.len() != cols.len() {
+            let hint = if line.contains(';') {
+                " (it contains `;`: values are separated by `,`, with `.` as the decimal point)"
+            } else {
+                ""
+            };
             return Err(InputError::at(
                 format!("line {lineno}"),
-                format!("has {} fields, the header has {}", fields.len(), cols.len()),
+                format!(
+                    "has {} fields, the header has {}{hint}",
+                    fields.len(),
+                    cols.len()
+                ),
             ));
         }
         let run: u64 = fields[run_col].parse().map_err(|_| {
@@ -194,6 +230,35 @@ fn read_csv(
             return Err(InputError::at(
                 format!("line {lineno}.step"),
                 format!("step {step} is beyond the scenario's last step {steps}"),
+            ));
+        }
+        if let Some(tc) = t_col {
+            let t: f64 = fields[tc].parse().map_err(|_| {
+                InputError::at(
+                    format!("line {lineno}.t"),
+                    format!("not a number: {:?}", fields[tc]),
+                )
+            })?;
+            let want = scenario.grid.time(step);
+            if !t.is_finite() || (t - want).abs() > 0.5 * scenario.grid.dt_s() {
+                return Err(InputError::at(
+                    format!("line {lineno}.t"),
+                    format!(
+                        "t = {} is not the time of step {step} (step · dt = {})",
+                        fields[tc],
+                        crate::log::metadata::f64_text(want)
+                    ),
+                ));
+            }
+        }
+        if let Some(first) = seen.insert(run, step, lineno) {
+            let first = match first {
+                Some(l) => l,
+                None => first_line_of(path, run_col, step_col, run, step).unwrap_or(0),
+            };
+            return Err(InputError::at(
+                format!("line {lineno}"),
+                format!("repeats run {run}, step {step} of line {first}: each (run, step) once"),
             ));
         }
         for (j, &c) in state_cols.iter().enumerate() {
@@ -215,6 +280,94 @@ fn read_csv(
         visit(run, step, &x);
     }
     Ok(())
+}
+
+/// The steps where a sample's value is used (the checkpoints and the step after each): a
+/// repeat there is found exactly, with both lines.
+fn used_steps(checkpoints: &[usize]) -> Vec<usize> {
+    let mut v: Vec<usize> = checkpoints.iter().flat_map(|&k| [k, k + 1]).collect();
+    v.sort_unstable();
+    v.dedup();
+    v
+}
+
+/// Memory the (run, step) repeat check may take for the steps outside [`used_steps`].
+const SEEN_BITS_BYTES: usize = 64 << 20;
+
+/// The (run, step) pairs read so far: with their line at the used steps, as bits elsewhere
+/// (within [`SEEN_BITS_BYTES`]; beyond it, repeats at unused steps — which change nothing — are
+/// not looked for).
+struct Seen {
+    used: Vec<usize>,
+    lines: std::collections::HashMap<(u64, usize), usize>,
+    bits: std::collections::HashMap<u64, Vec<u64>>,
+    words: usize,
+    bytes: usize,
+}
+
+impl Seen {
+    fn new(used: Vec<usize>, steps: usize) -> Self {
+        Seen {
+            used,
+            lines: Default::default(),
+            bits: Default::default(),
+            words: (steps + 1).div_ceil(64),
+            bytes: 0,
+        }
+    }
+
+    /// Records (run, step) at `line`; `Some(first)` when it was there already (`first` = its
+    /// line when known).
+    fn insert(&mut self, run: u64, step: usize, line: usize) -> Option<Option<usize>> {
+        if self.used.binary_search(&step).is_ok() {
+            return match self.lines.insert((run, step), line) {
+                Some(first) => {
+                    self.lines.insert((run, step), first);
+                    Some(Some(first))
+                }
+                None => None,
+            };
+        }
+        let words = self.words;
+        let bits = match self.bits.get_mut(&run) {
+            Some(b) => b,
+            None => {
+                if self.bytes + 8 * words > SEEN_BITS_BYTES {
+                    return None;
+                }
+                self.bytes += 8 * words;
+                self.bits.entry(run).or_insert_with(|| vec![0; words])
+            }
+        };
+        let (w, b) = (step / 64, 1u64 << (step % 64));
+        if bits[w] & b != 0 {
+            return Some(None);
+        }
+        bits[w] |= b;
+        None
+    }
+}
+
+/// The first line of the CSV at `path` holding (run, step) (a second pass, only to name it in
+/// an error).
+fn first_line_of(
+    path: &Path,
+    run_col: usize,
+    step_col: usize,
+    run: u64,
+    step: usize,
+) -> Option<usize> {
+    let file = std::fs::File::open(path).ok()?;
+    for (i, line) in std::io::BufReader::new(file).lines().enumerate().skip(1) {
+        let line = line.ok()?;
+        let f: Vec<&str> = line.split(',').map(str::trim).collect();
+        if f.get(run_col).and_then(|r| r.parse::<u64>().ok()) == Some(run)
+            && f.get(step_col).and_then(|k| k.parse::<usize>().ok()) == Some(step)
+        {
+            return Some(i + 1);
+        }
+    }
+    None
 }
 
 #[cfg(test)]

@@ -12,6 +12,11 @@ use std::time::Instant;
 
 static CLOCK: OnceLock<Option<Instant>> = OnceLock::new();
 
+/// `TRUTHSIM_TEST_PAUSE_AT=<label>`: the mark of that label sleeps 60 s without looking at any
+/// stop flag — a phase that runs long, for the tests that Ctrl-C ends every phase
+/// (`tests/hostile.rs`). Read by [`start`]; unset in normal use.
+static PAUSE_AT: OnceLock<Option<String>> = OnceLock::new();
+
 /// Starts the clock when `TRUTHSIM_TIMING` is set (and not `0`); call once, first thing.
 pub fn start() {
     CLOCK.get_or_init(|| {
@@ -19,10 +24,17 @@ pub fn start() {
             .filter(|v| v != "0")
             .map(|_| Instant::now())
     });
+    PAUSE_AT.get_or_init(|| std::env::var("TRUTHSIM_TEST_PAUSE_AT").ok());
 }
 
 /// Prints one line for the point `label` was reached, when timing is on.
 pub fn mark(label: &str) {
+    if let Some(Some(at)) = PAUSE_AT.get()
+        && at == label
+    {
+        eprintln!("timing: pausing at {label:?} (TRUTHSIM_TEST_PAUSE_AT)");
+        std::thread::sleep(std::time::Duration::from_secs(60));
+    }
     let Some(Some(t0)) = CLOCK.get() else {
         return;
     };

@@ -473,7 +473,10 @@ fn bad_flags_and_bad_logs_are_exit_2_with_a_clear_message() {
             vec!["empty.mcap", "not an MCAP file"],
         ),
         (vec!["check", &trunc], vec!["trunc.mcap", "truncated"]),
-        (vec!["check", &missing], vec!["missing.mcap", "cannot read"]),
+        (
+            vec!["check", &missing],
+            vec!["missing.mcap", "cannot be read"],
+        ),
         (vec!["check", &folder], vec!["folder.mcap"]),
         (
             vec![

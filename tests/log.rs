@@ -563,7 +563,7 @@ fn round_trip_through_runlog() {
         "scenario      three_blocks",
         "seed          20240917",
         "x_rw [m], x_gm [m/s], b [deg/s]",
-        "accepted: 0 of 15 tests rejected",
+        "accepted (as stored in the log; `truthsim check` re-runs the tests): 0 of 15 tests rejected",
         "/ensemble/moments",
         "truthsim.Moments",
         "201 messages",
@@ -851,7 +851,7 @@ fn truncated_damaged_and_foreign_files_are_input_errors() {
     std::fs::write(&text, "just some text\n").unwrap();
     assert!(open_err(&text).contains("not an MCAP file"));
     // A missing file.
-    assert!(open_err(&dir.join("missing.mcap")).contains("cannot read the log"));
+    assert!(open_err(&dir.join("missing.mcap")).contains("the log cannot be read"));
     // A valid MCAP file that some other program wrote.
     let foreign = dir.join("foreign.mcap");
     {

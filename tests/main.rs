@@ -5,6 +5,7 @@ mod calibration;
 mod cli;
 mod discretization;
 mod engine;
+mod hostile;
 mod ins;
 mod log;
 mod must_fail;

@@ -261,6 +261,8 @@ impl Evaluation<'_> {
             alpha,
             verdict: if rejected {
                 Verdict::Rejected
+            } else if fam.tests.is_empty() {
+                Verdict::Untested
             } else {
                 Verdict::Accepted
             },

@@ -25,14 +25,19 @@ pub enum Verdict {
     Accepted,
     /// A structural check failed or Holm rejects a test.
     Rejected,
+    /// No structural check failed, but no test could be run (every one was skipped, e.g. a
+    /// state whose mean is so far from zero that its variance is lost in rounding): nothing was
+    /// shown either way. Not accepted (exit 1).
+    Untested,
 }
 
 impl Verdict {
-    /// `"accepted"` or `"rejected"` (the JSON form).
+    /// `"accepted"`, `"rejected"` or `"untested"` (the JSON form).
     pub fn as_str(&self) -> &'static str {
         match self {
             Verdict::Accepted => "accepted",
             Verdict::Rejected => "rejected",
+            Verdict::Untested => "untested",
         }
     }
 }

@@ -115,6 +115,10 @@ impl Execution {
     }
 }
 
+/// What [`EnsembleSettings::recorded_epochs`] returns: the recorded epochs, the recorded
+/// measurement epochs, the sorted checkpoints.
+pub type RecordedEpochs = (Vec<usize>, Vec<usize>, Vec<usize>);
+
 /// Settings of one ensemble run by [`run_ensemble`] or [`run_streamed`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct EnsembleSettings {
@@ -261,11 +265,7 @@ impl EnsembleSettings {
     ///
     /// # Errors
     /// As [`run_streamed`]'s validation of the settings.
-    pub fn recorded_epochs(
-        &self,
-        steps: usize,
-        has_h: bool,
-    ) -> Result<(Vec<usize>, Vec<usize>, Vec<usize>), InputError> {
+    pub fn recorded_epochs(&self, steps: usize, has_h: bool) -> Result<RecordedEpochs, InputError> {
         let checkpoints = self.validate(steps)?;
         let rec = self.recording(steps, checkpoints, has_h);
         Ok((

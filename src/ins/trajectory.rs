@@ -386,11 +386,10 @@ impl Trajectory {
     /// Reads a trajectory CSV file (see [`Trajectory::parse_csv`]).
     pub fn read_csv(path: &Path) -> Result<Self, Error> {
         let name = path.display().to_string();
-        let bytes = std::fs::read(path).map_err(|e| {
-            Error::Input(
-                InputError::at("", format!("cannot read the trajectory: {e}")).in_file(&name),
-            )
-        })?;
+        let bytes =
+            crate::files::read_regular(path, crate::files::MAX_TEXT_BYTES).map_err(|e| {
+                Error::Input(InputError::at("", format!("the trajectory {e}")).in_file(&name))
+            })?;
         let text = std::str::from_utf8(&bytes).map_err(|_| {
             Error::Input(InputError::at("", "the trajectory is not UTF-8 text").in_file(&name))
         })?;

@@ -94,6 +94,10 @@ pub struct RunLog {
     pub steps_completed: Option<u64>,
     /// `None` when the run wrote no acceptance results (e.g. interrupted before the tests).
     pub acceptance_summary: Option<AcceptanceSummary>,
+    /// The CRCs the file lacks (zero: "not computed" in MCAP): empty for every log truthsim
+    /// writes, so anything here means the bytes were changed and cannot be verified
+    /// (`check` refuses such a log unless told otherwise).
+    pub missing_crcs: Vec<String>,
     /// `/analytic/moments`: μ_k, P_k at the recorded epochs, ascending step, `runs` = 0.
     pub analytic: Vec<Moments>,
     /// `/ensemble/moments`: sample mean and unbiased sample covariance at the recorded epochs,
@@ -651,6 +655,47 @@ impl LogHeader {
     }
 }
 
+/// The CRCs of `bytes` that are zero — MCAP's "not computed", which the reader cannot check:
+/// the summary's (footer), the data section's (data end record) and each chunk's. A truthsim
+/// log has all of them.
+pub(crate) fn missing_crcs(bytes: &[u8], summary: &mcap::Summary) -> Vec<String> {
+    let word = |at: usize| -> Option<u32> {
+        bytes
+            .get(at..at + 4)
+            .map(|b| u32::from_le_bytes(b.try_into().expect("4 bytes")))
+    };
+    let mut missing = Vec::new();
+    // Footer: opcode, length, summary_start, summary_offset_start, summary_crc; then the magic.
+    let end = bytes.len().saturating_sub(mcap::MAGIC.len());
+    if word(end.saturating_sub(4)) == Some(0) {
+        missing.push("the summary section's CRC".to_string());
+    }
+    let summary_start = bytes
+        .get(end.saturating_sub(20)..end.saturating_sub(12))
+        .map_or(0, |b| u64::from_le_bytes(b.try_into().expect("8 bytes")))
+        as usize;
+    // Data end: opcode 0x0F, length 4, data_section_crc, just before the summary.
+    if summary_start >= 13
+        && bytes.get(summary_start - 13) == Some(&0x0F)
+        && word(summary_start - 4) == Some(0)
+    {
+        missing.push("the data section's CRC".to_string());
+    }
+    // Chunk: opcode, length, start time, end time, uncompressed size, uncompressed CRC, ….
+    let chunks = summary
+        .chunk_indexes
+        .iter()
+        .filter(|c| word(c.chunk_start_offset as usize + 33) == Some(0))
+        .count();
+    if chunks > 0 {
+        missing.push(format!(
+            "{chunks} of {} chunks' CRCs",
+            summary.chunk_indexes.len()
+        ));
+    }
+    missing
+}
+
 /// Calls `each(channel, header, payload)` for every message of the log in `bytes`, in file
 /// order, checking chunk and section CRCs (errors without the file name).
 pub(crate) fn for_each_message(
@@ -666,8 +711,8 @@ impl RunLog {
     pub fn open(path: impl AsRef<Path>) -> Result<RunLog, InputError> {
         let path = path.as_ref();
         let shown = path.display().to_string();
-        let bytes = std::fs::read(path)
-            .map_err(|e| InputError::at("", format!("cannot read the log: {e}")).in_file(&shown))?;
+        let bytes = crate::files::read_regular(path, crate::files::MAX_LOG_BYTES)
+            .map_err(|e| InputError::at("", format!("the log {e}")).in_file(&shown))?;
         Self::from_bytes(&bytes, &shown)
     }
 
@@ -733,8 +778,10 @@ impl RunLog {
             })
             .collect::<Result<Vec<_>, InputError>>()?;
 
+        let missing_crcs = missing_crcs(bytes, &summary);
         Ok(RunLog {
             path: name.to_string(),
+            missing_crcs,
             status,
             runs_completed,
             steps_completed,
@@ -854,11 +901,22 @@ impl RunLog {
         for (k, v) in &c.extra {
             let _ = writeln!(s, "  {k:<13} {v}");
         }
+        if self.missing_crcs.is_empty() {
+            let _ = writeln!(s, "  integrity     every CRC present and verified");
+        } else {
+            let _ = writeln!(
+                s,
+                "  integrity     WARNING: no CRC for {} — a truthsim log has them all: this \
+                 file was changed after it was written and its contents cannot be verified",
+                self.missing_crcs.join(", ")
+            );
+        }
         match &self.acceptance_summary {
             Some(a) => {
                 let _ = writeln!(
                     s,
-                    "  acceptance    {}: {} of {} tests rejected at family-wise alpha = {}",
+                    "  acceptance    {} (as stored in the log; `truthsim check` re-runs the \
+                     tests): {} of {} tests rejected at family-wise alpha = {}",
                     a.verdict,
                     a.rejected,
                     a.tests,

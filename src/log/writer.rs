@@ -245,6 +245,28 @@ pub struct LogWriter {
 
 static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
 
+/// The temporary files of the logs being written, so a process that must end at once (a second
+/// Ctrl-C, a phase that does not stop in time) removes them first ([`exit_removing_unfinished`]).
+/// A log's rename to its final path happens under this lock.
+static UNFINISHED: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
+
+fn unfinished() -> std::sync::MutexGuard<'static, Vec<PathBuf>> {
+    UNFINISHED
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// Removes the temporary file of every log not finished yet and ends the process with `code`:
+/// what is left is the logs already finished, never a half-written one. (Holds the lock until
+/// the end, so no log is renamed meanwhile.)
+pub fn exit_removing_unfinished(code: i32) -> ! {
+    let temps = unfinished();
+    for p in temps.iter() {
+        let _ = fs::remove_file(p);
+    }
+    std::process::exit(code)
+}
+
 fn mcap_error(context: String, e: mcap::McapError) -> Error {
     match e {
         mcap::McapError::Io(io) => Error::io(context, io),
@@ -405,7 +427,10 @@ impl LogWriter {
         };
         let k = TEMP_COUNTER.fetch_add(1, Ordering::Relaxed);
         let temp_path = dir.join(format!(".{name}.tmp-{}-{k}", std::process::id()));
+        // Registered before it exists, so a process ended at once never leaves it behind.
+        unfinished().push(temp_path.clone());
         let file = File::create(&temp_path).map_err(|e| {
+            unfinished().retain(|p| p != &temp_path);
             Error::io(
                 format!(
                     "creating the temporary log {} for {shown}",
@@ -1079,6 +1104,7 @@ impl LogWriter {
         file.sync_all()
             .map_err(|e| Error::io(format!("syncing {temp}"), e))?;
         drop(file);
+        let mut live = unfinished();
         fs::rename(&self.temp_path, &self.final_path).map_err(|e| {
             Error::io(
                 format!("renaming {temp} to {}", self.final_path.display()),
@@ -1086,6 +1112,8 @@ impl LogWriter {
             )
         })?;
         self.renamed = true;
+        live.retain(|p| p != &self.temp_path);
+        drop(live);
         // Make the rename itself durable. Best effort: some file systems refuse to sync a
         // directory, and the file is complete either way.
         #[cfg(unix)]
@@ -1114,5 +1142,6 @@ impl Drop for LogWriter {
             drop(mcap.into_inner());
         }
         let _ = fs::remove_file(&self.temp_path);
+        unfinished().retain(|p| p != &self.temp_path);
     }
 }

@@ -59,3 +59,35 @@ pub fn check_kept_memory(s: &Scenario, from_flag: bool) -> Result<(), Error> {
     }
     .into())
 }
+
+/// Most acceptance checkpoints (`acceptance.checkpoints`, with the joint and normality epochs).
+pub const MAX_CHECKPOINTS: usize = 1000;
+
+/// Largest stacked state over the checkpoints, C·n: every reduction block carries its runs'
+/// states at every checkpoint and their (C·n)² scatter, and the joint tests factor (C·n)×(C·n)
+/// matrices.
+pub const MAX_STACK_DIM: usize = 2000;
+
+/// Refuses a design whose checkpoints would take gigabytes (the joint stack grows with the
+/// square of C·n): at most [`MAX_CHECKPOINTS`] checkpoints and C·n ≤ [`MAX_STACK_DIM`].
+pub fn check_design(s: &Scenario, checkpoints: &[usize]) -> Result<(), Error> {
+    let c = checkpoints.len();
+    let n = s.model.n();
+    let d = c.saturating_mul(n);
+    let reason = if c > MAX_CHECKPOINTS {
+        format!("{c} checkpoints is more than the supported {MAX_CHECKPOINTS}")
+    } else if d > MAX_STACK_DIM {
+        let bytes = (d as f64).powi(2) * 8.0;
+        format!(
+            "{c} checkpoints × {n} states stack into a {d}-dimensional state, whose covariance \
+             alone takes {:.0} MB (a copy per reduction block in flight, and O(d³) joint tests); \
+             at most {MAX_STACK_DIM} (C · n): use fewer checkpoints",
+            bytes / 1e6
+        )
+    } else {
+        return Ok(());
+    };
+    Err(InputError::at("acceptance.checkpoints", reason)
+        .in_file(&s.source.origin)
+        .into())
+}

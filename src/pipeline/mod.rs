@@ -29,7 +29,10 @@ mod streamed;
 pub use design::Design;
 pub use evidence::{Evidence, RowSource};
 pub use inputs::row_major;
-pub use limits::{MAX_KEPT_BYTES, MAX_KEPT_RUNS, check_kept_memory, check_kept_runs};
+pub use limits::{
+    MAX_CHECKPOINTS, MAX_KEPT_BYTES, MAX_KEPT_RUNS, MAX_STACK_DIM, check_design, check_kept_memory,
+    check_kept_runs,
+};
 pub use logged::LoggedRun;
 pub use overrides::{Overrides, check_alpha, execution};
 pub use prepared::{Prepared, ensemble_settings, recorded_steps};

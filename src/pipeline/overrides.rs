@@ -43,6 +43,13 @@ impl Overrides {
             s.ensemble.keep_runs = keep;
         }
         if s.ensemble.keep_runs as u64 > s.ensemble.runs {
+            // Said when the flag asked for it; a smaller --runs just keeps what there is.
+            if self.keep_runs.is_some() {
+                s.notes.push(format!(
+                    "--keep-runs {} is more than the {} runs: every run is kept",
+                    s.ensemble.keep_runs, s.ensemble.runs
+                ));
+            }
             s.ensemble.keep_runs = s.ensemble.runs as usize;
         }
         if let Some(alpha) = self.alpha {

@@ -61,6 +61,7 @@ impl Prepared {
     /// # Errors
     /// A numerical failure of an LTI model's step (a model that leaves double range).
     pub fn new(scenario: Scenario) -> Result<Prepared, Error> {
+        super::limits::check_design(&scenario, &super::Design::of(&scenario).checkpoints)?;
         let report =
             Discretizer::new(&scenario.model, &scenario.grid, QdMethod::Exact)?.report(None);
         let sim_report = match &scenario.mutation {

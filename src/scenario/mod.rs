@@ -244,6 +244,17 @@ impl Scenario {
         if path.is_file() {
             return Scenario::from_file(path);
         }
+        if path.exists() && builtin_text(arg).is_none() {
+            // A directory, a device, a FIFO: say what it is instead of "no such file".
+            let reason = crate::files::check_regular(path, crate::files::MAX_TEXT_BYTES)
+                .err()
+                .unwrap_or_else(|| "cannot be read".into());
+            return Err(InputError {
+                file: arg.to_string(),
+                key: String::new(),
+                reason: format!("the scenario file {reason}"),
+            });
+        }
         if let Some(text) = builtin_text(arg) {
             return Scenario::from_str(text, &format!("builtin:{arg}"), &builtin_file);
         }
@@ -266,19 +277,25 @@ impl Scenario {
     /// Reads a scenario file; referenced files are resolved relative to its folder.
     pub fn from_file(path: &Path) -> Result<Scenario, InputError> {
         let origin = path.display().to_string();
-        let bytes = std::fs::read(path).map_err(|e| InputError {
-            file: origin.clone(),
-            key: String::new(),
-            reason: format!("cannot read the scenario file: {e}"),
-        })?;
+        let bytes =
+            crate::files::read_regular(path, crate::files::MAX_TEXT_BYTES).map_err(|e| {
+                InputError {
+                    file: origin.clone(),
+                    key: String::new(),
+                    reason: format!("the scenario file {e}"),
+                }
+            })?;
         let text = String::from_utf8(bytes).map_err(|_| InputError {
             file: origin.clone(),
             key: String::new(),
             reason: "the scenario file is not UTF-8 text".into(),
         })?;
         let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        // Only files inside the scenario's folder, only regular files, bounded in size.
         let resolve = |name: &str| -> Result<Vec<u8>, String> {
-            std::fs::read(base.join(name)).map_err(|e| format!("cannot read {name:?}: {e}"))
+            let p = crate::files::inside(&base, name)?;
+            crate::files::read_regular(&p, crate::files::MAX_TEXT_BYTES)
+                .map_err(|e| format!("{name:?} {e}"))
         };
         Scenario::from_str(&text, &origin, &resolve)
     }

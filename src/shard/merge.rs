@@ -77,7 +77,8 @@ fn refuse(file: &str, key: &str, reason: impl Into<String>) -> Error {
 }
 
 fn read_bytes(path: &Path, shown: &str) -> Result<Vec<u8>, Error> {
-    std::fs::read(path).map_err(|e| refuse(shown, "", format!("cannot read the shard log: {e}")))
+    crate::files::read_regular(path, crate::files::MAX_LOG_BYTES)
+        .map_err(|e| refuse(shown, "", format!("the shard log {e}")))
 }
 
 /// The header of the shard log at `path`.
@@ -231,7 +232,7 @@ fn run_scenario(r: &ShardFile) -> Result<Scenario, Error> {
     let overrides = Overrides {
         runs: Some(c.runs),
         seed: Some(c.seed),
-        duration_s: (base.grid.steps() as u64 != c.steps).then(|| c.steps as f64 * c.dt_s),
+        duration_s: (base.grid.steps() as u64 != c.steps).then_some(c.steps as f64 * c.dt_s),
         keep_runs: Some(c.keep_runs as usize),
         alpha,
     };
@@ -612,6 +613,18 @@ fn place(
 fn fold_shard(f: &ShardFile, st: &mut FoldState<'_>) -> Result<(), Error> {
     let bytes = read_bytes(&f.path, &f.shown)?;
     let (summary, _) = LogHeader::parse(&bytes).map_err(|e| e.in_file(&f.shown))?;
+    let missing = crate::log::reader::missing_crcs(&bytes, &summary);
+    if !missing.is_empty() {
+        return Err(refuse(
+            &f.shown,
+            "",
+            format!(
+                "has no CRC for {}: a shard log written by truthsim has them all; this one was \
+                 changed and cannot be merged exactly",
+                missing.join(", ")
+            ),
+        ));
+    }
     let dt_ns = f.header.config.dt_ns.max(1);
     let mut next_totals = f.plan.blocks.start;
     let mut io: Result<(), Error> = Ok(());

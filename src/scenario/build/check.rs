@@ -30,13 +30,9 @@ pub(super) fn err(key: impl Into<String>, reason: impl Into<String>) -> InputErr
     InputError::at(key, reason)
 }
 
-/// `v` when it is finite.
+/// `v` when it is finite and at most [`crate::model::MAX_MAGNITUDE`] in magnitude.
 pub(super) fn finite(key: &str, v: f64) -> Result<f64, InputError> {
-    if v.is_finite() {
-        Ok(v)
-    } else {
-        Err(err(key, format!("must be a finite number, got {v}")))
-    }
+    crate::model::check_magnitude(key, v).map(|()| v)
 }
 
 /// `v` when it is finite and > 0.

@@ -90,7 +90,12 @@ impl<'a> Ctx<'a> {
     /// Parses an optional unit string at `key` (absent or blank: no unit).
     pub(super) fn unit(&self, key: &str, text: Option<&str>) -> Result<Option<Unit>, InputError> {
         match text.map(str::trim) {
-            None | Some("") => Ok(None),
+            None => Ok(None),
+            Some("") => Err(err(
+                key,
+                "is empty: leave the key out for no unit, or write \"1\" for a dimensionless \
+                 quantity",
+            )),
             Some(t) => Unit::parse(t, self.g)
                 .map(Some)
                 .map_err(|e| err(key, format!("bad unit: {e}"))),

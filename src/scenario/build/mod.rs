@@ -72,8 +72,11 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
     let record_every = time::record_every(&raw.time)?;
     profiles::named(&mut cx, raw.profiles.as_ref())?;
     let (model, measurement_every) = linear_model(&mut cx, &raw)?;
-    let ensemble = settings::ensemble(&raw.ensemble)?;
+    let ensemble = settings::ensemble(&raw.ensemble, &mut cx.notes)?;
     let acceptance = settings::acceptance(raw.acceptance.as_ref(), grid.steps())?;
+    if let Some(c) = &acceptance.checkpoints {
+        settings::check_checkpoint_count(c.len(), model.n())?;
+    }
     let mutation = raw.mutation.as_ref().map(settings::mutation).transpose()?;
     Ok(Built {
         name,

@@ -8,7 +8,7 @@
 
 use std::collections::BTreeMap;
 
-use super::check::{err, finite, nonneg, one_of, only_keys, positive};
+use super::check::{err, finite, one_of, only_keys, positive};
 use super::context::Ctx;
 use crate::error::InputError;
 use crate::model::Profile;
@@ -296,7 +296,8 @@ fn sinusoid(key: &str, t: &RawProfile) -> Result<Profile, InputError> {
     })
 }
 
-/// A sinusoid's frequency (Hz), from exactly one of `frequency_hz` (>= 0) and `period_s` (> 0).
+/// A sinusoid's frequency (Hz), from exactly one of `frequency_hz` (> 0) and `period_s` (> 0);
+/// a constant is `kind = "constant"`.
 fn sinusoid_frequency(key: &str, t: &RawProfile) -> Result<f64, InputError> {
     match one_of(
         key,
@@ -305,7 +306,7 @@ fn sinusoid_frequency(key: &str, t: &RawProfile) -> Result<f64, InputError> {
             ("period_s", t.period_s.is_some()),
         ],
     )? {
-        Some(0) => nonneg(
+        Some(0) => positive(
             &format!("{key}.frequency_hz"),
             t.frequency_hz.unwrap_or(0.0),
         ),

@@ -12,20 +12,25 @@ use crate::error::InputError;
 use crate::scenario::raw::{RawAcceptance, RawEnsemble, RawMutation};
 use crate::scenario::{AcceptanceSpec, EnsembleSpec, Mutation, NoiseDistribution};
 
-/// `[ensemble]`: at least two runs, at most `runs` kept.
-pub(super) fn ensemble(e: &RawEnsemble) -> Result<EnsembleSpec, InputError> {
+/// `[ensemble]`: at least two runs; `keep_runs` above `runs` keeps every run (a note says so,
+/// as for `--keep-runs`).
+pub(super) fn ensemble(
+    e: &RawEnsemble,
+    notes: &mut Vec<String>,
+) -> Result<EnsembleSpec, InputError> {
     if e.runs < 2 {
         return Err(err(
             "ensemble.runs",
             format!("must be >= 2 (a covariance needs two runs), got {}", e.runs),
         ));
     }
-    let keep_runs = e.keep_runs.unwrap_or(0);
+    let mut keep_runs = e.keep_runs.unwrap_or(0);
     if keep_runs as u64 > e.runs {
-        return Err(err(
-            "ensemble.keep_runs",
-            format!("must be <= runs ({}), got {keep_runs}", e.runs),
+        notes.push(format!(
+            "ensemble.keep_runs = {keep_runs} is more than the {} runs: every run is kept",
+            e.runs
         ));
+        keep_runs = e.runs as usize;
     }
     Ok(EnsembleSpec {
         runs: e.runs,
@@ -74,6 +79,31 @@ pub(super) fn acceptance(
         joint,
         normality,
     })
+}
+
+/// Refuses more checkpoints than `docs/scenario-format.md` admits (the bounds of
+/// [`crate::pipeline::check_design`]): the joint stack over them grows with the square of C·n.
+pub(super) fn check_checkpoint_count(c: usize, n: usize) -> Result<(), InputError> {
+    use crate::pipeline::{MAX_CHECKPOINTS, MAX_STACK_DIM};
+    if c > MAX_CHECKPOINTS {
+        return Err(err(
+            "acceptance.checkpoints",
+            format!("{c} checkpoints is more than the supported {MAX_CHECKPOINTS}"),
+        ));
+    }
+    let d = c * n;
+    if d > MAX_STACK_DIM {
+        return Err(err(
+            "acceptance.checkpoints",
+            format!(
+                "{c} checkpoints × {n} states stack into a {d}-dimensional state whose \
+                 covariance alone takes {:.0} MB; at most {MAX_STACK_DIM} (C · n): use fewer \
+                 checkpoints",
+                (d as f64).powi(2) * 8.0 / 1e6
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// The epochs of one test (`joint`, `normality`), if given: [`epochs`], each one of the
