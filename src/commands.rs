@@ -1,7 +1,7 @@
 //! The commands of the binary: each turns parsed flags into library calls and returns the exit
 //! code of a completed command (0 or 1); errors carry their own code (2, 3, 130).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use serde_json::{Value, json};
@@ -10,7 +10,7 @@ use truthsim::acceptance;
 use truthsim::discrete::QdMethod;
 use truthsim::engine::{Flow, Observer};
 use truthsim::error::{Error, InputError, NumericalError};
-use truthsim::log::{LogWriter, RunLog, Status};
+use truthsim::log::{RunLog, Status};
 use truthsim::pipeline::{self, AnalyticWalk, Design, Evidence, Overrides, Prepared};
 use truthsim::propagate::AnalyticPlan;
 use truthsim::scenario::{self, Scenario};
@@ -375,12 +375,7 @@ pub fn run(args: RunArgs) -> Outcome {
         )),
         None => default_out(s),
     });
-    let config = prepared.run_config(&design.checkpoints, &design.joint);
-    let mut log = LogWriter::create(&out, &config)?;
-    log.attach("scenario.toml", s.source.text.as_bytes())?;
-    for (name, bytes) in &s.source.attachments {
-        log.attach(name, bytes)?;
-    }
+    let mut log = pipeline::create_log(&prepared, &design, &out)?;
 
     timing::mark("log created");
     let total = prepared
@@ -394,15 +389,8 @@ pub fn run(args: RunArgs) -> Outcome {
     let (result, report) = (run.ensemble, run.report);
 
     if result.interrupted {
-        // Never clobber an existing log with a partial one: write beside it.
-        let target = if out.exists() {
-            interrupted_path(&out)
-        } else {
-            out.clone()
-        };
-        log.retarget(&target);
-        log.set_steps_completed(result.steps_completed as u64);
-        log.finish(Status::Interrupted, result.runs_completed)?;
+        // Never clobber an existing log with a partial one: finish_log writes beside it.
+        let target = pipeline::finish_log(log, &out, &result)?;
         let steps = if result.steps_completed < s.grid.steps() {
             format!(
                 " over steps 0..={} of {}",
@@ -423,7 +411,7 @@ pub fn run(args: RunArgs) -> Outcome {
     }
 
     let report = report.expect("a complete ensemble has its acceptance report");
-    log.finish(Status::Complete, result.runs_completed)?;
+    pipeline::finish_log(log, &out, &result)?;
     timing::mark("log finished");
     if !args.quiet {
         let shard = prepared.shard().map_or(String::new(), |sh| {
@@ -452,14 +440,6 @@ pub fn run(args: RunArgs) -> Outcome {
 
 /// Significant digits text samples need for the one-step innovation tests.
 const MIN_INNOVATION_DIGITS: usize = 15;
-
-fn interrupted_path(out: &Path) -> PathBuf {
-    let stem = out
-        .file_stem()
-        .and_then(|s| s.to_str())
-        .unwrap_or("truthsim");
-    out.with_file_name(format!("{stem}.interrupted.mcap"))
-}
 
 /// `--replay-run I`: run I alone, printed as CSV `run,step,t,<states>[,<measurements>]`.
 fn replay(p: &Prepared, run: u64) -> Outcome {

@@ -7,12 +7,17 @@
 //! Errors name the file, the line or topic, and the column. Text input also reports how many
 //! significant digits its values carry ([`Samples::digits`]): the structural checks and the
 //! one-step innovation tests depend on it.
+//!
+//! The same evidence also comes from memory ([`from_array`], an array of runs × steps × states:
+//! the Python package's `check_samples`), and [`evaluate`] runs `check`'s tests on it with
+//! `check`'s configuration.
 
 use std::io::BufRead;
 use std::path::Path;
 
-use crate::error::InputError;
-use crate::pipeline::Evidence;
+use crate::acceptance::{AcceptanceConfig, AcceptanceReport, try_evaluate_with};
+use crate::error::{Error, InputError};
+use crate::pipeline::{Design, Evidence, Prepared};
 use crate::scenario::Scenario;
 
 /// Bound on the raw sample kept for the normality test (the engine's cap).
@@ -215,6 +220,107 @@ fn read_csv(
         visit(run, step, &x);
     }
     Ok(())
+}
+
+/// Significant digits text samples need for the one-step innovation tests (the innovations
+/// x_{k+1} − Φ_k x_k are differences of nearly equal numbers).
+pub const MIN_INNOVATION_DIGITS: usize = 15;
+
+/// Samples held in memory: `x` is `runs` runs × `steps.len()` epochs × n states in C order
+/// (`x[(r * steps.len() + j) * n + i]` is state i of run r at step `steps[j]`), the states in
+/// the scenario's order and units, as doubles (exact: [`Samples::digits`] is `None`). The same
+/// evidence `check --samples` builds from a file holding those rows, for `checkpoints` (steps of
+/// `scenario`'s grid) — every one of them must be among `steps`.
+///
+/// # Errors
+/// An [`InputError`] at `x` (its length, a value that is not finite, named `x[r, j, i]`) or at
+/// `steps` (a step beyond the grid, a repeated step, a missing checkpoint), or fewer than 2 runs.
+pub fn from_array(
+    scenario: &Scenario,
+    checkpoints: &[usize],
+    x: &[f64],
+    runs: usize,
+    steps: &[usize],
+) -> Result<Samples, InputError> {
+    let n = scenario.model.n();
+    let e = steps.len();
+    if runs.checked_mul(e).and_then(|v| v.checked_mul(n)) != Some(x.len()) {
+        return Err(InputError::at(
+            "x",
+            format!(
+                "has {} values, expected runs × steps × states = {runs} × {e} × {n}",
+                x.len()
+            ),
+        ));
+    }
+    let last = scenario.grid.steps();
+    let mut seen = std::collections::BTreeSet::new();
+    for (j, &k) in steps.iter().enumerate() {
+        if k > last {
+            return Err(InputError::at(
+                format!("steps[{j}]"),
+                format!("step {k} is beyond the scenario's last step {last}"),
+            ));
+        }
+        if !seen.insert(k) {
+            return Err(InputError::at(
+                format!("steps[{j}]"),
+                format!("step {k} appears twice"),
+            ));
+        }
+    }
+    if let Some(k) = checkpoints.iter().find(|k| !seen.contains(k)) {
+        return Err(InputError::at(
+            "steps",
+            format!(
+                "has no step {k}, a checkpoint of the scenario's acceptance design \
+                 (checkpoints {checkpoints:?})"
+            ),
+        ));
+    }
+    if let Some(at) = x.iter().position(|v| !v.is_finite()) {
+        let (r, j, i) = (at / (e * n), (at / n) % e, at % n);
+        return Err(InputError::at(
+            format!("x[{r}, {j}, {i}]"),
+            format!("must be finite, got {}", x[at]),
+        ));
+    }
+    let evidence = Evidence::from_trajectories(n, checkpoints, SAMPLE_CAP, &mut |visit| {
+        for (r, run) in x.chunks_exact((e * n).max(1)).enumerate() {
+            for (j, &k) in steps.iter().enumerate() {
+                visit(r as u64, k, &run[j * n..(j + 1) * n]);
+            }
+        }
+        Ok(())
+    })?;
+    Ok(Samples {
+        evidence,
+        digits: None,
+    })
+}
+
+/// The acceptance tests of `truthsim check` on `samples` against `prepared` under `design` at
+/// family-wise `alpha`, with `check`'s configuration: the exact-zero checks allow the rounding of
+/// values written with [`Samples::digits`] digits, and the one-step innovation tests are left
+/// out below [`MIN_INNOVATION_DIGITS`] digits.
+///
+/// # Errors
+/// Evidence that does not fit the model, a numerical failure of the analytic side or the tests.
+pub fn evaluate(
+    prepared: &Prepared,
+    design: &Design,
+    samples: &Samples,
+    alpha: f64,
+) -> Result<AcceptanceReport, Error> {
+    let mut input = prepared.acceptance_input(&samples.evidence, design)?;
+    let mut config = AcceptanceConfig::default();
+    config.zero_rel_tol = config
+        .zero_rel_tol
+        .max(10.0 * relative_precision(samples.digits));
+    if samples.digits.is_some_and(|d| d < MIN_INNOVATION_DIGITS) {
+        input.innovations.clear();
+    }
+    Ok(try_evaluate_with(&input, alpha, &config)?)
 }
 
 #[cfg(test)]

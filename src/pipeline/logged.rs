@@ -86,6 +86,9 @@ struct LogSink<'a> {
     shard: bool,
     /// Bytes of shard records in `batch`.
     shard_bytes: usize,
+    /// Every recorded ensemble and measurement epoch as well, when the caller asked for them
+    /// ([`Prepared::run_logged_collecting`]).
+    collected: Option<(Vec<Moments>, Vec<Moments>)>,
 }
 
 impl LogSink<'_> {
@@ -127,6 +130,9 @@ impl EnsembleSink for LogSink<'_> {
         if self.checkpoints.binary_search(&m.step).is_ok() {
             self.at_checkpoints.push(m.clone());
         }
+        if let Some((epochs, _)) = &mut self.collected {
+            epochs.push(m.clone());
+        }
         self.batch.push(Record::Ensemble(m.clone()));
         Ok(())
     }
@@ -134,6 +140,9 @@ impl EnsembleSink for LogSink<'_> {
     fn measurement(&mut self, m: &Moments) -> Result<(), Error> {
         if self.checkpoints.binary_search(&m.step).is_ok() {
             self.measurements.push(m.clone());
+        }
+        if let Some((_, meas)) = &mut self.collected {
+            meas.push(m.clone());
         }
         self.batch.push(Record::Measurement(m.clone()));
         Ok(())
@@ -211,6 +220,25 @@ impl Prepared {
         execution: Execution,
         observer: &mut dyn Observer,
     ) -> Result<LoggedRun, Error> {
+        self.run_logged_collecting(log, design, execution, observer, false)
+    }
+
+    /// [`run_logged`](Self::run_logged) that, when `collect`, also keeps every recorded
+    /// ensemble and measurement epoch in the result (`ensemble.epochs`,
+    /// `ensemble.measurement_epochs`: the moments the log's `/ensemble/moments` and
+    /// `/measurements/moments` hold), as an in-memory run does; the Python package returns
+    /// them. Memory then grows with the recorded epochs.
+    ///
+    /// # Errors
+    /// As [`run_logged`](Self::run_logged).
+    pub fn run_logged_collecting(
+        &self,
+        log: &mut LogWriter,
+        design: &Design,
+        execution: Execution,
+        observer: &mut dyn Observer,
+        collect: bool,
+    ) -> Result<LoggedRun, Error> {
         let records = AnalyticRecords::default();
         let (tx, rx) = sync_channel::<Vec<Record>>(QUEUE_BATCHES);
         let s = &self.scenario;
@@ -225,6 +253,7 @@ impl Prepared {
             measurements: Vec::new(),
             shard: self.shard().is_some(),
             shard_bytes: 0,
+            collected: collect.then(Default::default),
         };
         let (written, run) = std::thread::scope(|scope| {
             let writer = std::thread::Builder::new()
@@ -261,8 +290,15 @@ impl Prepared {
                     Some(try_evaluate_with(&input, s.acceptance.alpha, &config)?)
                 };
                 timing::mark("acceptance evaluated");
+                let mut ensemble = streamed.ensemble;
+                if let Some((epochs, meas)) = sink.collected.take()
+                    && ensemble.runs_completed > 0
+                {
+                    ensemble.epochs = epochs;
+                    ensemble.measurement_epochs = meas;
+                }
                 Ok(LoggedRun {
-                    ensemble: streamed.ensemble,
+                    ensemble,
                     evidence,
                     report,
                 })

@@ -10,6 +10,7 @@
 //! evidence    engine result | log | another simulator's runs → Evidence
 //! inputs      Evidence + the analytic side → AcceptanceInput
 //! logged      the logged run of `truthsim run`: records streamed to a log thread
+//! to_log      the log file around it: created, finished complete or interrupted
 //! record      Prepared / results ⇄ log metadata and the closing records
 //! ```
 //!
@@ -25,6 +26,7 @@ mod overrides;
 mod prepared;
 mod record;
 mod streamed;
+mod to_log;
 
 pub use design::Design;
 pub use evidence::{Evidence, RowSource};
@@ -37,3 +39,4 @@ pub use record::{
     MEASUREMENTS_SKIPPED, records, scenario_for_log, write_acceptance, write_checkpoints,
 };
 pub use streamed::{AnalyticRecords, AnalyticWalk, Streamed, walk_analytic};
+pub use to_log::{create_log, finish_log, interrupted_path};
