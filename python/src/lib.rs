@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 
 use numpy::ndarray::{Array2, Array3};
 use numpy::{IntoPyArray, PyArray1, PyReadonlyArray3};
-use pyo3::exceptions::{PyException, PyKeyboardInterrupt};
+use pyo3::exceptions::PyKeyboardInterrupt;
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict, PyList};
 
@@ -37,21 +37,28 @@ use truthsim::{AcceptanceReport, Experiment};
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-pyo3::create_exception!(
-    truthsim,
-    TruthsimError,
-    PyException,
-    "Any failure of truthsim that is not bad input: a numerical failure, an I/O error (the \
-     CLI's exit code 3)."
-);
-pyo3::create_exception!(
-    truthsim,
-    TruthsimInputError,
-    TruthsimError,
-    "Bad input (the CLI's exit code 2): `str(e)` is the CLI's message; `e.key` the key path \
-     (`model.states[0].tau_s`, or the argument, e.g. `runs`), `e.file` the file, `e.reason` \
-     what is wrong."
-);
+/// The exception classes, under their Python names.
+mod exceptions {
+    use pyo3::exceptions::PyException;
+
+    pyo3::create_exception!(
+        truthsim,
+        Error,
+        PyException,
+        "Any failure of truthsim that is not bad input: a numerical failure, an I/O error (the \
+         CLI's exit code 3)."
+    );
+    pyo3::create_exception!(
+        truthsim,
+        InputError,
+        Error,
+        "Bad input (the CLI's exit code 2): `str(e)` is the CLI's message; `e.key` the key \
+         path (`model.states[0].tau_s`, or the argument, e.g. `runs`), `e.file` the file, \
+         `e.reason` what is wrong."
+    );
+}
+
+use exceptions::{Error as TruthsimError, InputError as TruthsimInputError};
 
 /// How often a running call re-acquires the GIL to run Python's signal handlers.
 const SIGNAL_POLL: Duration = Duration::from_millis(50);
