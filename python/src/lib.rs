@@ -263,10 +263,20 @@ fn report_object<'py>(
         ));
     }
     let class = py.import("truthsim._report")?.getattr("Report")?;
-    class.call_method1(
-        "_from_json",
-        (value.to_string(), report.table(), scenario, runs),
-    )
+    let table = Bound::new(py, ReportTable(report.clone()))?;
+    class.call_method1("_from_json", (value.to_string(), table, scenario, runs))
+}
+
+/// The report behind a `truthsim.Report`, for its text table (made when asked for).
+#[pyclass(name = "_ReportTable", module = "truthsim", frozen)]
+struct ReportTable(AcceptanceReport);
+
+#[pymethods]
+impl ReportTable {
+    /// The CLI's text table of the report.
+    fn table(&self) -> String {
+        self.0.table()
+    }
 }
 
 /// Whether a JSON document holds no NaN/∞ (serde_json writes them as `null`), as `check
@@ -963,9 +973,12 @@ fn read_log_raw(py: Python<'_>, path: PathBuf) -> PyResult<Bound<'_, PyDict>> {
 #[pymodule]
 fn _truthsim(m: &Bound<'_, PyModule>) -> PyResult<()> {
     let py = m.py();
+    // Phase timings on stderr with TRUTHSIM_TIMING=1, as the CLI's (off otherwise).
+    truthsim::timing::start();
     m.add_class::<PyScenario>()?;
     m.add_class::<PyAnalytic>()?;
     m.add_class::<PyRunResult>()?;
+    m.add_class::<ReportTable>()?;
     m.add_function(wrap_pyfunction!(check_array, m)?)?;
     m.add_function(wrap_pyfunction!(read_log_raw, m)?)?;
     m.add("Error", py.get_type::<TruthsimError>())?;

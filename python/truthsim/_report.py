@@ -18,10 +18,10 @@ class Report(dict):
 
     scenario: str
     runs: int
-    _table: str
+    _table: Any
 
     @classmethod
-    def _from_json(cls, text: str, table: str, scenario: str, runs: int) -> "Report":
+    def _from_json(cls, text: str, table: Any, scenario: str, runs: int) -> "Report":
         report = cls(json.loads(text))
         report._table = table
         report.scenario = scenario
@@ -49,7 +49,7 @@ class Report(dict):
 
     def table(self) -> str:
         """The report as the CLI prints it."""
-        return self._table
+        return self._table.table()
 
     def check_json(self) -> Dict[str, Any]:
         """The whole document ``truthsim check --json`` prints for this report."""
