@@ -54,6 +54,7 @@ fn example_4_18(duration_s: f64) -> (LinearModel, TimeGrid) {
             },
         }],
         g,
+        w_varying: Vec::new(),
         q: diag(&[(0.1f64 / 60.0).powi(2), 1e-8, 2.0 * beta * 0.25]),
         h: None,
         r: None,

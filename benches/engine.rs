@@ -38,6 +38,7 @@ fn parts(n: usize, f: Mat<f64>, q: Mat<f64>, p0: Mat<f64>) -> ModelParts {
         measurement_names: Vec::new(),
         f,
         f_varying: Vec::new(),
+        w_varying: Vec::new(),
         g: Mat::identity(n, n),
         q,
         h: None,

@@ -512,6 +512,7 @@ pub fn augment(nominal: ModelParts, blocks: &[Block]) -> Result<ModelParts, Inpu
         measurement_names: nominal.measurement_names,
         f,
         f_varying,
+        w_varying: nominal.w_varying.clone(),
         g,
         q,
         h,

@@ -24,6 +24,57 @@ pub struct StateInfo {
     pub unit: String,
 }
 
+/// Many scalar functions of time evaluated together (the entries of an INS block's F(t) and
+/// G Q Gᵀ(t) come from one trajectory point): [`Profile::Shared`] entry `index` of them.
+pub trait ProfileSource: Send + Sync + std::fmt::Debug {
+    /// How many functions.
+    fn len(&self) -> usize;
+    /// Whether there are none.
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// All of them at `t` into `out` (length [`len`](Self::len)).
+    fn eval_all(&self, t: f64, out: &mut [f64]);
+}
+
+/// Entry `index` of a shared [`ProfileSource`]; the values at the last t asked are kept per
+/// thread, so the entries of one step cost one evaluation of the source.
+#[derive(Debug, Clone)]
+pub struct SharedProfile {
+    /// The source.
+    pub source: std::sync::Arc<dyn ProfileSource>,
+    /// The entry.
+    pub index: usize,
+}
+
+impl PartialEq for SharedProfile {
+    fn eq(&self, other: &Self) -> bool {
+        std::sync::Arc::ptr_eq(&self.source, &other.source) && self.index == other.index
+    }
+}
+
+thread_local! {
+    /// (source address, t bits, values) of the last shared evaluation on this thread.
+    static SHARED_CACHE: std::cell::RefCell<(usize, u64, Vec<f64>)> =
+        const { std::cell::RefCell::new((0, 0, Vec::new())) };
+}
+
+impl SharedProfile {
+    fn eval(&self, t: f64) -> f64 {
+        let key = std::sync::Arc::as_ptr(&self.source) as *const () as usize;
+        SHARED_CACHE.with(|c| {
+            let mut c = c.borrow_mut();
+            if c.0 != key || c.1 != t.to_bits() || c.2.len() != self.source.len() {
+                c.2.resize(self.source.len(), 0.0);
+                self.source.eval_all(t, &mut c.2);
+                c.0 = key;
+                c.1 = t.to_bits();
+            }
+            c.2[self.index]
+        })
+    }
+}
+
 /// A scalar function of time, in the unit of whatever it drives.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Profile {
@@ -48,6 +99,8 @@ pub enum Profile {
         /// Values at the breakpoints (same length as `t_s`), in the driven quantity's unit.
         value: Vec<f64>,
     },
+    /// One of many functions evaluated together ([`SharedProfile`]).
+    Shared(SharedProfile),
 }
 
 impl Profile {
@@ -75,6 +128,7 @@ impl Profile {
                 let (v0, v1) = (value[i - 1], value[i]);
                 v0 + (v1 - v0) * ((t - t0) / (t1 - t0))
             }
+            Profile::Shared(s) => s.eval(t),
         }
     }
 
@@ -92,6 +146,15 @@ impl Profile {
                 finite_scalar("frequency_hz", *frequency_hz)?;
                 finite_scalar("phase_rad", *phase_rad)?;
                 finite_scalar("offset", *offset)
+            }
+            Profile::Shared(s) => {
+                if s.index >= s.source.len() {
+                    return Err(InputError::at(
+                        "index",
+                        format!("entry {} of a source of {}", s.index, s.source.len()),
+                    ));
+                }
+                Ok(())
             }
             Profile::Table { t_s, value } => {
                 if t_s.is_empty() {
@@ -324,6 +387,10 @@ pub struct ModelParts {
     pub f: Mat<f64>,
     /// Time-varying entries added to F0.
     pub f_varying: Vec<VaryingEntry>,
+    /// Time-varying entries added to W = G Q Gᵀ (a noise input that turns with the attitude,
+    /// `docs/ins.md`): entries with row ≤ col, mirrored below the diagonal; W(t) must stay
+    /// positive semi-definite (the discretization checks every Qd it makes).
+    pub w_varying: Vec<VaryingEntry>,
     /// n × p.
     pub g: Mat<f64>,
     /// p × p PSD of w (two-sided, (unit)²·s).
@@ -349,6 +416,7 @@ impl ModelParts {
             measurement_names: vec![],
             f: Mat::zeros(0, 0),
             f_varying: vec![],
+            w_varying: vec![],
             g: Mat::zeros(0, 0),
             q: Mat::zeros(0, 0),
             h: None,
@@ -451,6 +519,22 @@ impl LinearModel {
                 }
             }
         }
+        for (i, e) in parts.w_varying.iter().enumerate() {
+            let key = format!("model.W_varying[{i}]");
+            if e.row >= n || e.col >= n || e.row > e.col {
+                return Err(InputError::at(
+                    key,
+                    format!(
+                        "entry ({}, {}) is not in the upper triangle of the {n}×{n} W",
+                        e.row, e.col
+                    ),
+                ));
+            }
+            finite_scalar(&format!("{key}.scale"), e.scale)?;
+            e.profile
+                .validate()
+                .map_err(|err| err.under(&format!("{key}.profile")))?;
+        }
         for (i, e) in parts.f_varying.iter().enumerate() {
             let key = format!("model.F_varying[{i}]");
             if e.row >= n || e.col >= n {
@@ -523,9 +607,26 @@ impl LinearModel {
     pub fn f_varying(&self) -> &[VaryingEntry] {
         &self.parts.f_varying
     }
-    /// Whether F depends on t (at least one varying entry); G, Q, H, R never do.
+    /// Whether F or W = G Q Gᵀ depends on t (at least one varying entry); H and R never do.
     pub fn is_time_varying(&self) -> bool {
-        !self.parts.f_varying.is_empty()
+        !self.parts.f_varying.is_empty() || !self.parts.w_varying.is_empty()
+    }
+    /// The time-varying entries added to W = G Q Gᵀ (row ≤ col, mirrored; empty unless the
+    /// noise input varies).
+    pub fn w_varying(&self) -> &[VaryingEntry] {
+        &self.parts.w_varying
+    }
+    /// W(t) = G Q Gᵀ + the varying entries (mirrored).
+    pub fn w_at(&self, t: f64) -> Mat<f64> {
+        let mut w = self.gqgt();
+        for e in &self.parts.w_varying {
+            let v = e.scale * e.profile.eval(t);
+            w[(e.row, e.col)] += v;
+            if e.row != e.col {
+                w[(e.col, e.row)] += v;
+            }
+        }
+        w
     }
     /// F(t) = F0 + Σ scale·profile(t) at the varying entries.
     pub fn f_at(&self, t: f64) -> Mat<f64> {

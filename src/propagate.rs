@@ -354,6 +354,9 @@ impl<'m> Rhs<'m> {
             for e in self.model.f_varying() {
                 self.f[(e.row, e.col)] += e.scale * e.profile.eval(t);
             }
+            if !self.model.w_varying().is_empty() {
+                self.w = Dense::from_mat(self.model.w_at(t).as_ref());
+            }
         }
         let (mu, pv) = y.split_at(n);
         let (dmu, dp) = dy.split_at_mut(n);

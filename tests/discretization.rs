@@ -304,6 +304,7 @@ pub fn parts(f: Mat<f64>, g: Mat<f64>, q: Mat<f64>, p0: Mat<f64>) -> ModelParts 
         measurement_names: vec![],
         f,
         f_varying: vec![],
+        w_varying: Vec::new(),
         g,
         q,
         h: None,
@@ -1587,5 +1588,102 @@ fn segments_are_bit_identical_across_threads_and_cuts() {
                 k0 = k1;
             }
         }
+    }
+}
+
+/// A double integrator with q = 1 split as G Q Gᵀ = 0.25 plus a varying noise entry that adds
+/// `extra(t)` at W[1][1] (and, to exercise the mirror, 0 at W[0][1]).
+fn varying_noise_model(extra: Profile) -> LinearModel {
+    LinearModel::new(ModelParts {
+        states: vec![state("p", "m"), state("v", "m/s")],
+        noise_names: vec!["a".into()],
+        f: Mat::from_fn(2, 2, |i, j| if i == 0 && j == 1 { 1.0 } else { 0.0 }),
+        g: Mat::from_fn(2, 1, |i, _| if i == 1 { 1.0 } else { 0.0 }),
+        q: Mat::from_fn(1, 1, |_, _| 0.25),
+        p0: Mat::identity(2, 2),
+        x0_mean: vec![0.0, 0.0],
+        w_varying: vec![
+            VaryingEntry {
+                row: 1,
+                col: 1,
+                scale: 1.0,
+                profile: extra,
+            },
+            VaryingEntry {
+                row: 0,
+                col: 1,
+                scale: 0.0,
+                profile: Profile::Constant(1.0),
+            },
+        ],
+        ..ModelParts::empty()
+    })
+    .expect("a valid model")
+}
+
+#[test]
+fn a_varying_noise_input_is_discretized_at_each_step() {
+    // A constant varying part: every step equals the LTI model's with the whole q.
+    let lti = LinearModel::new(ModelParts {
+        states: vec![state("p", "m"), state("v", "m/s")],
+        noise_names: vec!["a".into()],
+        f: Mat::from_fn(2, 2, |i, j| if i == 0 && j == 1 { 1.0 } else { 0.0 }),
+        g: Mat::from_fn(2, 1, |i, _| if i == 1 { 1.0 } else { 0.0 }),
+        q: Mat::from_fn(1, 1, |_, _| 1.0),
+        p0: Mat::identity(2, 2),
+        x0_mean: vec![0.0, 0.0],
+        ..ModelParts::empty()
+    })
+    .unwrap();
+    let tv = varying_noise_model(Profile::Constant(0.75));
+    assert!(tv.is_time_varying());
+    let grid = TimeGrid::new(0.1, 1.0, Evaluate::Left, 1).unwrap();
+    let a = DiscreteModel::new(&lti, &grid, QdMethod::Exact).unwrap();
+    let b = DiscreteModel::new(&tv, &grid, QdMethod::Exact).unwrap();
+    for k in 0..grid.steps() {
+        let (sa, sb) = (a.step(k), b.step(k));
+        assert!(
+            normrel(sa.phi.as_ref(), sb.phi.as_ref()) < 1e-15,
+            "step {k}: Φ"
+        );
+        assert!(
+            normrel(sa.qd.as_ref(), sb.qd.as_ref()) < 1e-14,
+            "step {k}: Qd"
+        );
+    }
+    // A varying part q(t) = 0.75 (1 + t): with F held per sub-step, each sub-step's Qd is the
+    // LTI Qd of W(t_i); the closed form for the double integrator with intensity w over h is
+    // w · [[h³/3, h²/2], [h²/2, h]].
+    let ramp = varying_noise_model(Profile::Table {
+        t_s: vec![0.0, 1.0],
+        value: vec![0.75, 1.5],
+    });
+    let dm = DiscreteModel::new(&ramp, &grid, QdMethod::Exact).unwrap();
+    for k in [0usize, 3, 9] {
+        let t = grid.time(k);
+        let w = 0.25 + 0.75 * (1.0 + t);
+        let h = 0.1f64;
+        let want = [w * h.powi(3) / 3.0, w * h * h / 2.0, w * h * h / 2.0, w * h];
+        let qd = &dm.step(k).qd;
+        for (idx, want) in want.iter().enumerate() {
+            let got = qd[(idx / 2, idx % 2)];
+            assert!(
+                (got - want).abs() <= 1e-14 * want.abs(),
+                "step {k} Qd[{idx}]: {got} vs {want}"
+            );
+        }
+    }
+    // The analytic propagation sees the same W: P_1 − Φ P_0 Φᵀ is step 0's Qd.
+    let an = truthsim::propagate::propagate(&ramp, &grid, &dm);
+    let phi = &dm.step(0).phi;
+    let pred = phi * &an.cov[0] * phi.transpose();
+    let q0 = &an.cov[1] - &pred;
+    assert!(normrel(q0.as_ref(), dm.step(0).qd.as_ref()) < 1e-12);
+}
+
+fn state(name: &str, unit: &str) -> StateInfo {
+    StateInfo {
+        name: name.into(),
+        unit: unit.into(),
     }
 }

@@ -40,6 +40,7 @@ fn parts(n: usize, f: Mat<f64>, g: Mat<f64>, q: Mat<f64>, p0: Mat<f64>) -> Model
         measurement_names: Vec::new(),
         f,
         f_varying: Vec::new(),
+        w_varying: Vec::new(),
         g,
         q,
         h: None,

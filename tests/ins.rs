@@ -1100,6 +1100,7 @@ fn one_bias_model(state: usize, sigma: f64) -> (truthsim::model::LinearModel, f6
         measurement_names: vec![],
         f: m.f(&pt),
         f_varying: vec![],
+        w_varying: Vec::new(),
         g: m.g(&pt),
         q: m.q(),
         h: None,

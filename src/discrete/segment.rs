@@ -294,6 +294,8 @@ struct StepWork {
     g: Vec<f64>,
     next: Vec<f64>,
     u: Vec<f64>,
+    /// W(t) of the sub-step when the noise input varies (else unused).
+    wt: Dense,
     /// The paths this worker has reported (a worker's steps come in increasing order).
     seen: Vec<ExactPath>,
 }
@@ -676,6 +678,7 @@ impl<'m> Discretizer<'m> {
             g: vec![0.0; n],
             next: vec![0.0; n],
             u: vec![0.0; self.model.input().map_or(0, |i| i.u.len())],
+            wt: Dense::zeros(n, n),
             seen: Vec::new(),
         }
     }
@@ -685,6 +688,18 @@ impl<'m> Discretizer<'m> {
         f.data_mut().copy_from_slice(self.f0.data());
         for e in self.model.f_varying() {
             f[(e.row, e.col)] += e.scale * e.profile.eval(t);
+        }
+    }
+
+    /// W(t) = G Q Gᵀ plus the varying noise entries (mirrored) into `w`.
+    fn fill_w(&self, t: f64, w: &mut Dense) {
+        w.data_mut().copy_from_slice(self.w.data());
+        for e in self.model.w_varying() {
+            let v = e.scale * e.profile.eval(t);
+            w[(e.row, e.col)] += v;
+            if e.row != e.col {
+                w[(e.col, e.row)] += v;
+            }
         }
     }
 
@@ -785,6 +800,15 @@ impl<'m> Discretizer<'m> {
             if has_input {
                 self.fill_u(te, &mut w.u);
             }
+            // W of this sub-step: the constant G Q Gᵀ, or W(te) when the noise input varies.
+            let wt = if self.model.w_varying().is_empty() {
+                None
+            } else {
+                let mut wt = std::mem::replace(&mut w.wt, Dense::zeros(0, 0));
+                self.fill_w(te, &mut wt);
+                Some(wt)
+            };
+            let w_now: &Dense = wt.as_ref().unwrap_or(&self.w);
             // Φ_i, Qd_i of this sub-step (unmasked) into w.ws.phi / w.ws.qd, Γ_i into w.tmp2.
             let short = match (&self.sparse, self.method) {
                 (Some(sparse), QdMethod::Exact) => {
@@ -797,7 +821,7 @@ impl<'m> Discretizer<'m> {
                                 sparse,
                                 &w.vals,
                                 theta,
-                                &self.w,
+                                w_now,
                                 ShortStep {
                                     h,
                                     s,
@@ -827,7 +851,7 @@ impl<'m> Discretizer<'m> {
                     gamma
                 })
             } else {
-                let p = piece(&w.f, &self.w, h, self.method);
+                let p = piece(&w.f, w_now, h, self.method);
                 if let Some(path) = p.path {
                     note_path(path, w);
                 }
@@ -839,6 +863,9 @@ impl<'m> Discretizer<'m> {
                     gamma
                 })
             };
+            if let Some(wt) = wt {
+                w.wt = wt;
+            }
             check_finite(k, "Φ", &w.ws.phi, last_norm, h)?;
             check_finite(k, "Qd", &w.ws.qd, last_norm, h)?;
             if let Some(gamma) = &gamma {

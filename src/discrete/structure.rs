@@ -68,8 +68,15 @@ impl Structure {
                 fpat[e.row * n + e.col] = true;
             }
         }
-        let w = gqgt_exact(model);
-        Structure::new(n, |i, k| fpat[i * n + k], w.to_mat().as_ref())
+        let mut w = gqgt_exact(model).to_mat();
+        // A varying noise entry can be nonzero: mark it (its value is irrelevant here).
+        for e in model.w_varying() {
+            if e.scale != 0.0 {
+                w[(e.row, e.col)] = 1.0;
+                w[(e.col, e.row)] = 1.0;
+            }
+        }
+        Structure::new(n, |i, k| fpat[i * n + k], w.as_ref())
     }
 
     /// The number of states.

@@ -61,6 +61,20 @@ impl Prepared {
     /// # Errors
     /// A numerical failure of an LTI model's step (a model that leaves double range).
     pub fn new(scenario: Scenario) -> Result<Prepared, Error> {
+        if !scenario.model.w_varying().is_empty()
+            && scenario
+                .mutation
+                .as_ref()
+                .is_some_and(|m| m.changes_discretization())
+        {
+            return Err(InputError::at(
+                "mutation",
+                "a mutation of the discretization is built from a constant G Q Gᵀ; this model's \
+                 noise input varies with time (an INS block), so it cannot be mutated this way",
+            )
+            .in_file(&scenario.source.origin)
+            .into());
+        }
         super::limits::check_design(&scenario, &super::Design::of(&scenario).checkpoints)?;
         let report =
             Discretizer::new(&scenario.model, &scenario.grid, QdMethod::Exact)?.report(None);

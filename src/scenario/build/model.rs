@@ -96,6 +96,7 @@ pub(super) fn nominal(
         measurement_names: vec![],
         f,
         f_varying: vec![],
+        w_varying: vec![],
         g,
         q,
         h: None,
