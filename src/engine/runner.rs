@@ -538,6 +538,8 @@ impl EnsembleSink for Collect {
 struct ModelSource<'a> {
     dm: &'a DiscreteModel,
     lti: Option<Arc<PackedStep>>,
+    /// A packed segment the runner is done with, whose buffers the next one reuses.
+    spare: Option<PackedSegment>,
 }
 
 impl<'a> ModelSource<'a> {
@@ -546,7 +548,11 @@ impl<'a> ModelSource<'a> {
             let seg = dm.segment(0, 0);
             Arc::new(PackedStep::of(seg_step0(&seg), dm.n()))
         });
-        ModelSource { dm, lti }
+        ModelSource {
+            dm,
+            lti,
+            spare: None,
+        }
     }
 }
 
@@ -567,10 +573,17 @@ impl SegmentSource for ModelSource<'_> {
         }
     }
     fn segment(&mut self, k0: usize, k1: usize, _wave: usize) -> Result<Arc<PackedSegment>, Error> {
-        Ok(Arc::new(PackedSegment::of(
+        Ok(Arc::new(PackedSegment::refill(
+            self.spare.take(),
             &self.dm.segment(k0, k1),
             self.lti.as_ref(),
         )))
+    }
+
+    fn recycle(&mut self, seg: Arc<PackedSegment>) {
+        if let Ok(seg) = Arc::try_unwrap(seg) {
+            self.spare = Some(seg);
+        }
     }
 }
 
