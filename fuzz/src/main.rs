@@ -48,16 +48,49 @@ impl Gen {
         z ^ (z >> 31)
     }
     fn below(&mut self, n: usize) -> usize {
-        if n == 0 { 0 } else { (self.next() % n as u64) as usize }
+        if n == 0 {
+            0
+        } else {
+            (self.next() % n as u64) as usize
+        }
     }
 }
 
 /// Values that break naive number handling, spliced over numbers and anywhere.
 const INTERESTING: &[&str] = &[
-    "0", "-0", "-1", "1e308", "-1e308", "1e-308", "-1e-308", "5e-324", "1e15", "1e300", "nan",
-    "inf", "-inf", "9223372036854775807", "18446744073709551615", "18446744073709551616",
-    "4294967296", "0.1000000005", "1e9", "2e9", "\"\"", "[]", "[[]]", "{}", "\"../x.csv\"",
-    "\"/dev/zero\"", "\"a\"", "\"m/s/sqrt(hr)\"", "\"1 parsec\"", "true", "\u{feff}", "\r", ";",
+    "0",
+    "-0",
+    "-1",
+    "1e308",
+    "-1e308",
+    "1e-308",
+    "-1e-308",
+    "5e-324",
+    "1e15",
+    "1e300",
+    "nan",
+    "inf",
+    "-inf",
+    "9223372036854775807",
+    "18446744073709551615",
+    "18446744073709551616",
+    "4294967296",
+    "0.1000000005",
+    "1e9",
+    "2e9",
+    "\"\"",
+    "[]",
+    "[[]]",
+    "{}",
+    "\"../x.csv\"",
+    "\"/dev/zero\"",
+    "\"a\"",
+    "\"m/s/sqrt(hr)\"",
+    "\"1 parsec\"",
+    "true",
+    "\u{feff}",
+    "\r",
+    ";",
 ];
 
 /// One mutation of `input` (`others`: the corpus, for splices).
@@ -95,12 +128,15 @@ fn mutate(g: &mut Gen, input: &[u8], others: &[Vec<u8>]) -> Vec<u8> {
             5 => {
                 // A number replaced by an interesting value.
                 let starts: Vec<usize> = (0..len)
-                    .filter(|&i| v[i].is_ascii_digit() && (i == 0 || !v[i - 1].is_ascii_alphanumeric()))
+                    .filter(|&i| {
+                        v[i].is_ascii_digit() && (i == 0 || !v[i - 1].is_ascii_alphanumeric())
+                    })
                     .collect();
                 let word = INTERESTING[g.below(INTERESTING.len())].as_bytes();
                 if let Some(&i) = starts.get(g.below(starts.len().max(1))) {
                     let mut j = i;
-                    while j < len && (v[j].is_ascii_alphanumeric() || v[j] == b'.' || v[j] == b'-') {
+                    while j < len && (v[j].is_ascii_alphanumeric() || v[j] == b'.' || v[j] == b'-')
+                    {
                         j += 1;
                     }
                     v.splice(i..j, word.iter().copied());
@@ -161,7 +197,13 @@ const PROFILE_CSV: &[u8] = b"t_s,value\n0,0\n5,1\n10,0\n";
 
 fn scenario_target(repo: &Path) -> Target {
     let mut corpus = Vec::new();
-    for d in ["scenarios", "scenarios/must-fail", "tests/data/bad", "benches/scenarios", "tests/data"] {
+    for d in [
+        "scenarios",
+        "scenarios/must-fail",
+        "tests/data/bad",
+        "benches/scenarios",
+        "tests/data",
+    ] {
         corpus.extend(files(&repo.join(d), "toml"));
     }
     Target {
@@ -263,8 +305,24 @@ fn log_target(work: &Path) -> Target {
 
 fn units_target() -> Target {
     let corpus = [
-        "m", "m/s", "m/s^2", "deg/sqrt(hr)", "deg/hr", "mg", "ug", "ug/sqrt(Hz)", "ppm", "rad/s",
-        "m/s/sqrt(hr)", "1", "m^2/s^3", "deg/s/sqrt(Hz)", "km", "h", "min", "%",
+        "m",
+        "m/s",
+        "m/s^2",
+        "deg/sqrt(hr)",
+        "deg/hr",
+        "mg",
+        "ug",
+        "ug/sqrt(Hz)",
+        "ppm",
+        "rad/s",
+        "m/s/sqrt(hr)",
+        "1",
+        "m^2/s^3",
+        "deg/s/sqrt(Hz)",
+        "km",
+        "h",
+        "min",
+        "%",
     ];
     Target {
         name: "units",
