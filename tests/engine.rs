@@ -684,6 +684,17 @@ fn interruption_returns_whole_block_prefix() {
     let mut small = cfg.clone();
     small.runs = r.runs_completed;
     assert_eq!(r.epochs, run(&dm, &model, &small).epochs);
+    // A stop when nothing is in flight (a window of one block: the block that raised it was the
+    // only one running) ends the run too, instead of waiting for a block never spawned.
+    let mut wcfg = pcfg.clone();
+    wcfg.window_blocks = 1;
+    let mut obs = StopAfter(256);
+    let r = run_ensemble(&dm, &model, &wcfg, &mut obs).unwrap();
+    assert!(r.interrupted);
+    assert_eq!(r.runs_completed, 256);
+    let mut small = cfg.clone();
+    small.runs = 256;
+    assert_eq!(r.epochs, run(&dm, &model, &small).epochs);
     // A stop before the first block gives an empty, interrupted result.
     struct StopAtOnce;
     impl Observer for StopAtOnce {

@@ -837,6 +837,11 @@ fn pass(
                     next_spawn += 1;
                 }
             }
+            // Stopped with nothing in flight: every block spawned before the stop finished and
+            // was merged, and no more will be spawned — nothing is left to wait for.
+            if merged == next_spawn && merged < nb {
+                stopped = true;
+            }
         }
     });
     // Every task has ended with the scope: take back the states still in the channel.
