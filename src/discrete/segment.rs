@@ -576,7 +576,12 @@ impl<'m> Discretizer<'m> {
             None => (Vec::new(), Vec::new(), Vec::new(), None),
         };
         let sized = |mut v: Vec<f64>, len: usize| {
-            // Every entry is written below: only the length matters.
+            // Every entry is written below: only the length matters. A fresh buffer comes zeroed
+            // from the allocator (untouched pages), so its first touch happens in the parallel
+            // fill below rather than in a serial memset here.
+            if v.capacity() < len {
+                return vec![0.0; len];
+            }
             v.resize(len, 0.0);
             v
         };
