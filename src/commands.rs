@@ -454,9 +454,6 @@ pub fn run(args: RunArgs) -> Outcome {
     Ok(if report.accepted() { 0 } else { 1 })
 }
 
-/// Significant digits text samples need for the one-step innovation tests.
-const MIN_INNOVATION_DIGITS: usize = 15;
-
 /// `--replay-run I`: run I alone, printed as CSV `run,step,t,<states>[,<measurements>]`.
 fn replay(p: &Prepared, run: u64) -> Outcome {
     let s = &p.scenario;
@@ -518,26 +515,13 @@ impl Observer for StopOnCtrlC {
     }
 }
 
-/// Progress of a merge: shards folded.
-struct MergeBar(Progress);
-
-impl Observer for MergeBar {
-    fn on_start(&mut self, _total: u64) -> Flow {
-        flow()
-    }
-
-    fn on_progress(&mut self, done: u64, _total: u64) -> Flow {
-        self.0.set(done);
-        flow()
-    }
-}
-
 /// `truthsim merge`.
 pub fn merge(args: MergeArgs) -> Outcome {
     let options = MergeOptions {
         allow_partial: args.allow_partial,
     };
-    let mut bar = MergeBar(Progress::new(args.shards.len() as u64, args.quiet));
+    // Progress in shards folded.
+    let mut bar = Bar(Progress::new(args.shards.len() as u64, args.quiet));
     let outcome = truthsim::shard::merge(&args.shards, &args.out, &options, &mut bar);
     bar.0.finish();
     let o = outcome?;
@@ -627,7 +611,7 @@ pub fn check(args: CheckArgs) -> Outcome {
             let shown = path.display().to_string();
             let base = match &args.against {
                 Some(a) => Scenario::load(a)?,
-                None => attached_scenario(&log, &shown)?,
+                None => pipeline::attached_scenario(&log.attachments, &shown, "; use --against")?,
             };
             let what = if args.against.is_some() {
                 "--against"
@@ -687,14 +671,15 @@ pub fn check(args: CheckArgs) -> Outcome {
     config.zero_rel_tol = config
         .zero_rel_tol
         .max(10.0 * truthsim::samples::relative_precision(text_digits));
-    if let Some(d) = text_digits.filter(|&d| d < MIN_INNOVATION_DIGITS)
+    if let Some(d) = text_digits.filter(|&d| d < truthsim::samples::MIN_INNOVATION_DIGITS)
         && !input.innovations.is_empty()
     {
         input.innovations.clear();
         eprintln!(
             "note: one-step innovation tests skipped: the samples carry {d} significant digits, \
-             the innovations x(k+1) − Φ x(k) need at least {MIN_INNOVATION_DIGITS} (write them \
-             with %.17g or in shortest round-trip form)"
+             the innovations x(k+1) − Φ x(k) need at least {} (write them \
+             with %.17g or in shortest round-trip form)",
+            truthsim::samples::MIN_INNOVATION_DIGITS
         );
     }
     timing::mark("check evaluated");
@@ -736,23 +721,4 @@ pub fn check(args: CheckArgs) -> Outcome {
         emit(&report.table());
     }
     Ok(if report.accepted() { 0 } else { 1 })
-}
-
-/// The scenario attached to a log (`scenario.toml` plus the files it references).
-fn attached_scenario(log: &RunLog, shown: &str) -> Result<Scenario, Error> {
-    let text = log.scenario_text().ok_or_else(|| {
-        InputError::at(
-            "attachments",
-            "the log has no scenario.toml attachment; use --against",
-        )
-        .in_file(shown)
-    })?;
-    let files: Vec<(String, Vec<u8>)> = log
-        .attachments
-        .iter()
-        .filter(|a| a.name != "scenario.toml")
-        .map(|a| (a.name.clone(), a.data.clone()))
-        .collect();
-    let origin = format!("{shown}:scenario.toml");
-    Ok(Scenario::parse_with_attachments(text, &origin, &files)?)
 }

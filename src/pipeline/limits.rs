@@ -68,26 +68,32 @@ pub const MAX_CHECKPOINTS: usize = 1000;
 /// matrices.
 pub const MAX_STACK_DIM: usize = 2000;
 
-/// Refuses a design whose checkpoints would take gigabytes (the joint stack grows with the
-/// square of C·n): at most [`MAX_CHECKPOINTS`] checkpoints and C·n ≤ [`MAX_STACK_DIM`].
-pub fn check_design(s: &Scenario, checkpoints: &[usize]) -> Result<(), Error> {
-    let c = checkpoints.len();
-    let n = s.model.n();
+/// The one check of a checkpoint count `c` for an n-state model (the joint stack grows with the
+/// square of C·n): at most [`MAX_CHECKPOINTS`] checkpoints and C·n ≤ [`MAX_STACK_DIM`]; the
+/// reason, for the caller to attach to its key.
+pub fn check_checkpoint_count(c: usize, n: usize) -> Result<(), String> {
     let d = c.saturating_mul(n);
-    let reason = if c > MAX_CHECKPOINTS {
-        format!("{c} checkpoints is more than the supported {MAX_CHECKPOINTS}")
+    if c > MAX_CHECKPOINTS {
+        Err(format!(
+            "{c} checkpoints is more than the supported {MAX_CHECKPOINTS}"
+        ))
     } else if d > MAX_STACK_DIM {
-        let bytes = (d as f64).powi(2) * 8.0;
-        format!(
+        Err(format!(
             "{c} checkpoints × {n} states stack into a {d}-dimensional state, whose covariance \
              alone takes {:.0} MB (a copy per reduction block in flight, and O(d³) joint tests); \
              at most {MAX_STACK_DIM} (C · n): use fewer checkpoints",
-            bytes / 1e6
-        )
+            (d as f64).powi(2) * 8.0 / 1e6
+        ))
     } else {
-        return Ok(());
-    };
-    Err(InputError::at("acceptance.checkpoints", reason)
-        .in_file(&s.source.origin)
-        .into())
+        Ok(())
+    }
+}
+
+/// Refuses a design whose checkpoints would take gigabytes ([`check_checkpoint_count`]).
+pub fn check_design(s: &Scenario, checkpoints: &[usize]) -> Result<(), Error> {
+    check_checkpoint_count(checkpoints.len(), s.model.n()).map_err(|reason| {
+        InputError::at("acceptance.checkpoints", reason)
+            .in_file(&s.source.origin)
+            .into()
+    })
 }

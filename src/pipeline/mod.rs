@@ -32,14 +32,15 @@ pub use design::Design;
 pub use evidence::{Evidence, RowSource};
 pub use inputs::row_major;
 pub use limits::{
-    MAX_CHECKPOINTS, MAX_KEPT_BYTES, MAX_KEPT_RUNS, MAX_STACK_DIM, check_design, check_kept_memory,
-    check_kept_runs,
+    MAX_CHECKPOINTS, MAX_KEPT_BYTES, MAX_KEPT_RUNS, MAX_STACK_DIM, check_checkpoint_count,
+    check_design, check_kept_memory, check_kept_runs,
 };
 pub use logged::LoggedRun;
 pub use overrides::{Overrides, check_alpha, execution};
 pub use prepared::{Prepared, ensemble_settings, recorded_steps};
 pub use record::{
-    MEASUREMENTS_SKIPPED, records, scenario_for_log, write_acceptance, write_checkpoints,
+    MEASUREMENTS_SKIPPED, attached_scenario, records, scenario_for_log, write_acceptance,
+    write_checkpoints,
 };
 pub use streamed::{AnalyticRecords, AnalyticWalk, Streamed, walk_analytic};
 pub use to_log::{create_log, finish_log, interrupted_path};

@@ -9,8 +9,42 @@
 use super::{Evidence, Prepared};
 use crate::acceptance::AcceptanceReport;
 use crate::error::{Error, InputError};
-use crate::log::{AcceptanceRecord, AcceptanceSummary, LogWriter, RunConfig, RunLog};
+use crate::log::{
+    AcceptanceRecord, AcceptanceSummary, AttachmentData, LogWriter, RunConfig, RunLog,
+};
 use crate::scenario::Scenario;
+
+/// The scenario attached to a log — `scenario.toml` and the files it references — named
+/// `<shown>:scenario.toml` in errors; `hint` ends the error when there is none (what to do
+/// instead).
+///
+/// # Errors
+/// No UTF-8 `scenario.toml` attachment (at key `attachments` of file `shown`), or a scenario
+/// that does not parse.
+pub fn attached_scenario(
+    attachments: &[AttachmentData],
+    shown: &str,
+    hint: &str,
+) -> Result<Scenario, Error> {
+    let text = attachments
+        .iter()
+        .find(|a| a.name == "scenario.toml")
+        .and_then(|a| std::str::from_utf8(&a.data).ok())
+        .ok_or_else(|| {
+            InputError::at(
+                "attachments",
+                format!("the log has no scenario.toml attachment{hint}"),
+            )
+            .in_file(shown)
+        })?;
+    let files: Vec<(String, Vec<u8>)> = attachments
+        .iter()
+        .filter(|a| a.name != "scenario.toml")
+        .map(|a| (a.name.clone(), a.data.clone()))
+        .collect();
+    let origin = format!("{shown}:scenario.toml");
+    Ok(Scenario::parse_with_attachments(text, &origin, &files)?)
+}
 
 /// How the note of [`scenario_for_log`] begins when it drops the measurement tests.
 pub const MEASUREMENTS_SKIPPED: &str = "measurement tests skipped";

@@ -206,20 +206,7 @@ fn check_same_ensemble(r: &ShardFile, f: &ShardFile) -> Result<(), Error> {
 /// runs, seed, duration, kept runs and α — what `truthsim run` applied.
 fn run_scenario(r: &ShardFile) -> Result<Scenario, Error> {
     let h = &r.header;
-    let text = h
-        .attachments
-        .iter()
-        .find(|a| a.name == "scenario.toml")
-        .and_then(|a| std::str::from_utf8(&a.data).ok())
-        .ok_or_else(|| refuse(&r.shown, "attachments", "has no UTF-8 scenario.toml"))?;
-    let files: Vec<(String, Vec<u8>)> = h
-        .attachments
-        .iter()
-        .filter(|a| a.name != "scenario.toml")
-        .map(|a| (a.name.clone(), a.data.clone()))
-        .collect();
-    let origin = format!("{}:scenario.toml", r.shown);
-    let base = Scenario::parse_with_attachments(text, &origin, &files)?;
+    let base = crate::pipeline::attached_scenario(&h.attachments, &r.shown, "")?;
     let c = &h.config;
     let alpha = c
         .extra

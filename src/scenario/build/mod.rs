@@ -75,7 +75,8 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
     let ensemble = settings::ensemble(&raw.ensemble, &mut cx.notes)?;
     let acceptance = settings::acceptance(raw.acceptance.as_ref(), grid.steps())?;
     if let Some(c) = &acceptance.checkpoints {
-        settings::check_checkpoint_count(c.len(), model.n())?;
+        crate::pipeline::check_checkpoint_count(c.len(), model.n())
+            .map_err(|reason| InputError::at("acceptance.checkpoints", reason))?;
     }
     let mutation = raw.mutation.as_ref().map(settings::mutation).transpose()?;
     Ok(Built {

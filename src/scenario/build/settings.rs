@@ -81,31 +81,6 @@ pub(super) fn acceptance(
     })
 }
 
-/// Refuses more checkpoints than `docs/scenario-format.md` admits (the bounds of
-/// [`crate::pipeline::check_design`]): the joint stack over them grows with the square of C·n.
-pub(super) fn check_checkpoint_count(c: usize, n: usize) -> Result<(), InputError> {
-    use crate::pipeline::{MAX_CHECKPOINTS, MAX_STACK_DIM};
-    if c > MAX_CHECKPOINTS {
-        return Err(err(
-            "acceptance.checkpoints",
-            format!("{c} checkpoints is more than the supported {MAX_CHECKPOINTS}"),
-        ));
-    }
-    let d = c * n;
-    if d > MAX_STACK_DIM {
-        return Err(err(
-            "acceptance.checkpoints",
-            format!(
-                "{c} checkpoints × {n} states stack into a {d}-dimensional state whose \
-                 covariance alone takes {:.0} MB; at most {MAX_STACK_DIM} (C · n): use fewer \
-                 checkpoints",
-                (d as f64).powi(2) * 8.0 / 1e6
-            ),
-        ));
-    }
-    Ok(())
-}
-
 /// The epochs of one test (`joint`, `normality`), if given: [`epochs`], each one of the
 /// `checkpoints` when those are given.
 fn test_epochs(
