@@ -173,11 +173,14 @@ fn mutate(g: &mut Gen, input: &[u8], others: &[Vec<u8>]) -> Vec<u8> {
     v
 }
 
+/// One execution of a target on an input.
+type Exec = Box<dyn Fn(&[u8])>;
+
 /// A target: its name, its seed corpus, and one execution on an input.
 struct Target {
     name: &'static str,
     corpus: Vec<Vec<u8>>,
-    run: Box<dyn Fn(&[u8])>,
+    run: Exec,
 }
 
 fn files(dir: &Path, ext: &str) -> Vec<Vec<u8>> {
@@ -431,8 +434,16 @@ fn main() {
             .and_then(|i| args.get(i + 1))
             .cloned()
     };
-    let execs: u64 = flag("--execs").map_or(10_000, |v| v.parse().expect("--execs N"));
-    let seed: u64 = flag("--seed").map_or(1, |v| v.parse().expect("--seed S"));
+    let number = |name: &str, default: u64| -> u64 {
+        flag(name).map_or(default, |v| {
+            v.parse().unwrap_or_else(|_| {
+                eprintln!("error: {name}: `{v}` is not a non-negative integer\n{usage}");
+                std::process::exit(2);
+            })
+        })
+    };
+    let execs = number("--execs", 10_000);
+    let seed = number("--seed", 1);
     let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let crashes = flag("--crashes").map_or_else(|| repo.join("fuzz/crashes"), PathBuf::from);
     let work = std::env::temp_dir().join(format!("truthsim-fuzz-{}", std::process::id()));
