@@ -34,6 +34,8 @@ pub enum Command {
     Plot(PlotArgs),
     /// List the built-in scenarios.
     Scenarios,
+    /// Write a built-in INS trajectory (stationary, straight, turn, flight) as a CSV file.
+    Trajectory(TrajectoryArgs),
 }
 
 #[derive(Debug, Args)]
@@ -140,6 +142,60 @@ pub struct PlotArgs {
     /// Output SVG (default: the log's name with `.svg`).
     #[arg(long)]
     pub out: Option<PathBuf>,
+}
+
+/// `truthsim trajectory KIND …`: the keys of an `ins_ned` block's `trajectory` table as flags,
+/// each a number in SI units or a quantity with its unit (`"45 deg"`, `"2 km"`).
+#[derive(Debug, Args)]
+pub struct TrajectoryArgs {
+    /// `stationary`, `straight`, `turn` or `flight`.
+    pub kind: String,
+    /// Latitude (an angle with its unit, e.g. "45 deg").
+    #[arg(long, allow_hyphen_values = true)]
+    pub lat: Option<String>,
+    /// Longitude (default 0 deg).
+    #[arg(long, allow_hyphen_values = true)]
+    pub lon: Option<String>,
+    /// Height above the WGS-84 ellipsoid (default 0 m).
+    #[arg(long, allow_hyphen_values = true)]
+    pub h: Option<String>,
+    /// Roll of a stationary trajectory.
+    #[arg(long, allow_hyphen_values = true)]
+    pub roll: Option<String>,
+    /// Pitch of a stationary trajectory.
+    #[arg(long, allow_hyphen_values = true)]
+    pub pitch: Option<String>,
+    /// Yaw of a stationary trajectory.
+    #[arg(long, allow_hyphen_values = true)]
+    pub yaw: Option<String>,
+    /// Ground speed (straight, turn, flight).
+    #[arg(long, allow_hyphen_values = true)]
+    pub speed: Option<String>,
+    /// Heading at the start (straight, turn, flight).
+    #[arg(long, allow_hyphen_values = true)]
+    pub heading: Option<String>,
+    /// Turn radius (positive: to the right).
+    #[arg(long, allow_hyphen_values = true)]
+    pub radius: Option<String>,
+    /// Turn rate (positive: to the right), e.g. "3 deg/s".
+    #[arg(long, allow_hyphen_values = true)]
+    pub rate: Option<String>,
+    /// Length (not for flight, whose legs give it).
+    #[arg(long, allow_hyphen_values = true)]
+    pub duration: Option<String>,
+    /// Row spacing (default 0.1 s; a stationary trajectory: its duration).
+    #[arg(long, allow_hyphen_values = true)]
+    pub dt: Option<String>,
+    /// A leg of a flight, in order: "straight,DURATION" or "turn,DURATION,rate=R|radius=R",
+    /// e.g. --leg "straight,240 s" --leg "turn,120 s,rate=3 deg/s".
+    #[arg(long = "leg", allow_hyphen_values = true)]
+    pub legs: Vec<String>,
+    /// Write angles in degrees (`*_deg` columns) instead of radians (which read back exactly).
+    #[arg(long)]
+    pub degrees: bool,
+    /// The CSV file to write.
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 /// A progress bar over runs, drawn on stderr only when it is a terminal and not `quiet`.

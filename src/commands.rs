@@ -17,7 +17,9 @@ use truthsim::scenario::{self, Scenario};
 use truthsim::shard::{MergeOptions, ShardArg, parse_shard_arg, shard_from_env};
 use truthsim::timing;
 
-use crate::cli::{AnalyticArgs, CheckArgs, InspectArgs, MergeArgs, PlotArgs, Progress, RunArgs};
+use crate::cli::{
+    AnalyticArgs, CheckArgs, InspectArgs, MergeArgs, PlotArgs, Progress, RunArgs, TrajectoryArgs,
+};
 
 /// Raised by the Ctrl-C handler; the progress observer turns it into [`Flow::Stop`].
 static STOP: AtomicBool = AtomicBool::new(false);
@@ -565,6 +567,103 @@ pub fn plot(args: PlotArgs) -> Outcome {
     truthsim::plot::write_report(&log, &out)?;
     emit(&format!("{}\n", out.display()));
     Ok(0)
+}
+
+/// `truthsim trajectory KIND … --out FILE.csv`: the flags become the `trajectory` table of an
+/// `ins_ned` block, built by the scenario's own rules; the file is written whole or not at all.
+pub fn trajectory(args: TrajectoryArgs) -> Outcome {
+    let value = |v: &str| -> String {
+        if v.trim().parse::<f64>().is_ok() {
+            v.trim().to_string()
+        } else {
+            toml_string(v)
+        }
+    };
+    let mut keys = vec![format!("kind = {}", toml_string(&args.kind))];
+    for (k, v) in [
+        ("lat", &args.lat),
+        ("lon", &args.lon),
+        ("h", &args.h),
+        ("roll", &args.roll),
+        ("pitch", &args.pitch),
+        ("yaw", &args.yaw),
+        ("speed", &args.speed),
+        ("heading", &args.heading),
+        ("radius", &args.radius),
+        ("rate", &args.rate),
+        ("duration", &args.duration),
+        ("dt", &args.dt),
+    ] {
+        if let Some(v) = v {
+            keys.push(format!("{k} = {}", value(v)));
+        }
+    }
+    if !args.legs.is_empty() {
+        let mut legs = Vec::new();
+        for (i, l) in args.legs.iter().enumerate() {
+            let mut parts = l.split(',').map(str::trim);
+            let kind = parts.next().unwrap_or_default();
+            let Some(duration) = parts.next() else {
+                return Err(InputError::at(
+                    format!("--leg {l}"),
+                    format!("leg {i} needs a kind and a duration, e.g. \"straight,240 s\""),
+                )
+                .into());
+            };
+            let mut leg = vec![
+                format!("kind = {}", toml_string(kind)),
+                format!("duration = {}", value(duration)),
+            ];
+            for p in parts {
+                let Some((k, v)) = p.split_once('=') else {
+                    return Err(InputError::at(
+                        format!("--leg {l}"),
+                        format!("{p:?} is not rate=… or radius=…"),
+                    )
+                    .into());
+                };
+                leg.push(format!("{} = {}", toml_string(k.trim()), value(v)));
+            }
+            legs.push(format!("{{ {} }}", leg.join(", ")));
+        }
+        keys.push(format!("legs = [{}]", legs.join(", ")));
+    }
+    let table = format!("{{ {} }}", keys.join(", "));
+    let traj = scenario::builtin_trajectory(&table).map_err(|mut e| {
+        // `trajectory.rate` → `--rate`, `trajectory.legs[1].rate` → `--leg 1: rate`.
+        let k = e.key.strip_prefix("trajectory").unwrap_or(&e.key);
+        e.key = match k.strip_prefix(".legs[") {
+            Some(rest) => format!(
+                "--leg {}",
+                rest.replacen(']', ":", 1).replacen(":.", ": ", 1)
+            ),
+            None if k.is_empty() => String::new(),
+            None => format!("--{}", k.trim_start_matches('.')),
+        };
+        e
+    })?;
+    let angles = if args.degrees {
+        truthsim::ins::AngleUnit::Deg
+    } else {
+        truthsim::ins::AngleUnit::Rad
+    };
+    let tmp = args.out.with_extension("csv.partial");
+    traj.write_csv(&tmp, angles)?;
+    std::fs::rename(&tmp, &args.out)
+        .map_err(|e| Error::io(format!("writing trajectory {}", args.out.display()), e))?;
+    emit(&format!(
+        "{}: {} rows, {} … {} s\n",
+        args.out.display(),
+        traj.samples().len(),
+        traj.start_s(),
+        traj.end_s()
+    ));
+    Ok(0)
+}
+
+/// `s` as a TOML basic string.
+fn toml_string(s: &str) -> String {
+    toml::Value::String(s.to_string()).to_string()
 }
 
 /// `truthsim check FILE.mcap [--against S]` or `truthsim check --samples FILE --against S`.

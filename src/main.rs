@@ -60,6 +60,7 @@ fn main() {
         Command::Inspect(args) => commands::inspect(args),
         Command::Plot(args) => commands::plot(args),
         Command::Scenarios => commands::scenarios(),
+        Command::Trajectory(args) => commands::trajectory(args),
     };
     match outcome {
         Ok(code) => std::process::exit(code),

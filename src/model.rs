@@ -426,6 +426,60 @@ impl ModelParts {
             input: None,
         }
     }
+
+    /// Appends `other`'s states and noise channels after this model's, block-diagonally: F, G,
+    /// Q and P0 gain `other`'s blocks, its varying entries move by this model's state count.
+    /// Neither part may have a measurement or a known input yet (they are added to the assembled
+    /// model); an error names `other`'s state that is already a state here.
+    pub fn append(mut self, other: ModelParts) -> Result<ModelParts, InputError> {
+        debug_assert!(self.h.is_none() && other.h.is_none());
+        debug_assert!(self.input.is_none() && other.input.is_none());
+        if let Some(s) = other
+            .states
+            .iter()
+            .find(|s| self.states.iter().any(|t| t.name == s.name))
+        {
+            return Err(InputError::at(
+                "states",
+                format!("{:?} is already the name of a state", s.name),
+            ));
+        }
+        let n1 = self.states.len();
+        let (n2, p2) = (other.states.len(), other.g.ncols());
+        let diag = |a: &Mat<f64>, b: &Mat<f64>| {
+            let mut m = Mat::<f64>::zeros(a.nrows() + b.nrows(), a.ncols() + b.ncols());
+            for j in 0..a.ncols() {
+                for i in 0..a.nrows() {
+                    m[(i, j)] = a[(i, j)];
+                }
+            }
+            for j in 0..b.ncols() {
+                for i in 0..b.nrows() {
+                    m[(a.nrows() + i, a.ncols() + j)] = b[(i, j)];
+                }
+            }
+            m
+        };
+        debug_assert_eq!((self.g.nrows(), other.g.nrows()), (n1, n2));
+        debug_assert_eq!((other.q.nrows(), other.q.ncols()), (p2, p2));
+        self.f = diag(&self.f, &other.f);
+        self.g = diag(&self.g, &other.g);
+        self.q = diag(&self.q, &other.q);
+        self.p0 = diag(&self.p0, &other.p0);
+        self.states.extend(other.states);
+        self.noise_names.extend(other.noise_names);
+        self.x0_mean.extend(other.x0_mean);
+        let shift = |mut e: VaryingEntry| {
+            e.row += n1;
+            e.col += n1;
+            e
+        };
+        self.f_varying
+            .extend(other.f_varying.into_iter().map(shift));
+        self.w_varying
+            .extend(other.w_varying.into_iter().map(shift));
+        Ok(self)
+    }
 }
 
 /// A validated continuous-time linear Gauss–Markov model, ẋ = F(t)x + Gw + Bu, y = Hx + v.

@@ -170,6 +170,8 @@ scenario_tests! {
     ex4_18_raw_passes => "ex4_18_raw",
     known_input_passes => "known_input",
     ex4_20_block_triangular_passes => "ex4_20_block_triangular",
+    ins_ned_stationary_passes => "ins_ned_stationary",
+    ins_ned_flight_passes => "ins_ned_flight",
 }
 
 #[test]

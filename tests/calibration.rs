@@ -367,7 +367,9 @@ fn calibration_power_of_must_fail_variants() {
         "| variant | against | N | seeds | power at α = 0.01 [95 % CI] | power at α = 1e-3 [95 % CI] | Holm p at the expected moments | test types rejecting at 1e-3 (share of seeds) | time |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
     );
     let mut failures = Vec::new();
-    for &(stem, twin, n) in VARIANTS {
+    // TRUTHSIM_POWER_ONLY=<text>: only the variants whose name contains it.
+    let only = std::env::var("TRUTHSIM_POWER_ONLY").unwrap_or_default();
+    for &(stem, twin, n) in VARIANTS.iter().filter(|v| v.0.contains(only.as_str())) {
         let path = variant_path(stem);
         let sim = prepare(path.to_str().expect("UTF-8"), &Overrides::default());
         let reference = prepare(

@@ -7,6 +7,7 @@ mod discretization;
 mod engine;
 mod hostile;
 mod ins;
+mod ins_block;
 mod log;
 mod must_fail;
 mod propagation;

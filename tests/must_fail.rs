@@ -25,6 +25,7 @@ pub const VARIANTS: &[(&str, &str, u64)] = &[
     ("gauss_markov_beta_x1.1", "gauss_markov_stationary", 10_000),
     ("random_walk_noise_per_sample", "random_walk", 1000),
     ("random_walk_uniform_noise", "random_walk", 10_000),
+    ("ins_ned_gyro_bias_sign", "ins_ned_stationary", 1000),
 ];
 
 pub fn variant_path(stem: &str) -> PathBuf {
@@ -236,6 +237,7 @@ variant_tests! {
     gauss_markov_beta_x1_1_is_rejected => 3,
     random_walk_noise_per_sample_is_rejected => 4,
     random_walk_uniform_noise_is_rejected => 5,
+    ins_ned_gyro_bias_sign_is_rejected => 6,
 }
 
 #[test]

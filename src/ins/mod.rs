@@ -9,6 +9,7 @@
 //! CSV file / Builtin kind ──▶ Trajectory ──at(t)──▶ Sample ──▶ NavPoint       (trajectory)
 //! InsModel { name, InsOptions, ImuSpec } ──f/g/q/gqgt/p0(NavPoint)──▶ faer::Mat (error_model)
 //!          WGS-84 radii, normal gravity, Earth and transport rate            (geodesy)
+//! InsModel + Trajectory ──model_parts──▶ ModelParts: F0 + shared F(t), W(t) entries (parts)
 //! ```
 //!
 //! It does no discretization, no scenario parsing and no I/O beyond the trajectory CSV: the
@@ -19,12 +20,15 @@
 pub mod error_model;
 pub mod geodesy;
 pub mod imu;
+pub mod parts;
 pub mod trajectory;
 
 pub use error_model::{InsModel, InsOptions, InsStates, NavPoint};
 pub use imu::{
     AxisSpec, BiasModel, ImuDatasheet, ImuSpec, Quantity, SensorDatasheet, TriadDatasheet,
 };
+pub use parts::model_parts;
 pub use trajectory::{
-    AngleUnit, Builtin, Origin, Sample, Stationary, Straight, Trajectory, Turn, TurnSize,
+    AngleUnit, Builtin, Flight, Leg, Origin, Sample, Stationary, Straight, Trajectory, Turn,
+    TurnSize,
 };

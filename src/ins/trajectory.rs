@@ -673,6 +673,44 @@ pub struct Turn {
     pub dt_s: f64,
 }
 
+/// One leg of a [`Flight`]: a duration and a turn rate (0: straight).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Leg {
+    /// Length of the leg (s), > 0.
+    pub duration_s: f64,
+    /// Signed turn rate (rad/s; positive = to the right); 0 for a straight leg.
+    pub rate_rps: f64,
+}
+
+/// `flight`: level flight at constant speed and height through a sequence of straight legs and
+/// coordinated turns, each leg starting on the heading the previous one ended on. Within a leg
+/// the kinematics are those of [`Straight`] or [`Turn`]; at a leg boundary the velocity and
+/// heading are continuous and the bank angle steps (a roll-in within one row interval).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Flight {
+    /// Geodetic latitude at t = 0 (rad).
+    pub lat_rad: f64,
+    /// Longitude at t = 0 (rad).
+    pub lon_rad: f64,
+    /// Height above the WGS-84 ellipsoid (m).
+    pub h_m: f64,
+    /// Speed (m/s), > 0.
+    pub speed_mps: f64,
+    /// Heading at t = 0 (rad).
+    pub heading_rad: f64,
+    /// The legs, in order (at least one).
+    pub legs: Vec<Leg>,
+    /// Row spacing (s).
+    pub dt_s: f64,
+}
+
+impl Flight {
+    /// The sum of the legs' durations.
+    pub fn duration_s(&self) -> f64 {
+        self.legs.iter().map(|l| l.duration_s).sum()
+    }
+}
+
 /// A built-in trajectory kind with its parameters.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Builtin {
@@ -682,6 +720,8 @@ pub enum Builtin {
     Straight(Straight),
     /// Level coordinated turn.
     Turn(Turn),
+    /// Straight legs and coordinated turns in sequence.
+    Flight(Flight),
 }
 
 /// A kind's closed-form kinematics: t ↦ (vⁿ, v̇ⁿ, roll, pitch, yaw).
@@ -697,6 +737,7 @@ impl Builtin {
             Builtin::Stationary(_) => "stationary",
             Builtin::Straight(_) => "straight",
             Builtin::Turn(_) => "turn",
+            Builtin::Flight(_) => "flight",
         }
     }
 
@@ -721,6 +762,7 @@ impl Builtin {
             Builtin::Stationary(p) => (p.lat_rad, p.lon_rad, p.h_m, p.duration_s, p.dt_s),
             Builtin::Straight(p) => (p.lat_rad, p.lon_rad, p.h_m, p.duration_s, p.dt_s),
             Builtin::Turn(p) => (p.lat_rad, p.lon_rad, p.h_m, p.duration_s, p.dt_s),
+            Builtin::Flight(p) => (p.lat_rad, p.lon_rad, p.h_m, p.duration_s(), p.dt_s),
         };
         let key = |k: &str| format!("trajectory.{k}");
         let finite = |k: &str, v: f64| {
@@ -860,8 +902,55 @@ impl Builtin {
                     )
                 })
             }
+            Builtin::Flight(p) => {
+                finite("speed_mps", p.speed_mps)?;
+                finite("heading_rad", p.heading_rad)?;
+                if p.speed_mps <= 0.0 {
+                    return Err(InputError::at(
+                        key("speed_mps"),
+                        format!("must be > 0, got {}", p.speed_mps),
+                    ));
+                }
+                if p.legs.is_empty() {
+                    return Err(InputError::at(key("legs"), "needs at least one leg"));
+                }
+                // (start time, heading at the start, rate) of each leg.
+                let mut legs = Vec::with_capacity(p.legs.len());
+                let (mut t0, mut psi0) = (0.0, p.heading_rad);
+                for (i, l) in p.legs.iter().enumerate() {
+                    if !(l.duration_s.is_finite() && l.duration_s > 0.0) {
+                        return Err(InputError::at(
+                            key(&format!("legs[{i}].duration_s")),
+                            format!("must be a finite duration > 0, got {}", l.duration_s),
+                        ));
+                    }
+                    if !l.rate_rps.is_finite() {
+                        return Err(InputError::at(
+                            key(&format!("legs[{i}].rate_rps")),
+                            format!("must be finite, got {}", l.rate_rps),
+                        ));
+                    }
+                    legs.push((t0, psi0, l.rate_rps));
+                    t0 += l.duration_s;
+                    psi0 += l.rate_rps * l.duration_s;
+                }
+                let v0 = p.speed_mps;
+                Box::new(move |t| {
+                    let i = legs.partition_point(|l| l.0 <= t).max(1) - 1;
+                    let (ts, psis, rate) = legs[i];
+                    let psi = psis + rate * (t - ts);
+                    let (s, c) = psi.sin_cos();
+                    (
+                        [v0 * c, v0 * s, 0.0],
+                        [-v0 * rate * s, v0 * rate * c, 0.0],
+                        0.0,
+                        0.0,
+                        wrap_pi(psi),
+                    )
+                })
+            }
         };
-        let coordinated = matches!(self, Builtin::Turn(_));
+        let coordinated = matches!(self, Builtin::Turn(_) | Builtin::Flight(_));
         let pos_rate = |t: f64, p: [f64; 2]| -> [f64; 2] {
             let r = geodesy::position_rates(p[0], h, kin(t).0);
             [r[0], r[1]]

@@ -141,6 +141,8 @@ pub struct Scenario {
     /// The text and files the scenario was built from.
     pub source: ScenarioSource,
     record_every_explicit: bool,
+    /// The time the model is defined up to (an `ins_ned` trajectory's end) and its key.
+    defined_until: Option<(f64, String)>,
 }
 
 /// The built-in scenarios, compiled in so the binary works from any folder.
@@ -193,6 +195,14 @@ const BUILTINS: &[(&str, &str)] = &[
     (
         "ex4_20_block_triangular",
         include_str!("../../scenarios/ex4_20_block_triangular.toml"),
+    ),
+    (
+        "ins_ned_stationary",
+        include_str!("../../scenarios/ins_ned_stationary.toml"),
+    ),
+    (
+        "ins_ned_flight",
+        include_str!("../../scenarios/ins_ned_flight.toml"),
     ),
 ];
 
@@ -331,6 +341,7 @@ impl Scenario {
                 attachments: b.attachments,
             },
             record_every_explicit,
+            defined_until: b.defined_until,
         })
     }
 
@@ -371,6 +382,7 @@ impl Scenario {
                 attachments: Vec::new(),
             },
             record_every_explicit: false,
+            defined_until: None,
         })
     }
 
@@ -395,6 +407,16 @@ impl Scenario {
     /// evaluation rule and substeps), a default `record_every` is recomputed, and acceptance
     /// epochs beyond the new last step are dropped (each drop is noted).
     pub fn with_duration(&self, duration_s: f64) -> Result<Scenario, InputError> {
+        if let Some((end, key)) = &self.defined_until
+            && duration_s > end + 1e-9 * end.abs().max(1.0)
+        {
+            return Err(InputError::at(
+                "--duration",
+                format!(
+                    "{duration_s} s is longer than the model: {key} ends at {end} s (lengthen it, e.g. its `duration`, or run shorter)"
+                ),
+            ));
+        }
         let grid = self
             .grid
             .with_duration(duration_s)
@@ -436,6 +458,22 @@ impl Scenario {
     pub fn record_every_is_explicit(&self) -> bool {
         self.record_every_explicit
     }
+}
+
+/// A built-in trajectory from the text of a table such as `{ kind = "turn", lat = "45 deg",
+/// speed = "60 m/s", rate = "3 deg/s", duration = "120 s" }`, with the keys of an `ins_ned`
+/// block's `trajectory` (`docs/scenario-format.md` §3.9); without a scenario, `duration` is
+/// required (except for `flight`, whose legs give it). Errors name `trajectory.<key>`.
+pub fn builtin_trajectory(table: &str) -> Result<crate::ins::Trajectory, InputError> {
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct Wrapper {
+        trajectory: raw::RawTrajectory,
+    }
+    let text = format!("trajectory = {table}");
+    let w: Wrapper =
+        toml::from_str(&text).map_err(|e| InputError::at("trajectory", one_line(e.message())))?;
+    build::standalone_trajectory(&w.trajectory)
 }
 
 /// TOML text → raw scenario, with syntax errors located by line/column and serde errors by key.

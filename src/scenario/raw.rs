@@ -111,6 +111,20 @@ pub struct RawBlock {
     pub psd: Option<Quantity>,
     pub density: Option<Quantity>,
     pub drives: Option<Drives>,
+    /// `ins_ned`: 9, 15 or 21 error states.
+    pub states: Option<i64>,
+    /// `ins_ned`: the true trajectory.
+    pub trajectory: Option<RawTrajectory>,
+    /// `ins_ned`: the IMU datasheet.
+    pub imu: Option<RawImu>,
+    /// `ins_ned`: the Earth rate Ω (0 for the textbook's non-rotating Earth).
+    pub earth_rate: Option<Quantity>,
+    /// `ins_ned`: initial σ of the position error (one value or N, E, D).
+    pub sigma0_position: Option<Triple>,
+    /// `ins_ned`: initial σ of the velocity error (one value or N, E, D).
+    pub sigma0_velocity: Option<Triple>,
+    /// `ins_ned`: initial σ of the attitude error ψ (one value or N, E, D).
+    pub sigma0_attitude: Option<Triple>,
 }
 
 impl RawBlock {
@@ -130,7 +144,113 @@ impl RawBlock {
             ("psd", self.psd.is_some()),
             ("density", self.density.is_some()),
             ("drives", self.drives.is_some()),
+            ("states", self.states.is_some()),
+            ("trajectory", self.trajectory.is_some()),
+            ("imu", self.imu.is_some()),
+            ("earth_rate", self.earth_rate.is_some()),
+            ("sigma0_position", self.sigma0_position.is_some()),
+            ("sigma0_velocity", self.sigma0_velocity.is_some()),
+            ("sigma0_attitude", self.sigma0_attitude.is_some()),
         ]
+    }
+}
+
+/// `trajectory = { file = "…" }` or a built-in `{ kind = "stationary" | "straight" | "turn" |
+/// "flight", … }` of an `ins_ned` block. Which keys a kind takes is `build`'s.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawTrajectory {
+    pub file: Option<String>,
+    pub kind: Option<String>,
+    pub lat: Option<Quantity>,
+    pub lon: Option<Quantity>,
+    pub h: Option<Quantity>,
+    pub roll: Option<Quantity>,
+    pub pitch: Option<Quantity>,
+    pub yaw: Option<Quantity>,
+    pub speed: Option<Quantity>,
+    pub heading: Option<Quantity>,
+    pub radius: Option<Quantity>,
+    pub rate: Option<Quantity>,
+    pub duration: Option<Quantity>,
+    pub dt: Option<Quantity>,
+    pub legs: Option<Vec<RawLeg>>,
+}
+
+/// One leg of a `flight` trajectory: `{ kind = "straight" | "turn", duration = …, radius | rate }`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawLeg {
+    pub kind: String,
+    pub duration: Quantity,
+    pub radius: Option<Quantity>,
+    pub rate: Option<Quantity>,
+}
+
+/// The `imu` table of an `ins_ned` block: one table per sensor triad.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawImu {
+    pub accel: Option<RawSensor>,
+    pub gyro: Option<RawSensor>,
+}
+
+/// A triad's datasheet values for all axes, with per-axis overrides `x`, `y`, `z` (tables of
+/// the same keys; an override has no overrides of its own, which `build` checks).
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawSensor {
+    pub noise_density: Option<Quantity>,
+    pub bias_sigma: Option<Quantity>,
+    pub bias_tau: Option<Quantity>,
+    pub bias_rw_density: Option<Quantity>,
+    pub turn_on_sigma: Option<Quantity>,
+    pub scale_factor_sigma: Option<Quantity>,
+    pub x: Option<Box<RawSensor>>,
+    pub y: Option<Box<RawSensor>>,
+    pub z: Option<Box<RawSensor>>,
+}
+
+/// One quantity for all three axes, or a list of three (N, E, D).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Triple {
+    /// The same value on every axis.
+    One(Quantity),
+    /// One value per axis.
+    Three(Vec<Quantity>),
+}
+
+impl<'de> Deserialize<'de> for Triple {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl<'de> Visitor<'de> for V {
+            type Value = Triple;
+            fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+                f.write_str(r#"a quantity such as "1 m", or a list of three ["1 m", "1 m", "2 m"]"#)
+            }
+            fn visit_i64<E: de::Error>(self, v: i64) -> Result<Triple, E> {
+                self.visit_f64(v as f64)
+            }
+            fn visit_u64<E: de::Error>(self, v: u64) -> Result<Triple, E> {
+                self.visit_f64(v as f64)
+            }
+            fn visit_f64<E: de::Error>(self, v: f64) -> Result<Triple, E> {
+                Ok(Triple::One(Quantity {
+                    value: v,
+                    unit: None,
+                }))
+            }
+            fn visit_str<E: de::Error>(self, s: &str) -> Result<Triple, E> {
+                parse_quantity_str(s).map(Triple::One).map_err(E::custom)
+            }
+            fn visit_map<A: MapAccess<'de>>(self, m: A) -> Result<Triple, A::Error> {
+                Quantity::deserialize(MapAccessDeserializer::new(m)).map(Triple::One)
+            }
+            fn visit_seq<A: SeqAccess<'de>>(self, s: A) -> Result<Triple, A::Error> {
+                Vec::<Quantity>::deserialize(SeqAccessDeserializer::new(s)).map(Triple::Three)
+            }
+        }
+        d.deserialize_any(V)
     }
 }
 

@@ -70,6 +70,22 @@ pub(super) fn block_states(
     let mut units = Vec::with_capacity(raw.len());
     for (i, b) in raw.iter().enumerate() {
         let key = format!("model.blocks[{i}]");
+        if b.kind == super::ins::KIND {
+            // An INS block's states follow the raw states, before any scalar block's: the
+            // model's state order is the file's.
+            if let Some(j) = raw[..i].iter().position(|p| p.kind != super::ins::KIND) {
+                return Err(err(
+                    format!("{key}.kind"),
+                    format!(
+                        "an \"ins_ned\" block must come before the scalar blocks (model.blocks[{j}] is a {:?} block): list it first",
+                        raw[j].kind
+                    ),
+                ));
+            }
+            states.extend(super::ins::states(cx, &key, b)?);
+            units.push(None);
+            continue;
+        }
         let unit = if b.kind == "white" {
             None
         } else {
@@ -109,6 +125,9 @@ pub(super) fn build_blocks(
 ) -> Result<Vec<Block>, InputError> {
     let mut out = Vec::with_capacity(raw.len());
     for (i, b) in raw.iter().enumerate() {
+        if b.kind == super::ins::KIND {
+            continue; // built by `ins` into the nominal part
+        }
         let key = format!("model.blocks[{i}]");
         out.push(block(cx, &key, b, units[i].as_ref(), states)?);
     }
@@ -133,7 +152,7 @@ fn block(
         other => Err(err(
             e.k("kind"),
             format!(
-                "unknown block kind {other:?}: expected \"random_constant\", \"random_walk\", \"gauss_markov\", \"gauss_markov2\" or \"white\""
+                "unknown block kind {other:?}: expected \"random_constant\", \"random_walk\", \"gauss_markov\", \"gauss_markov2\", \"white\" or \"ins_ned\""
             ),
         )),
     }

@@ -16,6 +16,7 @@
 //! * `profiles` — profiles, `[profiles]` and CSV files;
 //! * `model` — the raw states and nominal matrices;
 //! * `blocks` — one constructor per building-block kind; `drives` — their couplings;
+//! * `ins` — the `ins_ned` block: trajectory, IMU datasheet, initial errors;
 //! * `varying` — `F_varying` entries and the known input, after augmentation;
 //! * `measurement` — H, R and channel names;
 //! * `settings` — `[ensemble]`, `[acceptance]`, `[mutation]`.
@@ -24,6 +25,7 @@ mod blocks;
 mod check;
 mod context;
 mod drives;
+mod ins;
 mod measurement;
 mod model;
 mod profiles;
@@ -60,6 +62,9 @@ pub(super) struct Built {
     pub mutation: Option<Mutation>,
     pub notes: Vec<String>,
     pub attachments: Vec<(String, Vec<u8>)>,
+    /// The time the model is defined up to (the end of an `ins_ned` trajectory) and the key
+    /// that sets it; `None`: any time.
+    pub defined_until: Option<(f64, String)>,
 }
 
 /// Validates a raw scenario; `resolve` reads the files it references.
@@ -71,7 +76,7 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
     let grid = time::grid(&raw.time)?;
     let record_every = time::record_every(&raw.time)?;
     profiles::named(&mut cx, raw.profiles.as_ref())?;
-    let (model, measurement_every) = linear_model(&mut cx, &raw)?;
+    let (model, measurement_every, defined_until) = linear_model(&mut cx, &raw, grid.duration_s())?;
     let ensemble = settings::ensemble(&raw.ensemble, &mut cx.notes)?;
     let acceptance = settings::acceptance(raw.acceptance.as_ref(), grid.steps())?;
     if let Some(c) = &acceptance.checkpoints {
@@ -92,21 +97,43 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
         mutation,
         notes: cx.notes,
         attachments: cx.attachments,
+        defined_until,
     })
 }
 
-/// The model of `[model]` and `[measurement]`: the raw part, the blocks appended to it, the
-/// time-varying entries and known input, the measurement; with the measurement cadence, which is
-/// checked against it before the assembled model is validated.
-fn linear_model(cx: &mut Ctx<'_>, raw: &RawScenario) -> Result<(LinearModel, usize), InputError> {
+/// A built model, its measurement cadence and the time it is defined up to.
+type BuiltModel = (LinearModel, usize, Option<(f64, String)>);
+
+/// The model of `[model]` and `[measurement]`: the raw part, the `ins_ned` blocks and then the
+/// scalar blocks appended to it, the time-varying entries and known input, the measurement; with
+/// the measurement cadence, which is checked against it before the assembled model is
+/// validated, and the end of the shortest INS trajectory.
+fn linear_model(
+    cx: &mut Ctx<'_>,
+    raw: &RawScenario,
+    duration_s: f64,
+) -> Result<BuiltModel, InputError> {
     let m = &raw.model;
     let blocks_raw = m.blocks.as_deref().unwrap_or(&[]);
     // Block states are named before any block is built, so couplings can target any state.
     let mut states = model::raw_states(cx, m)?;
     let n_nom = states.len();
-    let nominal = model::nominal(cx, m, &states, !blocks_raw.is_empty())?;
+    let mut nominal = model::nominal(cx, m, &states, !blocks_raw.is_empty())?;
     let units = blocks::block_states(cx, blocks_raw, &mut states)?;
     check_dim("model.blocks", "states in total", states.len())?;
+    let mut defined_until: Option<(f64, String)> = None;
+    for (i, b) in blocks_raw.iter().enumerate() {
+        if b.kind == ins::KIND {
+            let key = format!("model.blocks[{i}]");
+            let (parts, end) = ins::block(cx, &key, b, duration_s)?;
+            nominal = nominal
+                .append(parts)
+                .map_err(|e| InputError::at(format!("{key}.name"), e.reason))?;
+            if defined_until.as_ref().is_none_or(|(t, _)| end < *t) {
+                defined_until = Some((end, format!("{key}.trajectory")));
+            }
+        }
+    }
     let blocks = blocks::build_blocks(cx, blocks_raw, &units, &states)?;
     let mut parts = crate::blocks::augment(nominal, &blocks).map_err(|e| e.under("model"))?;
     // Raw time-varying F entries and the input come after augmentation: they may name block
@@ -119,7 +146,14 @@ fn linear_model(cx: &mut Ctx<'_>, raw: &RawScenario) -> Result<(LinearModel, usi
     let meas = raw.measurement.as_ref();
     measurement::add_measurement(cx, meas, m, &states, n_nom, &mut parts)?;
     let measurement_every = time::measurement_every(meas, parts.h.is_some())?;
-    Ok((LinearModel::new(parts)?, measurement_every))
+    Ok((LinearModel::new(parts)?, measurement_every, defined_until))
+}
+
+/// A built-in trajectory from its raw table (`truthsim trajectory`).
+pub(super) fn standalone_trajectory(
+    t: &super::raw::RawTrajectory,
+) -> Result<crate::ins::Trajectory, InputError> {
+    ins::standalone(t)
 }
 
 /// `name`: non-empty, letters, digits, `_`, `-` and `.` only (trimmed).

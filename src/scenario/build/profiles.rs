@@ -92,7 +92,7 @@ impl Ctx<'_> {
             .as_deref()
             .ok_or_else(|| err(&fkey, "missing: a csv profile needs `file`"))?;
         let Some(column) = &t.column else {
-            let bytes = self.csv_bytes(&fkey, file)?;
+            let bytes = self.file_bytes(&fkey, file)?;
             let (t_s, value) = parse_csv(file.trim(), &bytes).map_err(|e| err(&fkey, e))?;
             return Ok(Profile::Table { t_s, value });
         };
@@ -100,7 +100,7 @@ impl Ctx<'_> {
         let table = match self.tables.get(&name) {
             Some(t) => t.clone(),
             None => {
-                let bytes = self.csv_bytes(&fkey, file)?;
+                let bytes = self.file_bytes(&fkey, file)?;
                 let parsed =
                     std::sync::Arc::new(CsvTable::parse(&name, &bytes).map_err(|e| err(&fkey, e))?);
                 self.tables.insert(name.clone(), parsed.clone());
@@ -124,7 +124,7 @@ impl Ctx<'_> {
 
     /// The bytes of a referenced file, read once through the resolver and kept as an attachment
     /// under the name as written.
-    fn csv_bytes(&mut self, key: &str, file: &str) -> Result<Vec<u8>, InputError> {
+    pub(super) fn file_bytes(&mut self, key: &str, file: &str) -> Result<Vec<u8>, InputError> {
         let f = file.trim();
         if f.is_empty() || f.starts_with('/') || f.starts_with('\\') || f.contains(':') {
             return Err(err(
