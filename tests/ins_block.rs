@@ -1,4 +1,4 @@
-//! The `ins_ned` scenario block (`docs/scenario-format.md` §3.9, `docs/ins.md` §7): the
+//! The `ins_ned` scenario block (`docs/scenario-format.md` §3.8.1, `docs/ins.md` §7): the
 //! assembled model equals the error model of `truthsim::ins` along the trajectory, a trajectory
 //! is swapped by one line, `truthsim trajectory` writes what the block generates, and bad input
 //! (trajectory files, keys, IMU units, `--duration`) is exit 2 naming the file, key or line and

@@ -462,7 +462,7 @@ impl Scenario {
 
 /// A built-in trajectory from the text of a table such as `{ kind = "turn", lat = "45 deg",
 /// speed = "60 m/s", rate = "3 deg/s", duration = "120 s" }`, with the keys of an `ins_ned`
-/// block's `trajectory` (`docs/scenario-format.md` §3.9); without a scenario, `duration` is
+/// block's `trajectory` (`docs/scenario-format.md` §3.8.1); without a scenario, `duration` is
 /// required (except for `flight`, whose legs give it). Errors name `trajectory.<key>`.
 pub fn builtin_trajectory(table: &str) -> Result<crate::ins::Trajectory, InputError> {
     #[derive(Deserialize)]

@@ -1,4 +1,4 @@
-//! The `ins_ned` building block (`docs/scenario-format.md` §3.9): its keys, its trajectory (a
+//! The `ins_ned` building block (`docs/scenario-format.md` §3.8.1): its keys, its trajectory (a
 //! CSV file read through the resolver and attached, or a built-in kind), its IMU datasheet, its
 //! initial navigation errors and its Earth rate, validated with their key paths and turned into
 //! the block's model parts by [`crate::ins::model_parts`].
@@ -113,7 +113,12 @@ pub(super) fn block(
     let imu_key = format!("{key}.imu");
     let sheet = datasheet(cx, &imu_key, b)?;
     let imu = ImuSpec::from_datasheet(&sheet, &imu_key)?;
-    cx.notes.extend(imu.notes.iter().cloned());
+    // A triad-level value converts once per axis: note it once.
+    for n in &imu.notes {
+        if !cx.notes.contains(n) {
+            cx.notes.push(n.clone());
+        }
+    }
     let model = InsModel::new(&b.name, options(set, earth_rate), imu).map_err(|e| {
         let k = if e.key == "name" {
             "name"
