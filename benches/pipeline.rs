@@ -123,6 +123,8 @@ fn main() {
             "W3 (600 s)",
             format!("{root}/benches/scenarios/w3_ins15.toml"),
         ),
+        // The INS block flown along its trajectory (issue #13): held to W3's bound.
+        ("ins_ned_flight", "ins_ned_flight".to_string()),
     ];
     let out = std::env::temp_dir().join(format!("truthsim-bench-{}.mcap", std::process::id()));
     println!(
@@ -164,7 +166,8 @@ fn main() {
         if label.starts_with("W1") {
             w1_rate = Some(run_steps / e);
         }
-        if let (true, Some(rate)) = (label.starts_with("W3"), w1_rate) {
+        let bounded = label.starts_with("W3") || label.starts_with("ins_ned");
+        if let (true, Some(rate)) = (bounded, w1_rate) {
             let normals = run_steps * normals_per_step(&s) as f64;
             let t_normals = normals / rate;
             println!(

@@ -183,7 +183,7 @@ pub struct TrajectoryArgs {
     /// Length (not for flight, whose legs give it).
     #[arg(long, allow_hyphen_values = true)]
     pub duration: Option<String>,
-    /// Row spacing (default 0.1 s; a stationary trajectory: its duration).
+    /// Row spacing (default 1 s; a stationary trajectory: its duration).
     #[arg(long, allow_hyphen_values = true)]
     pub dt: Option<String>,
     /// A leg of a flight, in order: "straight,DURATION" or "turn,DURATION,rate=R|radius=R",

@@ -221,7 +221,7 @@ fn a_trajectory_is_swapped_by_one_line() {
         ],
     );
     assert_eq!(code, 0, "{out}{err}");
-    assert!(out.contains("6001 rows"), "{out}");
+    assert!(out.contains("601 rows"), "{out}");
     let from_file = flight_copy(&dir, "file.toml", |t| {
         t.lines()
             .map(|l| {

@@ -5,7 +5,7 @@
 //!
 //! Owns which keys the block and each trajectory kind take, the units those keys are read in
 //! (an angle needs its unit; a bare length, speed or time is in m, m/s or s) and the defaults
-//! (a built-in trajectory lasts as long as the scenario, rows every 0.1 s, a stationary one has
+//! (a built-in trajectory lasts as long as the scenario, rows every 1 s, a stationary one has
 //! two rows). The physics is [`crate::ins`]'s.
 
 use super::check::{err, one_of, only_keys};
@@ -35,7 +35,7 @@ const KEYS: &[&str] = &[
 ];
 
 /// Row spacing of a moving built-in trajectory when `dt` is not given (s).
-const DEFAULT_ROW_DT_S: f64 = 0.1;
+const DEFAULT_ROW_DT_S: f64 = 1.0;
 
 /// The block's state set from `states` (9, 15 or 21; default 15).
 fn state_set(key: &str, b: &RawBlock) -> Result<InsStates, InputError> {
