@@ -92,13 +92,54 @@ pub fn analytic(args: AnalyticArgs) -> Outcome {
         &mut StopOnCtrlC,
     )?;
     timing::mark("analytic walked");
+    let filters = if args.json {
+        let steps: std::collections::BTreeSet<usize> = recorded.iter().map(|r| r.0).collect();
+        pipeline::analyze_filters(&s, &|k| steps.contains(&k))?
+    } else {
+        let steps: std::collections::BTreeSet<usize> =
+            walk.side.checkpoints.keys().copied().collect();
+        pipeline::analyze_filters(&s, &|k| steps.contains(&k))?
+    };
     if args.json {
-        let text = analytic_json(&s, &walk, &recorded)?;
+        let text = analytic_json(&s, &walk, &recorded, &filters)?;
         emit(&format!("{text}\n"));
         return Ok(0);
     }
     emit(&analytic_table(&s, &walk));
+    for f in &filters {
+        emit(&filter_table(&s, f));
+    }
     Ok(0)
+}
+
+/// One filter's block of the `analytic` table: actual and reported σ per design state at the
+/// checkpoints, and the largest ratio over the whole run.
+fn filter_table(s: &Scenario, f: &pipeline::FilterAnalysis) -> String {
+    let mut out = format!(
+        "\nfilter {}: covariance analysis, actual σ (√P_e) / reported σ (√P̂)\n{:>10} {:>12}",
+        f.name, "step", "t [s]"
+    );
+    for st in &f.states {
+        out.push_str(&format!(" {:>24}", st));
+    }
+    out.push('\n');
+    for m in &f.moments {
+        out.push_str(&format!("{:>10} {:>12.4}", m.step, s.grid.time(m.step)));
+        for i in 0..f.states.len() {
+            out.push_str(&format!(
+                " {:>11.4e} / {:>10.4e}",
+                m.error_cov[(i, i)].max(0.0).sqrt(),
+                m.reported[(i, i)].max(0.0).sqrt()
+            ));
+        }
+        out.push('\n');
+    }
+    out.push_str("largest actual / reported σ over every step:");
+    for (name, r) in f.states.iter().zip(&f.summary.max_sigma_ratio) {
+        out.push_str(&format!(" {name} {r:.4}"));
+    }
+    out.push('\n');
+    out
 }
 
 fn mat_json(a: &faer::Mat<f64>) -> Value {
@@ -135,6 +176,20 @@ struct AnalyticJson<'a> {
     times: Vec<f64>,
     mean: Vec<&'a [f64]>,
     covariance: Vec<Value>,
+    filters: Vec<FilterJson<'a>>,
+}
+
+/// One design filter of `analytic --json` (`docs/cli.md`): its covariance analysis at the same
+/// recorded times as the state's moments.
+#[derive(serde::Serialize)]
+struct FilterJson<'a> {
+    name: &'a str,
+    states: &'a [String],
+    times: Vec<f64>,
+    error_mean: Vec<&'a [f64]>,
+    error_covariance: Vec<Value>,
+    reported_covariance: Vec<Value>,
+    max_sigma_ratio: Vec<Value>,
 }
 
 /// F, G at t = 0 when time-varying; H, R are `[]` without a measurement.
@@ -164,6 +219,7 @@ fn analytic_json(
     s: &Scenario,
     walk: &AnalyticWalk,
     recorded: &[(usize, Vec<f64>, Vec<f64>)],
+    filters: &[pipeline::FilterAnalysis],
 ) -> Result<String, Error> {
     let m = &s.model;
     let n = m.n();
@@ -193,6 +249,24 @@ fn analytic_json(
         covariance: recorded
             .iter()
             .map(|(_, _, cov)| rows_json(n, cov))
+            .collect(),
+        filters: filters
+            .iter()
+            .map(|f| FilterJson {
+                name: &f.name,
+                states: &f.states,
+                times: f.moments.iter().map(|m| s.grid.time(m.step)).collect(),
+                error_mean: f.moments.iter().map(|m| m.error_mean.as_slice()).collect(),
+                error_covariance: f.moments.iter().map(|m| mat_json(&m.error_cov)).collect(),
+                reported_covariance: f.moments.iter().map(|m| mat_json(&m.reported)).collect(),
+                // ∞ (P̂_ii = 0 < P_e,ii) is the string "inf": JSON has no infinity.
+                max_sigma_ratio: f
+                    .summary
+                    .max_sigma_ratio
+                    .iter()
+                    .map(|r| if r.is_finite() { json!(r) } else { json!("inf") })
+                    .collect(),
+            })
             .collect(),
     };
     let diverged = || -> Error {

@@ -42,6 +42,7 @@ pub mod engine;
 pub mod error;
 pub mod experiment;
 pub mod files;
+pub mod filter;
 pub mod ins;
 pub mod linalg;
 pub mod log;

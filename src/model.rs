@@ -824,7 +824,7 @@ fn check_finite(key: &str, a: &Mat<f64>) -> Result<(), InputError> {
 
 /// Checks that `a` is finite, symmetric (to 1e-12 relative) and positive semi-definite (smallest
 /// eigenvalue ≥ −1e-12·largest), then makes it exactly symmetric.
-fn check_sym_psd(key: &str, a: &mut Mat<f64>) -> Result<(), InputError> {
+pub(crate) fn check_sym_psd(key: &str, a: &mut Mat<f64>) -> Result<(), InputError> {
     check_finite(key, a)?;
     let n = a.nrows();
     for i in 0..n {

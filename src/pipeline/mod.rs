@@ -5,6 +5,7 @@
 //! limits      resource bounds checked before any work (memory a request would take)
 //! prepared    Scenario → Prepared: which model is discretized how (exact, simulated side)
 //! design      which steps the acceptance tests look at (a named Design)
+//! filters     the covariance analysis of the scenario's design filters
 //! streamed    the run through time in segments: discretize, propagate, simulate (and the
 //!             analytic-only pass of check and analytic)
 //! evidence    engine result | log | another simulator's runs → Evidence
@@ -19,6 +20,7 @@
 
 mod design;
 mod evidence;
+mod filters;
 mod inputs;
 mod limits;
 mod logged;
@@ -30,6 +32,7 @@ mod to_log;
 
 pub use design::Design;
 pub use evidence::{Evidence, RowSource};
+pub use filters::{FilterAnalysis, analyze_filters};
 pub use inputs::row_major;
 pub use limits::{
     MAX_CHECKPOINTS, MAX_KEPT_BYTES, MAX_KEPT_RUNS, MAX_STACK_DIM, check_checkpoint_count,

@@ -140,6 +140,8 @@ pub struct Scenario {
     pub notes: Vec<String>,
     /// The text and files the scenario was built from.
     pub source: ScenarioSource,
+    /// The `[[filter]]` design filters judged against the model (`docs/filters.md`).
+    pub filters: Vec<crate::filter::FilterDesign>,
     record_every_explicit: bool,
     /// The time the model is defined up to (an `ins_ned` trajectory's end) and its key.
     defined_until: Option<(f64, String)>,
@@ -340,6 +342,7 @@ impl Scenario {
                 origin: origin.to_string(),
                 attachments: b.attachments,
             },
+            filters: b.filters,
             record_every_explicit,
             defined_until: b.defined_until,
         })
@@ -381,6 +384,7 @@ impl Scenario {
                 origin: format!("rust:{name}"),
                 attachments: Vec::new(),
             },
+            filters: Vec::new(),
             record_every_explicit: false,
             defined_until: None,
         })

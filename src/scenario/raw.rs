@@ -15,7 +15,7 @@ use serde::de::{self, Deserializer, MapAccess, SeqAccess, Visitor};
 
 pub type Matrix = Vec<Vec<f64>>;
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawScenario {
     pub name: String,
@@ -29,15 +29,41 @@ pub struct RawScenario {
     pub ensemble: RawEnsemble,
     pub acceptance: Option<RawAcceptance>,
     pub mutation: Option<RawMutation>,
+    pub filter: Option<Vec<RawFilter>>,
 }
 
-#[derive(Debug, Deserialize)]
+/// One `[[filter]]` table: a design filter run against the truth.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawFilter {
+    pub name: String,
+    pub same_as_truth: Option<bool>,
+    pub states: Option<Vec<String>>,
+    pub map: Option<BTreeMap<String, BTreeMap<String, f64>>>,
+    pub model: Option<RawModel>,
+    pub measurement: Option<RawFilterMeasurement>,
+}
+
+/// `[filter.measurement]`: the truth channels a filter processes, with its own H and R.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawFilterMeasurement {
+    pub channels: Option<Vec<String>>,
+    #[serde(rename = "H")]
+    pub h: Option<Matrix>,
+    #[serde(rename = "R")]
+    pub r: Option<Matrix>,
+    #[serde(rename = "inflate_R")]
+    pub inflate_r: Option<f64>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawUnits {
     pub g_mps2: Option<f64>,
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawTime {
     pub dt_s: f64,
@@ -47,7 +73,7 @@ pub struct RawTime {
     pub record_every: Option<usize>,
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawModel {
     pub states: Option<Vec<StateSpec>>,
@@ -71,9 +97,15 @@ pub struct RawModel {
     pub f_varying: Option<Vec<RawVarying>>,
     pub input: Option<RawInput>,
     pub blocks: Option<Vec<RawBlock>>,
+    /// A discrete filter design's Φ̂ (only in `[filter.model]`).
+    #[serde(rename = "Phi")]
+    pub phi: Option<Matrix>,
+    /// A discrete filter design's Q̂d (only in `[filter.model]`).
+    #[serde(rename = "Qd")]
+    pub qd: Option<Matrix>,
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawVarying {
     pub row: Index,
@@ -82,7 +114,7 @@ pub struct RawVarying {
     pub profile: ProfileSpec,
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawInput {
     pub names: Option<Vec<String>>,
@@ -93,7 +125,7 @@ pub struct RawInput {
 
 /// One `[[model.blocks]]` entry. All parameters are optional here; `build` checks which ones the
 /// block's `kind` needs and rejects the ones it does not use.
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawBlock {
     pub kind: String,
@@ -157,7 +189,7 @@ impl RawBlock {
 
 /// `trajectory = { file = "…" }` or a built-in `{ kind = "stationary" | "straight" | "turn" |
 /// "flight", … }` of an `ins_ned` block. Which keys a kind takes is `build`'s.
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawTrajectory {
     pub file: Option<String>,
@@ -178,7 +210,7 @@ pub struct RawTrajectory {
 }
 
 /// One leg of a `flight` trajectory: `{ kind = "straight" | "turn", duration = …, radius | rate }`.
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawLeg {
     pub kind: String,
@@ -188,7 +220,7 @@ pub struct RawLeg {
 }
 
 /// The `imu` table of an `ins_ned` block: one table per sensor triad.
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawImu {
     pub accel: Option<RawSensor>,
@@ -197,7 +229,7 @@ pub struct RawImu {
 
 /// A triad's datasheet values for all axes, with per-axis overrides `x`, `y`, `z` (tables of
 /// the same keys; an override has no overrides of its own, which `build` checks).
-#[derive(Debug, Default, Deserialize)]
+#[derive(Debug, Clone, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawSensor {
     pub noise_density: Option<Quantity>,
@@ -254,14 +286,14 @@ impl<'de> Deserialize<'de> for Triple {
     }
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawMeasurement {
     pub every_steps: Option<usize>,
     pub channels: Option<Vec<RawChannel>>,
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawChannel {
     pub name: String,
@@ -272,7 +304,7 @@ pub struct RawChannel {
     pub variance: Option<f64>,
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawEnsemble {
     pub runs: u64,
@@ -280,7 +312,7 @@ pub struct RawEnsemble {
     pub keep_runs: Option<usize>,
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawAcceptance {
     pub alpha: Option<f64>,
@@ -289,7 +321,7 @@ pub struct RawAcceptance {
     pub normality: Option<Vec<usize>>,
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawMutation {
     pub description: Option<String>,

@@ -19,12 +19,14 @@
 //! * `ins` — the `ins_ned` block: trajectory, IMU datasheet, initial errors;
 //! * `varying` — `F_varying` entries and the known input, after augmentation;
 //! * `measurement` — H, R and channel names;
-//! * `settings` — `[ensemble]`, `[acceptance]`, `[mutation]`.
+//! * `settings` — `[ensemble]`, `[acceptance]`, `[mutation]`;
+//! * `filter` — the `[[filter]]` designs, over the assembled truth model.
 
 mod blocks;
 mod check;
 mod context;
 mod drives;
+mod filter;
 mod ins;
 mod measurement;
 mod model;
@@ -65,6 +67,8 @@ pub(super) struct Built {
     /// The time the model is defined up to (the end of an `ins_ned` trajectory) and the key
     /// that sets it; `None`: any time.
     pub defined_until: Option<(f64, String)>,
+    /// The `[[filter]]` designs, in file order.
+    pub filters: Vec<crate::filter::FilterDesign>,
 }
 
 /// Validates a raw scenario; `resolve` reads the files it references.
@@ -76,7 +80,29 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
     let grid = time::grid(&raw.time)?;
     let record_every = time::record_every(&raw.time)?;
     profiles::named(&mut cx, raw.profiles.as_ref())?;
-    let (model, measurement_every, defined_until) = linear_model(&mut cx, &raw, grid.duration_s())?;
+    for (k, given) in [
+        ("Phi", raw.model.phi.is_some()),
+        ("Qd", raw.model.qd.is_some()),
+    ] {
+        if given {
+            return Err(err(
+                format!("model.{k}"),
+                "a discrete Φ, Qd is for a filter design ([filter.model]); the truth is a continuous model",
+            ));
+        }
+    }
+    let (model, measurement_every, defined_until) = linear_model(
+        &mut cx,
+        &raw.model,
+        raw.measurement.as_ref(),
+        grid.duration_s(),
+    )?;
+    let filters = filter::filters(
+        &mut cx,
+        raw.filter.as_deref().unwrap_or(&[]),
+        &model,
+        grid.duration_s(),
+    )?;
     let ensemble = settings::ensemble(&raw.ensemble, &mut cx.notes)?;
     let acceptance = settings::acceptance(raw.acceptance.as_ref(), grid.steps())?;
     if let Some(c) = &acceptance.checkpoints {
@@ -98,6 +124,7 @@ pub(super) fn build(raw: RawScenario, resolve: &Resolver<'_>) -> Result<Built, I
         notes: cx.notes,
         attachments: cx.attachments,
         defined_until,
+        filters,
     })
 }
 
@@ -110,10 +137,10 @@ type BuiltModel = (LinearModel, usize, Option<(f64, String)>);
 /// validated, and the end of the shortest INS trajectory.
 fn linear_model(
     cx: &mut Ctx<'_>,
-    raw: &RawScenario,
+    m: &super::raw::RawModel,
+    meas: Option<&super::raw::RawMeasurement>,
     duration_s: f64,
 ) -> Result<BuiltModel, InputError> {
-    let m = &raw.model;
     let blocks_raw = m.blocks.as_deref().unwrap_or(&[]);
     // Block states are named before any block is built, so couplings can target any state.
     let mut states = model::raw_states(cx, m)?;
@@ -143,7 +170,6 @@ fn linear_model(
         let n = parts.states.len();
         parts.input = Some(varying::known_input(cx, inp, n_nom, n)?);
     }
-    let meas = raw.measurement.as_ref();
     measurement::add_measurement(cx, meas, m, &states, n_nom, &mut parts)?;
     let measurement_every = time::measurement_every(meas, parts.h.is_some())?;
     Ok((LinearModel::new(parts)?, measurement_every, defined_until))

@@ -175,7 +175,7 @@ fn noise_names(m: &RawModel, p: usize) -> Result<Vec<String>, InputError> {
 }
 
 /// P0, given as the matrix `P0` or as the standard deviations `sigma0` (exactly one).
-fn initial_covariance(
+pub(super) fn initial_covariance(
     cx: &mut Ctx<'_>,
     m: &RawModel,
     states: &[StateU],
@@ -212,7 +212,11 @@ fn initial_covariance(
 }
 
 /// `x0_mean`, one quantity per state (default zeros).
-fn initial_mean(cx: &mut Ctx<'_>, m: &RawModel, states: &[StateU]) -> Result<Vec<f64>, InputError> {
+pub(super) fn initial_mean(
+    cx: &mut Ctx<'_>,
+    m: &RawModel,
+    states: &[StateU],
+) -> Result<Vec<f64>, InputError> {
     let n = states.len();
     let Some(v) = &m.x0_mean else {
         return Ok(vec![0.0; n]);

@@ -1,0 +1,19 @@
+//! Design filters judged against the truth model (`docs/filters.md`): the Kalman filter a user
+//! will fly — often reduced-order or hand-tuned — run against the truth it is meant for.
+//!
+//! Owns the data flow from a filter's description to what it really does:
+//!
+//! ```text
+//! FilterDesign (T, Φ̂/F̂, Q̂, P̂0, x̂0, channels, Ĥ, R̂)                    (design)
+//!   + truth LinearModel, grid ──analyze──▶ per step: μ_e, P_e, P̂, S     (analysis)
+//! ```
+//!
+//! `analysis` is the exact answer (covariance analysis of the augmented [x; x̂]); it needs no
+//! Monte Carlo. It does not parse scenarios (`crate::scenario` builds designs from `[[filter]]`
+//! tables) and draws no random number.
+
+pub mod analysis;
+pub mod design;
+
+pub use analysis::{AnalysisSummary, FilterMoments, Innovation, analyze, spd_inverse};
+pub use design::{DesignDynamics, FilterDesign};
