@@ -87,9 +87,9 @@ rm -f "$outdir"/.shard-*.partial.mcap "$outdir"/.merged.*.partial.mcap
 dependency=()
 if ((${#missing[@]} > 0)); then
   list=$(IFS=,; echo "${missing[*]}")
-  array_job=$("$SBATCH" --parsable --array="$list" --cpus-per-task="$CPUS_PER_TASK" \
+  array_job=$(TRUTHSIM_SHARDS=$TASKS "$SBATCH" --parsable --array="$list" --cpus-per-task="$CPUS_PER_TASK" \
     --job-name=truthsim-shard --output="$outdir/logs/shard-%a.%A.out" \
-    --export="ALL,TRUTHSIM_SHARDS=$TASKS" "${sbatch_all[@]}" \
+    --export=ALL "${sbatch_all[@]}" \
     "$here/truthsim-array.sbatch" "$SCENARIO" "$outdir" "${RUN_ARGS[@]}") ||
     { echo "resume.sh: error: sbatch refused the array job (its message is above)" >&2; exit 1; }
   array_job=${array_job%%;*}
@@ -97,9 +97,9 @@ if ((${#missing[@]} > 0)); then
   dependency=(--dependency="afterok:$array_job" --kill-on-invalid-dep=yes)
   echo "array_job=$array_job"
 fi
-merge_job=$("$SBATCH" --parsable "${dependency[@]}" --cpus-per-task=1 \
+merge_job=$(TRUTHSIM_SHARDS=$TASKS "$SBATCH" --parsable "${dependency[@]}" --cpus-per-task=1 \
   --job-name=truthsim-merge --output="$outdir/logs/merge.%j.out" \
-  --export="ALL,TRUTHSIM_SHARDS=$TASKS" "${sbatch_all[@]}" \
+  --export=ALL "${sbatch_all[@]}" \
   "$here/truthsim-merge.sbatch" "$outdir" "${MERGE_ARGS[@]}") || {
   echo "resume.sh: error: sbatch refused the merge job (its message is above)" >&2
   [[ -z ${array_job:-} ]] || { echo "resume.sh: cancelling the array $array_job" >&2; scancel "$array_job" || true; }

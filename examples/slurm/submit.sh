@@ -124,12 +124,15 @@ mkdir -p "$outdir/logs"
   echo 'MERGE_JOBS=()'
 } >"$outdir/submit.env"
 
+# TRUTHSIM_SHARDS reaches the jobs through the submitting environment and --export=ALL, not
+# as --export=ALL,VAR=…: with a variable list, each task's launch took up to ~1 s longer on the
+# test cluster (measured: tasks 4.1–5.4 s against 3.8–3.9 s, docs/distributed.md §8).
 # The array, then the merge on afterok: the merge starts only if every task exits 0, and
 # --kill-on-invalid-dep cancels it as soon as one task fails or is cancelled (instead of leaving
 # it pending forever with DependencyNeverSatisfied); resume.sh then reruns what is missing.
-array_job=$("$SBATCH" --parsable --array="0-$((tasks - 1))" --cpus-per-task="$cpus" \
+array_job=$(TRUTHSIM_SHARDS=$tasks "$SBATCH" --parsable --array="0-$((tasks - 1))" --cpus-per-task="$cpus" \
   --job-name=truthsim-shard --output="$outdir/logs/shard-%a.%A.out" \
-  --export="ALL,TRUTHSIM_SHARDS=$tasks" "${sbatch_args[@]}" \
+  --export=ALL "${sbatch_args[@]}" \
   "$here/truthsim-array.sbatch" "$scenario" "$outdir" "${run_args[@]}") ||
   {
     rm -f "$outdir/submit.env" # nothing was submitted: the directory may be used again
@@ -139,9 +142,9 @@ array_job=$("$SBATCH" --parsable --array="0-$((tasks - 1))" --cpus-per-task="$cp
 array_job=${array_job%%;*}
 echo "ARRAY_JOBS+=($array_job)" >>"$outdir/submit.env"
 
-merge_job=$("$SBATCH" --parsable --dependency="afterok:$array_job" --kill-on-invalid-dep=yes \
+merge_job=$(TRUTHSIM_SHARDS=$tasks "$SBATCH" --parsable --dependency="afterok:$array_job" --kill-on-invalid-dep=yes \
   --cpus-per-task=1 --job-name=truthsim-merge --output="$outdir/logs/merge.%j.out" \
-  --export="ALL,TRUTHSIM_SHARDS=$tasks" "${sbatch_args[@]}" \
+  --export=ALL "${sbatch_args[@]}" \
   "$here/truthsim-merge.sbatch" "$outdir" "${merge_args[@]}") || {
   echo "submit.sh: error: sbatch refused the merge job (its message is above); cancelling the array $array_job" >&2
   scancel "$array_job" || true

@@ -67,7 +67,7 @@ if [[ -n ${TRUTHSIM_SHARDS:-} ]]; then
   shards=$TRUTHSIM_SHARDS
 else
   whole_array || die 2 "this array (tasks $tmin…$tmax, step $tstep, ${tcount:-?} tasks) is not 0…K-1, so \
-the shard count cannot be taken from it: set TRUTHSIM_SHARDS=K (sbatch --export=ALL,TRUTHSIM_SHARDS=K …), \
+the shard count cannot be taken from it: set TRUTHSIM_SHARDS=K (TRUTHSIM_SHARDS=K sbatch --export=ALL …), \
 as resume.sh does"
   shard=(--shard auto)
   shards=$((tmax + 1))
