@@ -264,7 +264,13 @@ fn analytic_json(
                     .summary
                     .max_sigma_ratio
                     .iter()
-                    .map(|r| if r.is_finite() { json!(r) } else { json!("inf") })
+                    .map(|r| {
+                        if r.is_finite() {
+                            json!(r)
+                        } else {
+                            json!("inf")
+                        }
+                    })
                     .collect(),
             })
             .collect(),
@@ -419,6 +425,13 @@ pub fn run(args: RunArgs) -> Outcome {
     }
 
     timing::mark("scenario loaded");
+    if !s.filters.is_empty() && !args.quiet {
+        eprintln!(
+            "note: the {} [[filter]] design(s) of {} are analysed by `truthsim analytic` (exact covariance analysis); `run` simulates the truth model only and does not run the filters",
+            s.filters.len(),
+            s.name
+        );
+    }
     let mut prepared = Prepared::new(s)?;
     if let Some(run) = args.replay_run {
         if args.shard.is_some() {

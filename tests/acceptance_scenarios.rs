@@ -170,8 +170,12 @@ scenario_tests! {
     ex4_18_raw_passes => "ex4_18_raw",
     known_input_passes => "known_input",
     ex4_20_block_triangular_passes => "ex4_20_block_triangular",
+    gauss_markov_filter_passes => "gauss_markov_filter",
+    double_integrator_tracking_passes => "double_integrator_tracking",
+    ex4_18_filters_passes => "ex4_18_filters",
     ins_ned_stationary_passes => "ins_ned_stationary",
     ins_ned_flight_passes => "ins_ned_flight",
+    ins_ned_gnss_passes => "ins_ned_gnss",
 }
 
 #[test]

@@ -628,9 +628,15 @@ fn analytic_json_matches_the_spec_and_the_library_bit_for_bit() {
                 "qd",
                 "times",
                 "mean",
-                "covariance"
+                "covariance",
+                "filters"
             ]),
             "{name}: top-level keys"
+        );
+        assert_eq!(
+            v["filters"].as_array().map(Vec::len),
+            Some(s.filters.len()),
+            "{name}: one entry per [[filter]]"
         );
         assert_eq!(v["format"], "truthsim.analytic/1");
         assert_eq!(v["scenario"], s.name.as_str());

@@ -470,3 +470,48 @@ fn analytic_json_has_the_filters() {
     assert_eq!(f[1]["error_covariance"][0].as_array().unwrap().len(), 3);
     assert_eq!(f[1]["times"], v["times"]);
 }
+
+/// Every shipped scenario with a matched filter: P_e = P̂ at every step (≤ 1e-10 relative to
+/// the largest reported variance), and the unbiased error mean.
+#[test]
+fn every_shipped_matched_filter_reports_its_actual_error_covariance() {
+    let mut seen = 0;
+    for (name, _) in truthsim::scenario::builtin_names() {
+        let s = Scenario::load(&name).expect("built-in");
+        for (i, d) in s.filters.iter().enumerate() {
+            if !matches!(&d.dynamics, DesignDynamics::Continuous(m) if d.t.nrows() == s.model.n() && format!("{:?}", m.parts()) == format!("{:?}", s.model.parts()))
+            {
+                continue;
+            }
+            let (moments, _) = walk(&s, i);
+            let worst = moments
+                .iter()
+                .map(|m| max_rel(&m.error_cov, &m.reported))
+                .fold(0.0, f64::max);
+            assert!(worst <= 1e-10, "{name}/{}: {worst:e}", d.name);
+            println!("{name}/{}: max |P_e − P̂| / max P̂_ii = {worst:.1e}", d.name);
+            seen += 1;
+        }
+    }
+    assert!(seen >= 4, "matched filters checked: {seen}");
+}
+
+/// The reduced filters of the shipped scenarios are optimistic, by the amounts their headers
+/// state.
+#[test]
+fn the_shipped_reduced_filters_are_optimistic_by_what_their_headers_say() {
+    for (scenario, filter, state, ratio) in [
+        ("ex4_18_filters", "reduced", 0, 1.8688),
+        ("double_integrator_tracking", "piecewise", 1, 1.0203),
+    ] {
+        let s = Scenario::load(scenario).expect("built-in");
+        let i = s
+            .filters
+            .iter()
+            .position(|d| d.name == filter)
+            .expect("filter");
+        let (_, summary) = walk(&s, i);
+        let got = summary.max_sigma_ratio[state];
+        assert!((got - ratio).abs() < 5e-5, "{scenario}/{filter}: {got}");
+    }
+}

@@ -98,8 +98,13 @@ fn folder_and_builtins_match_and_all_validate() {
         assert!((1000..=10_000).contains(&s.ensemble.runs), "{name}: runs");
         let run_steps = s.ensemble.runs as f64 * s.grid.steps() as f64;
         // ins_ned_flight is the INS speed workload its issue fixes (10 min at 100 Hz, 1 000
-        // runs: 6·10⁷ run-steps, a few seconds); every other scenario is a quick run.
-        let limit = if name == "ins_ned_flight" { 6e7 } else { 2.5e7 };
+        // runs: 6·10⁷ run-steps, a few seconds), and ins_ned_gnss is that flight aided; every
+        // other scenario is a quick run.
+        let limit = if name.starts_with("ins_ned_") {
+            6e7
+        } else {
+            2.5e7
+        };
         assert!(
             run_steps <= limit,
             "{name}: {run_steps} run-steps is not a quick run"

@@ -316,6 +316,13 @@ pub fn analyze(
             p = p_new;
         }
         for (i, r) in ratio.iter_mut().enumerate() {
+            if !(cee[(i, i)].is_finite() && p[(i, i)].is_finite()) {
+                return Err(NumericalError::new(
+                    format!("filter {:?} at step {k}", design.name),
+                    "its error covariance is not finite (the filter or the truth diverges in double precision)",
+                )
+                .into());
+            }
             let (a, b) = (cee[(i, i)].max(0.0), p[(i, i)]);
             let q = if b > 0.0 {
                 (a / b).sqrt()

@@ -199,12 +199,28 @@ const BUILTINS: &[(&str, &str)] = &[
         include_str!("../../scenarios/ex4_20_block_triangular.toml"),
     ),
     (
+        "gauss_markov_filter",
+        include_str!("../../scenarios/gauss_markov_filter.toml"),
+    ),
+    (
+        "double_integrator_tracking",
+        include_str!("../../scenarios/double_integrator_tracking.toml"),
+    ),
+    (
+        "ex4_18_filters",
+        include_str!("../../scenarios/ex4_18_filters.toml"),
+    ),
+    (
         "ins_ned_stationary",
         include_str!("../../scenarios/ins_ned_stationary.toml"),
     ),
     (
         "ins_ned_flight",
         include_str!("../../scenarios/ins_ned_flight.toml"),
+    ),
+    (
+        "ins_ned_gnss",
+        include_str!("../../scenarios/ins_ned_gnss.toml"),
     ),
 ];
 

@@ -80,10 +80,14 @@ fn design(
         return Ok(FilterDesign::matched(name, truth));
     }
     let listed = f.states.as_deref().unwrap_or(&[]);
-    if listed.is_empty() {
+    let has_blocks = f
+        .model
+        .as_ref()
+        .is_some_and(|m| m.blocks.as_ref().is_some_and(|b| !b.is_empty()));
+    if listed.is_empty() && !has_blocks {
         return Err(err(
             format!("{key}.states"),
-            "missing: list the design states (truth state names select them; others need a `map` row), or write same_as_truth = true",
+            "missing: list the design states (truth state names select them; others need a `map` row), give [[filter.model.blocks]], or write same_as_truth = true",
         ));
     }
     for (j, s) in listed.iter().enumerate() {
@@ -325,17 +329,22 @@ fn continuous_design(
 ) -> Result<(Vec<StateInfo>, Mat<f64>, DesignDynamics), InputError> {
     // The builder reads the design states from `states`; a copy of the raw model carries them
     // and the prior defaults.
-    let prior = with_prior_defaults(m, t_listed, truth);
+    let prior = if states.is_empty() {
+        // Blocks only: they carry their own priors.
+        RawModelPrior { p0: None, x0: None }
+    } else {
+        with_prior_defaults(m, t_listed, truth)
+    };
     let raw = RawModel {
-        states: Some(
+        states: (!states.is_empty()).then(|| {
             states
                 .iter()
                 .map(|s| crate::scenario::raw::StateSpec {
                     name: s.name.clone(),
                     unit: s.unit.as_ref().map(|u| u.text.clone()),
                 })
-                .collect(),
-        ),
+                .collect()
+        }),
         noise: m.noise.clone(),
         measurements: None,
         f: m.f.clone(),
