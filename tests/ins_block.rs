@@ -526,3 +526,26 @@ fn truthsim_trajectory_writes_what_the_block_generates() {
         assert!(!dir.join("x.csv").exists(), "nothing written on an error");
     }
 }
+
+/// A scenario of any length builds at once at rest (nothing to integrate), and a moving
+/// trajectory whose position integration would take longer than its bound is exit 2 — found by
+/// the scenario fuzzer (a stationary `duration_s = 1e9` took minutes in the RK4 loop).
+#[test]
+fn long_built_in_trajectories_build_at_once_or_are_refused() {
+    let text = builtin_text("ins_ned_stationary")
+        .expect("built-in")
+        .replace("duration_s = 3600.0", "duration_s = 1e9");
+    let none = |n: &str| -> Result<Vec<u8>, String> { Err(format!("no file {n}")) };
+    let t0 = std::time::Instant::now();
+    let s = Scenario::from_str(&text, "long.toml", &none).unwrap_or_else(|e| panic!("{e}"));
+    assert!(t0.elapsed().as_secs_f64() < 1.0, "{:?}", t0.elapsed());
+    assert!(!s.model.is_time_varying());
+    let flight = builtin_text("ins_ned_flight").expect("built-in").replace(
+        r#"duration = "240 s" }, { kind = "turn""#,
+        r#"duration = "1e8 s" }, { kind = "turn""#,
+    );
+    let t0 = std::time::Instant::now();
+    let e = Scenario::from_str(&flight, "long.toml", &none).unwrap_err();
+    assert!(t0.elapsed().as_secs_f64() < 1.0, "{:?}", t0.elapsed());
+    assert!(e.key.starts_with("model.blocks[0].trajectory"), "{e}");
+}

@@ -730,6 +730,12 @@ type KinematicsFn = Box<dyn Fn(f64) -> ([f64; 3], [f64; 3], f64, f64, f64)>;
 /// The largest RK4 sub-step of the position integration (s).
 const MAX_SUBSTEP_S: f64 = 0.05;
 
+/// Most rows a built-in kind generates (104 bytes each: 416 MB).
+const MAX_ROWS: f64 = 4e6;
+
+/// Most RK4 sub-steps of the position integration of a moving kind (a few seconds of work).
+const MAX_SUBSTEPS: f64 = 1e8;
+
 impl Builtin {
     /// The kind's name (`stationary`, `straight`, `turn`).
     pub fn kind(&self) -> &'static str {
@@ -812,10 +818,22 @@ impl Builtin {
             ));
         }
         let rows_f = (duration / dt - 1e-9).ceil();
-        if rows_f > 1e7 {
+        if rows_f > MAX_ROWS {
             return Err(InputError::at(
                 key("dt_s"),
-                format!("{rows_f} rows for duration {duration} s: use a larger dt_s"),
+                format!(
+                    "{rows_f} rows for duration {duration} s: at most {MAX_ROWS:e}; use a larger dt_s"
+                ),
+            ));
+        }
+        let moving = !matches!(self, Builtin::Stationary(_));
+        let substeps = rows_f.max(1.0) * (dt / MAX_SUBSTEP_S).ceil().max(1.0);
+        if moving && substeps > MAX_SUBSTEPS {
+            return Err(InputError::at(
+                key("duration_s"),
+                format!(
+                    "integrating the position over {duration} s takes {substeps:e} RK4 steps of at most {MAX_SUBSTEP_S} s (at most {MAX_SUBSTEPS:e}): shorten the trajectory"
+                ),
             ));
         }
         let rows = rows_f.max(1.0) as usize;
@@ -960,7 +978,8 @@ impl Builtin {
         let mut t_prev = 0.0;
         for k in 0..=rows {
             let t = if k == rows { duration } else { k as f64 * dt };
-            if k > 0 {
+            // At rest the position does not move: nothing to integrate.
+            if k > 0 && moving {
                 let n_sub = ((t - t_prev) / MAX_SUBSTEP_S).ceil().max(1.0) as usize;
                 let hstep = (t - t_prev) / n_sub as f64;
                 for j in 0..n_sub {
