@@ -4,9 +4,6 @@
 //! truth's P, and a Monte Carlo of the filter written independently here agrees with the
 //! analysis (α stated at the test). Bad `[[filter]]` tables are exit 2 with the key path.
 
-use std::path::Path;
-use std::process::Command;
-
 use faer::Mat;
 use rand::RngExt;
 use rand_core::SeedableRng;
@@ -19,9 +16,7 @@ use truthsim::linalg::cholesky_semidefinite;
 use truthsim::propagate::propagate;
 use truthsim::scenario::{Scenario, builtin_text};
 
-use crate::cli::TempDir;
-
-const BIN: &str = env!("CARGO_BIN_EXE_truthsim");
+use crate::cli::{TempDir, assert_input_error, ok, truthsim};
 
 fn scenario(text: &str) -> Scenario {
     let none = |n: &str| -> Result<Vec<u8>, String> { Err(format!("no file {n}")) };
@@ -357,18 +352,6 @@ fn a_direct_monte_carlo_of_the_filter_agrees_with_the_analysis() {
     }
 }
 
-fn truthsim(dir: &Path, args: &[&str]) -> (i32, String) {
-    let o = Command::new(BIN)
-        .args(args)
-        .current_dir(dir)
-        .output()
-        .expect("spawn truthsim");
-    (
-        o.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&o.stderr).into_owned(),
-    )
-}
-
 #[test]
 fn bad_filter_tables_are_exit_2_with_the_key_path() {
     let base = ex4_18_with_filters(None);
@@ -429,12 +412,8 @@ fn bad_filter_tables_are_exit_2_with_the_key_path() {
     let dir = TempDir::new("filters-bad");
     for (text, wants) in cases {
         std::fs::write(dir.join("bad.toml"), &text).expect("write");
-        let (code, err) = truthsim(&dir.0, &["analytic", "bad.toml"]);
-        assert_eq!(code, 2, "{wants:?}: {err}");
-        assert!(!err.contains("panicked"), "{err}");
-        for w in wants {
-            assert!(err.contains(w), "{w:?} not in {err}");
-        }
+        let args = ["analytic", "bad.toml"];
+        assert_input_error(&truthsim(&dir.0, &args), &args, wants);
     }
 }
 
@@ -442,18 +421,8 @@ fn bad_filter_tables_are_exit_2_with_the_key_path() {
 fn analytic_json_has_the_filters() {
     let dir = TempDir::new("filters-json");
     std::fs::write(dir.join("f.toml"), ex4_18_with_filters(None)).expect("write");
-    let o = Command::new(BIN)
-        .args(["analytic", "f.toml", "--json"])
-        .current_dir(&dir.0)
-        .output()
-        .expect("spawn");
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("JSON");
+    let text = ok(&dir.0, &["analytic", "f.toml", "--json"]);
+    let v: serde_json::Value = serde_json::from_str(&text).expect("JSON");
     let times = v["times"].as_array().unwrap().len();
     let f = v["filters"].as_array().expect("filters");
     assert_eq!(f.len(), 2);

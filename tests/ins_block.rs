@@ -4,31 +4,13 @@
 //! (trajectory files, keys, IMU units, `--duration`) is exit 2 naming the file, key or line and
 //! column.
 
-use std::path::Path;
-use std::process::Command;
-
 use truthsim::ins::{
     ImuDatasheet, ImuSpec, InsModel, InsOptions, InsStates, Quantity, SensorDatasheet,
     TriadDatasheet, geodesy,
 };
 use truthsim::scenario::{Scenario, builtin_text};
 
-use crate::cli::TempDir;
-
-const BIN: &str = env!("CARGO_BIN_EXE_truthsim");
-
-fn truthsim(dir: &Path, args: &[&str]) -> (i32, String, String) {
-    let o = Command::new(BIN)
-        .args(args)
-        .current_dir(dir)
-        .output()
-        .expect("spawn truthsim");
-    (
-        o.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&o.stdout).into_owned(),
-        String::from_utf8_lossy(&o.stderr).into_owned(),
-    )
-}
+use crate::cli::{Out, TempDir, assert_input_error, truthsim};
 
 fn q(v: f64, u: &str) -> Option<Quantity> {
     Some(Quantity::new(v, u))
@@ -180,7 +162,11 @@ fn a_trajectory_is_swapped_by_one_line() {
     let dir = TempDir::new("ins-swap");
     // The shipped file, shortened and without its checkpoint lists: the defaults apply.
     let short = flight_copy(&dir, "short.toml", |t| shortened(t, "20.0"));
-    let (code, out, err) = truthsim(
+    let Out {
+        code,
+        stdout: out,
+        stderr: err,
+    } = truthsim(
         &dir.0,
         &[
             "run",
@@ -192,10 +178,14 @@ fn a_trajectory_is_swapped_by_one_line() {
             "short.mcap",
         ],
     );
-    assert_eq!(code, 0, "{out}{err}");
+    assert_eq!(code, Some(0), "{out}{err}");
     // The same trajectory as a file written by `truthsim trajectory`: the same model, bit for
     // bit (radian columns read back exactly).
-    let (code, out, err) = truthsim(
+    let Out {
+        code,
+        stdout: out,
+        stderr: err,
+    } = truthsim(
         &dir.0,
         &[
             "trajectory",
@@ -220,7 +210,7 @@ fn a_trajectory_is_swapped_by_one_line() {
             "flight.csv",
         ],
     );
-    assert_eq!(code, 0, "{out}{err}");
+    assert_eq!(code, Some(0), "{out}{err}");
     assert!(out.contains("601 rows"), "{out}");
     let from_file = flight_copy(&dir, "file.toml", |t| {
         t.lines()
@@ -249,7 +239,11 @@ fn a_trajectory_is_swapped_by_one_line() {
     let short_file = flight_copy(&dir, "short_file.toml", |_| {
         shortened(&std::fs::read_to_string(&from_file).unwrap(), "20.0")
     });
-    let (code, out, err) = truthsim(
+    let Out {
+        code,
+        stdout: out,
+        stderr: err,
+    } = truthsim(
         &dir.0,
         &[
             "run",
@@ -261,10 +255,14 @@ fn a_trajectory_is_swapped_by_one_line() {
             "f.mcap",
         ],
     );
-    assert_eq!(code, 0, "{out}{err}");
+    assert_eq!(code, Some(0), "{out}{err}");
     std::fs::remove_file(dir.join("flight.csv")).expect("remove the trajectory");
-    let (code, out, err) = truthsim(&dir.0, &["check", "f.mcap"]);
-    assert_eq!(code, 0, "{out}{err}");
+    let Out {
+        code,
+        stdout: out,
+        stderr: err,
+    } = truthsim(&dir.0, &["check", "f.mcap"]);
+    assert_eq!(code, Some(0), "{out}{err}");
 }
 
 /// A small INS scenario flown along the trajectory file `traj.csv` of `dir`.
@@ -294,29 +292,24 @@ const GOOD_CSV: &str = "t_s,lat_deg,lon_deg,h_m,vn,ve,vd,roll_deg,pitch_deg,yaw_
 2,45,7,100,0,0,0,0,0,0,0,0,-9.8
 ";
 
-/// Runs FILE_SCENARIO (edited by `scenario`) on `csv`: (exit code, stderr).
-fn run_with(scenario: &str, csv: &str) -> (i32, String) {
+/// Runs FILE_SCENARIO (edited by `scenario`) on `csv` in a fresh folder.
+fn run_with(scenario: &str, csv: &str) -> Out {
     let dir = TempDir::new("ins-bad");
     std::fs::write(dir.join("s.toml"), scenario).expect("write");
     std::fs::write(dir.join("traj.csv"), csv).expect("write");
-    let (code, _, err) = truthsim(&dir.0, &["run", "s.toml", "--quiet", "--out", "x.mcap"]);
-    (code, err)
+    truthsim(&dir.0, &["run", "s.toml", "--quiet", "--out", "x.mcap"])
 }
 
+/// Bad input: exit 2 with one paragraph naming every `wants` (`cli::assert_input_error`).
 fn bad(scenario: &str, csv: &str, wants: &[&str]) {
-    let (code, err) = run_with(scenario, csv);
-    assert_eq!(code, 2, "exit code; stderr: {err}");
-    assert!(!err.contains("panicked"), "{err}");
-    assert_eq!(err.trim().lines().count(), 1, "one paragraph: {err}");
-    for w in wants {
-        assert!(err.contains(w), "{w:?} not in {err:?}");
-    }
+    let o = run_with(scenario, csv);
+    assert_input_error(&o, &["run", "s.toml"], wants);
 }
 
 #[test]
 fn the_file_scenario_runs() {
-    let (code, err) = run_with(FILE_SCENARIO, GOOD_CSV);
-    assert_eq!(code, 0, "{err}");
+    let o = run_with(FILE_SCENARIO, GOOD_CSV);
+    assert_eq!(o.code, Some(0), "{}", o.stderr);
 }
 
 #[test]
@@ -444,8 +437,10 @@ fn a_duration_beyond_the_trajectory_is_exit_2() {
     let dir = TempDir::new("ins-duration");
     std::fs::write(dir.join("s.toml"), FILE_SCENARIO).expect("write");
     std::fs::write(dir.join("traj.csv"), GOOD_CSV).expect("write");
-    let (code, _, err) = truthsim(&dir.0, &["run", "s.toml", "--duration", "3", "--quiet"]);
-    assert_eq!(code, 2, "{err}");
+    let Out {
+        code, stderr: err, ..
+    } = truthsim(&dir.0, &["run", "s.toml", "--duration", "3", "--quiet"]);
+    assert_eq!(code, Some(2), "{err}");
     assert!(
         err.contains("--duration") && err.contains("trajectory"),
         "{err}"
@@ -455,7 +450,11 @@ fn a_duration_beyond_the_trajectory_is_exit_2() {
 #[test]
 fn truthsim_trajectory_writes_what_the_block_generates() {
     let dir = TempDir::new("ins-trajectory");
-    let (code, out, err) = truthsim(
+    let Out {
+        code,
+        stdout: out,
+        stderr: err,
+    } = truthsim(
         &dir.0,
         &[
             "trajectory",
@@ -474,7 +473,7 @@ fn truthsim_trajectory_writes_what_the_block_generates() {
             "turn.csv",
         ],
     );
-    assert_eq!(code, 0, "{out}{err}");
+    assert_eq!(code, Some(0), "{out}{err}");
     let text = std::fs::read_to_string(dir.join("turn.csv")).expect("written");
     let read = truthsim::ins::Trajectory::parse_csv("turn.csv", &text).expect("reads back");
     let made = truthsim::scenario::builtin_trajectory(
@@ -520,8 +519,10 @@ fn truthsim_trajectory_writes_what_the_block_generates() {
         let mut a = vec!["trajectory"];
         a.extend(args.iter().copied());
         a.extend(["--out", "x.csv"]);
-        let (code, _, err) = truthsim(&dir.0, &a);
-        assert_eq!(code, 2, "{a:?}: {err}");
+        let Out {
+            code, stderr: err, ..
+        } = truthsim(&dir.0, &a);
+        assert_eq!(code, Some(2), "{a:?}: {err}");
         assert!(err.contains(want), "{a:?}: {want:?} not in {err}");
         assert!(!dir.join("x.csv").exists(), "nothing written on an error");
     }
