@@ -92,14 +92,13 @@ pub fn analytic(args: AnalyticArgs) -> Outcome {
         &mut StopOnCtrlC,
     )?;
     timing::mark("analytic walked");
-    let filters = if args.json {
-        let steps: std::collections::BTreeSet<usize> = recorded.iter().map(|r| r.0).collect();
-        pipeline::analyze_filters(&s, &|k| steps.contains(&k))?
+    // The filters at the same steps as the state: the recorded ones (JSON), the checkpoints.
+    let steps: std::collections::BTreeSet<usize> = if args.json {
+        recorded.iter().map(|r| r.0).collect()
     } else {
-        let steps: std::collections::BTreeSet<usize> =
-            walk.side.checkpoints.keys().copied().collect();
-        pipeline::analyze_filters(&s, &|k| steps.contains(&k))?
+        walk.side.checkpoints.keys().copied().collect()
     };
+    let filters = pipeline::analyze_filters(&s, &|k| steps.contains(&k))?;
     if args.json {
         let text = analytic_json(&s, &walk, &recorded, &filters)?;
         emit(&format!("{text}\n"));

@@ -55,6 +55,21 @@ impl InsStates {
             _ => 12,
         }
     }
+
+    /// `<block>_<suffix>` for every state, in order.
+    pub fn state_names(self, block: &str) -> Vec<String> {
+        NAV_SUFFIXES
+            .iter()
+            .chain(SENSOR_SUFFIXES.iter())
+            .take(self.n())
+            .map(|s| format!("{block}_{s}"))
+            .collect()
+    }
+
+    /// The SI unit of every state (`m`, `m/s`, `rad`, `m/s^2`, `rad/s`, `1`).
+    pub fn state_units(self) -> Vec<&'static str> {
+        STATE_UNITS[..self.n()].to_vec()
+    }
 }
 
 /// Options of the block.
@@ -163,12 +178,7 @@ const SG: usize = 18;
 impl InsModel {
     /// A block named `name` (non-empty; letters, digits and `_`), with `options` and `imu`.
     pub fn new(name: &str, options: InsOptions, imu: ImuSpec) -> Result<Self, InputError> {
-        if name.is_empty() || !name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_') {
-            return Err(InputError::at(
-                "name",
-                format!("must be non-empty and use only letters, digits and '_', got {name:?}"),
-            ));
-        }
+        InsModel::check_name(name)?;
         if !options.earth_rate_rps.is_finite() {
             return Err(InputError::at(
                 "earth_rate_rps",
@@ -180,6 +190,17 @@ impl InsModel {
             options,
             imu,
         })
+    }
+
+    /// Checks a block name: non-empty; letters, digits and `_` (the error's key is `name`).
+    pub fn check_name(name: &str) -> Result<(), InputError> {
+        if name.is_empty() || !name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_') {
+            return Err(InputError::at(
+                "name",
+                format!("must be non-empty and use only letters, digits and '_', got {name:?}"),
+            ));
+        }
+        Ok(())
     }
 
     /// The block's name (state names are prefixed with it).
@@ -205,17 +226,12 @@ impl InsModel {
 
     /// `<name>_<suffix>` for every state, in order.
     pub fn state_names(&self) -> Vec<String> {
-        NAV_SUFFIXES
-            .iter()
-            .chain(SENSOR_SUFFIXES.iter())
-            .take(self.n())
-            .map(|s| format!("{}_{s}", self.name))
-            .collect()
+        self.options.states.state_names(&self.name)
     }
 
     /// The SI unit of every state (`m`, `m/s`, `rad`, `m/s^2`, `rad/s`, `1`).
     pub fn state_units(&self) -> Vec<&'static str> {
-        STATE_UNITS[..self.n()].to_vec()
+        self.options.states.state_units()
     }
 
     /// `<name>_<suffix>` for every noise channel, in the order of G's columns.

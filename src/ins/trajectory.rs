@@ -837,6 +837,18 @@ impl Builtin {
             ));
         }
         let rows = rows_f.max(1.0) as usize;
+        // The speed (> 0) and heading of a turning kind.
+        let moving_speed = |speed: f64, heading: f64| -> Result<(), InputError> {
+            finite("speed_mps", speed)?;
+            finite("heading_rad", heading)?;
+            if speed <= 0.0 {
+                return Err(InputError::at(
+                    key("speed_mps"),
+                    format!("must be > 0, got {speed}"),
+                ));
+            }
+            Ok(())
+        };
         // The kinematics: (v, v̇, roll, pitch, yaw) at t.
         let kin: KinematicsFn = match self {
             Builtin::Stationary(p) => {
@@ -875,14 +887,7 @@ impl Builtin {
                 Box::new(move |_| (v, [0.0; 3], 0.0, 0.0, y))
             }
             Builtin::Turn(p) => {
-                finite("speed_mps", p.speed_mps)?;
-                finite("heading_rad", p.heading_rad)?;
-                if p.speed_mps <= 0.0 {
-                    return Err(InputError::at(
-                        key("speed_mps"),
-                        format!("must be > 0, got {}", p.speed_mps),
-                    ));
-                }
+                moving_speed(p.speed_mps, p.heading_rad)?;
                 let rate = match p.size {
                     TurnSize::RadiusM(r) => {
                         if !r.is_finite() || r == 0.0 {
@@ -907,28 +912,10 @@ impl Builtin {
                         w
                     }
                 };
-                let (v0, psi0) = (p.speed_mps, p.heading_rad);
-                Box::new(move |t| {
-                    let psi = psi0 + rate * t;
-                    let (s, c) = psi.sin_cos();
-                    (
-                        [v0 * c, v0 * s, 0.0],
-                        [-v0 * rate * s, v0 * rate * c, 0.0],
-                        0.0,
-                        0.0,
-                        wrap_pi(psi),
-                    )
-                })
+                turning(p.speed_mps, vec![(0.0, p.heading_rad, rate)])
             }
             Builtin::Flight(p) => {
-                finite("speed_mps", p.speed_mps)?;
-                finite("heading_rad", p.heading_rad)?;
-                if p.speed_mps <= 0.0 {
-                    return Err(InputError::at(
-                        key("speed_mps"),
-                        format!("must be > 0, got {}", p.speed_mps),
-                    ));
-                }
+                moving_speed(p.speed_mps, p.heading_rad)?;
                 if p.legs.is_empty() {
                     return Err(InputError::at(key("legs"), "needs at least one leg"));
                 }
@@ -952,20 +939,7 @@ impl Builtin {
                     t0 += l.duration_s;
                     psi0 += l.rate_rps * l.duration_s;
                 }
-                let v0 = p.speed_mps;
-                Box::new(move |t| {
-                    let i = legs.partition_point(|l| l.0 <= t).max(1) - 1;
-                    let (ts, psis, rate) = legs[i];
-                    let psi = psis + rate * (t - ts);
-                    let (s, c) = psi.sin_cos();
-                    (
-                        [v0 * c, v0 * s, 0.0],
-                        [-v0 * rate * s, v0 * rate * c, 0.0],
-                        0.0,
-                        0.0,
-                        wrap_pi(psi),
-                    )
-                })
+                turning(p.speed_mps, legs)
             }
         };
         let coordinated = matches!(self, Builtin::Turn(_) | Builtin::Flight(_));
@@ -1038,6 +1012,26 @@ impl Builtin {
             },
         )
     }
+}
+
+/// Level flight at speed `v0` through `legs` of (start time, heading at the start, turn rate),
+/// in time order from t = 0: ψ(t) = ψ_i + ω_i (t − t_i) on leg i, vⁿ = V[cos ψ, sin ψ, 0],
+/// v̇ⁿ = Vω[−sin ψ, cos ψ, 0] (a straight leg has ω = 0); roll and pitch 0 (the caller
+/// coordinates the roll).
+fn turning(v0: f64, legs: Vec<(f64, f64, f64)>) -> KinematicsFn {
+    Box::new(move |t| {
+        let i = legs.partition_point(|l| l.0 <= t).max(1) - 1;
+        let (ts, psis, rate) = legs[i];
+        let psi = psis + rate * (t - ts);
+        let (s, c) = psi.sin_cos();
+        (
+            [v0 * c, v0 * s, 0.0],
+            [-v0 * rate * s, v0 * rate * c, 0.0],
+            0.0,
+            0.0,
+            wrap_pi(psi),
+        )
+    })
 }
 
 /// f = v̇ⁿ + (2ω_ie + ω_en) × vⁿ − gⁿ at (L, h) with gⁿ = [0, 0, γ(L, h)]: the specific force a

@@ -56,17 +56,10 @@ fn state_set(key: &str, b: &RawBlock) -> Result<InsStates, InputError> {
 pub(super) fn states(cx: &Ctx<'_>, key: &str, b: &RawBlock) -> Result<Vec<StateU>, InputError> {
     only_keys(key, KIND, &b.given_keys(), KEYS)?;
     let set = state_set(key, b)?;
-    // The names and units do not depend on the IMU: a placeholder one gives them.
-    let probe = InsModel::new(
-        &b.name,
-        options(set, crate::ins::geodesy::EARTH_RATE_RPS),
-        zero_imu(),
-    )
-    .map_err(|e| err(format!("{key}.name"), e.reason))?;
-    probe
-        .state_names()
+    InsModel::check_name(&b.name).map_err(|e| err(format!("{key}.name"), e.reason))?;
+    set.state_names(&b.name)
         .into_iter()
-        .zip(probe.state_units())
+        .zip(set.state_units())
         .map(|(name, unit)| {
             Ok(StateU {
                 name,
@@ -74,27 +67,6 @@ pub(super) fn states(cx: &Ctx<'_>, key: &str, b: &RawBlock) -> Result<Vec<StateU
             })
         })
         .collect()
-}
-
-fn options(states: InsStates, earth_rate_rps: f64) -> InsOptions {
-    InsOptions {
-        states,
-        earth_rate_rps,
-    }
-}
-
-fn zero_imu() -> ImuSpec {
-    let axis = ins::AxisSpec {
-        noise_density: 0.0,
-        bias: ins::BiasModel::RandomWalk { density: 0.0 },
-        turn_on_sigma: 0.0,
-        scale_factor_sigma: 0.0,
-    };
-    ImuSpec {
-        accel: [axis; 3],
-        gyro: [axis; 3],
-        notes: vec![],
-    }
 }
 
 /// The block built (second pass): its model parts, and the end of its trajectory (s), beyond
@@ -119,7 +91,11 @@ pub(super) fn block(
             cx.notes.push(n.clone());
         }
     }
-    let model = InsModel::new(&b.name, options(set, earth_rate), imu).map_err(|e| {
+    let options = InsOptions {
+        states: set,
+        earth_rate_rps: earth_rate,
+    };
+    let model = InsModel::new(&b.name, options, imu).map_err(|e| {
         let k = if e.key == "name" {
             "name"
         } else {
@@ -448,11 +424,14 @@ fn builtin(
         }
     };
     let moving_dt = opt(cx, "dt", &t.dt, "s", false, DEFAULT_ROW_DT_S)?;
-    let speed = || -> Result<f64, InputError> {
-        Err(err(
-            k("speed"),
-            "missing: the ground speed, e.g. \"60 m/s\"",
-        ))
+    let speed_of = |cx: &mut Ctx<'_>| -> Result<f64, InputError> {
+        match &t.speed {
+            Some(q) => si(cx, &k("speed"), q, "m/s", false),
+            None => Err(err(
+                k("speed"),
+                "missing: the ground speed, e.g. \"60 m/s\"",
+            )),
+        }
     };
     Ok(match kind {
         "stationary" => Builtin::Stationary(Stationary {
@@ -470,44 +449,23 @@ fn builtin(
             lat_rad: lat,
             lon_rad: lon,
             h_m: h,
-            speed_mps: match &t.speed {
-                Some(q) => si(cx, &k("speed"), q, "m/s", false)?,
-                None => speed()?,
-            },
+            speed_mps: speed_of(cx)?,
             heading_rad: opt(cx, "heading", &t.heading, "rad", true, 0.0)?,
             duration_s: duration,
             dt_s: moving_dt,
         }),
         "turn" => {
-            let size = match one_of(
-                key,
-                &[("radius", t.radius.is_some()), ("rate", t.rate.is_some())],
-            )? {
-                Some(0) => TurnSize::RadiusM(si(
-                    cx,
-                    &k("radius"),
-                    t.radius.as_ref().unwrap(),
-                    "m",
-                    false,
-                )?),
-                Some(_) => {
-                    TurnSize::RateRps(si(cx, &k("rate"), t.rate.as_ref().unwrap(), "rad/s", true)?)
-                }
-                None => {
-                    return Err(err(
-                        key,
-                        "a turn needs its radius (\"2 km\"; positive: to the right) or its rate (\"3 deg/s\")",
-                    ));
-                }
+            let Some(size) = turn_size(cx, key, &t.radius, &t.rate)? else {
+                return Err(err(
+                    key,
+                    "a turn needs its radius (\"2 km\"; positive: to the right) or its rate (\"3 deg/s\")",
+                ));
             };
             Builtin::Turn(Turn {
                 lat_rad: lat,
                 lon_rad: lon,
                 h_m: h,
-                speed_mps: match &t.speed {
-                    Some(q) => si(cx, &k("speed"), q, "m/s", false)?,
-                    None => speed()?,
-                },
+                speed_mps: speed_of(cx)?,
                 heading_rad: opt(cx, "heading", &t.heading, "rad", true, 0.0)?,
                 size,
                 duration_s: duration,
@@ -515,10 +473,7 @@ fn builtin(
             })
         }
         _ => {
-            let speed_mps = match &t.speed {
-                Some(q) => si(cx, &k("speed"), q, "m/s", false)?,
-                None => speed()?,
-            };
+            let speed_mps = speed_of(cx)?;
             let raw_legs = t.legs.as_deref().unwrap_or(&[]);
             if raw_legs.is_empty() {
                 return Err(err(
@@ -543,6 +498,26 @@ fn builtin(
     })
 }
 
+/// A turn's size from `radius` (m) or `rate` (an angle per time, its unit required), at most one
+/// given; `None` when neither is.
+fn turn_size(
+    cx: &mut Ctx<'_>,
+    key: &str,
+    radius: &Option<Quantity>,
+    rate: &Option<Quantity>,
+) -> Result<Option<TurnSize>, InputError> {
+    let k = |f: &str| format!("{key}.{f}");
+    one_of(
+        key,
+        &[("radius", radius.is_some()), ("rate", rate.is_some())],
+    )?;
+    Ok(match (radius, rate) {
+        (Some(r), _) => Some(TurnSize::RadiusM(si(cx, &k("radius"), r, "m", false)?)),
+        (None, Some(w)) => Some(TurnSize::RateRps(si(cx, &k("rate"), w, "rad/s", true)?)),
+        (None, None) => None,
+    })
+}
+
 /// One leg of a `flight`.
 fn leg(cx: &mut Ctx<'_>, key: &str, l: &RawLeg, speed_mps: f64) -> Result<Leg, InputError> {
     let k = |f: &str| format!("{key}.{f}");
@@ -553,9 +528,8 @@ fn leg(cx: &mut Ctx<'_>, key: &str, l: &RawLeg, speed_mps: f64) -> Result<Leg, I
             only_keys(key, "straight", &given, &[])?;
             0.0
         }
-        "turn" => match one_of(key, &given)? {
-            Some(0) => {
-                let r = si(cx, &k("radius"), l.radius.as_ref().unwrap(), "m", false)?;
+        "turn" => match turn_size(cx, key, &l.radius, &l.rate)? {
+            Some(TurnSize::RadiusM(r)) => {
                 if !(r.is_finite() && r != 0.0) {
                     return Err(err(
                         k("radius"),
@@ -564,8 +538,7 @@ fn leg(cx: &mut Ctx<'_>, key: &str, l: &RawLeg, speed_mps: f64) -> Result<Leg, I
                 }
                 speed_mps / r
             }
-            Some(_) => {
-                let w = si(cx, &k("rate"), l.rate.as_ref().unwrap(), "rad/s", true)?;
+            Some(TurnSize::RateRps(w)) => {
                 if w == 0.0 {
                     return Err(err(
                         k("rate"),
