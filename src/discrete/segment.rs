@@ -110,6 +110,31 @@ impl Segment {
         }
     }
 
+    /// A segment whose steps carry Φ and L but no Qd (what the simulator reads: the augmented
+    /// steps of design filters, `crate::filter`): `step(k).qd` is empty.
+    pub(crate) fn without_qd(
+        k0: usize,
+        len: usize,
+        n: usize,
+        lti: Option<Arc<StepData>>,
+        steps: (Vec<f64>, Vec<f64>),
+        input: Option<Vec<f64>>,
+    ) -> Segment {
+        let (phi, factor) = steps;
+        assert!(lti.is_some() || (phi.len() == len * n * n && factor.len() == phi.len()));
+        assert!(input.as_ref().is_none_or(|g| g.len() == len * n));
+        Segment {
+            k0,
+            len,
+            n,
+            lti,
+            phi,
+            qd: Vec::new(),
+            factor,
+            input,
+        }
+    }
+
     /// The first step k0.
     pub fn k0(&self) -> usize {
         self.k0
@@ -168,7 +193,11 @@ impl Segment {
             },
             None => StepRef {
                 phi: &self.phi[i * nn..(i + 1) * nn],
-                qd: &self.qd[i * nn..(i + 1) * nn],
+                qd: if self.qd.is_empty() {
+                    &[]
+                } else {
+                    &self.qd[i * nn..(i + 1) * nn]
+                },
                 factor: &self.factor[i * nn..(i + 1) * nn],
                 input,
             },

@@ -299,6 +299,68 @@ pub(crate) struct MeasPlan {
     m: usize,
 }
 
+/// What the kernel simulates besides the steps: the initial state, the measurement map and the
+/// corrections at measurement epochs. A truth model alone is [`EngineModel::of`]; the
+/// augmented [x; e] of design filters (`docs/filters.md` §4) is built by `crate::filter`.
+#[derive(Debug, Clone)]
+pub struct EngineModel {
+    /// States n.
+    pub n: usize,
+    /// μ0 (n).
+    pub x0_mean: Vec<f64>,
+    /// L0 (n × n) with L0 L0ᵀ = P0; each nonzero column draws one normal.
+    pub p0_factor: Mat<f64>,
+    /// H (m × n) and L_R (m × m, L_R L_Rᵀ = R; each nonzero column draws one normal), or None.
+    pub measurement: Option<(Mat<f64>, Mat<f64>)>,
+    /// Corrections at every measurement epoch, in order.
+    pub corrections: Vec<Correction>,
+}
+
+impl EngineModel {
+    /// The kernel form of a truth model: no corrections.
+    pub fn of(model: &LinearModel) -> Self {
+        EngineModel {
+            n: model.n(),
+            x0_mean: model.x0_mean().to_vec(),
+            p0_factor: cholesky_semidefinite(model.p0()),
+            measurement: match (model.h(), model.r()) {
+                (Some(h), Some(r)) => Some((h.clone(), cholesky_semidefinite(r))),
+                _ => None,
+            },
+            corrections: Vec::new(),
+        }
+    }
+
+    /// Measurement dimension m (0 without a measurement model).
+    pub fn m(&self) -> usize {
+        self.measurement.as_ref().map_or(0, |(h, _)| h.nrows())
+    }
+}
+
+/// A linear correction of some states by some measurement rows at every measurement epoch k:
+/// `x[rows] ← x[rows] − G_k y[from]`, with G_k (rows × from, row-major) from the segment
+/// ([`PackedSegment::set_gains`]), applied per lane as an FMA chain over `from` ascending. A
+/// design filter's update e ← e − K ν is one (`docs/filters.md` §4).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Correction {
+    /// The corrected state rows.
+    pub rows: std::ops::Range<usize>,
+    /// The measurement rows they are corrected by.
+    pub from: std::ops::Range<usize>,
+}
+
+impl Correction {
+    /// Entries of its gain matrix.
+    pub fn len(&self) -> usize {
+        self.rows.len() * self.from.len()
+    }
+
+    /// True when it corrects nothing.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
 /// What every block of an ensemble shares from the model (read-only).
 #[derive(Debug, Clone)]
 pub(crate) struct ModelPlan {
@@ -306,6 +368,8 @@ pub(crate) struct ModelPlan {
     x0_mean: Vec<f64>,
     p0: Factor,
     pub meas: Option<MeasPlan>,
+    /// Applied at every measurement epoch, in order, after y (see [`Correction`]).
+    corrections: Vec<Correction>,
     pub seed: u64,
     /// Process-noise draws turned uniform (a must-fail mutant), see [`NoiseDistribution`].
     uniform_process: bool,
@@ -321,32 +385,30 @@ pub(crate) struct ModelPlan {
 impl ModelPlan {
     /// The plan of `model`'s initial state and measurements under `seed`.
     pub(crate) fn new(
-        model: &LinearModel,
+        model: &EngineModel,
         seed: u64,
         distribution: NoiseDistribution,
         meas_every: usize,
         keep_every: usize,
         steps: usize,
     ) -> Self {
-        let n = model.n();
-        let meas = match (model.h(), model.r()) {
-            (Some(h), Some(r)) => {
-                assert_eq!(h.ncols(), n);
-                let mut hs = SparseRows::default();
-                hs.fill_from(h.nrows(), n, |i, j| h[(i, j)], None);
-                Some(MeasPlan {
-                    h: hs,
-                    r: Factor::of(&cholesky_semidefinite(r)),
-                    m: h.nrows(),
-                })
+        let n = model.n;
+        let meas = model.measurement.as_ref().map(|(h, r)| {
+            assert_eq!(h.ncols(), n);
+            let mut hs = SparseRows::default();
+            hs.fill_from(h.nrows(), n, |i, j| h[(i, j)], None);
+            MeasPlan {
+                h: hs,
+                r: Factor::of(r),
+                m: h.nrows(),
             }
-            _ => None,
-        };
+        });
         ModelPlan {
             n,
-            x0_mean: model.x0_mean().to_vec(),
-            p0: Factor::of(&cholesky_semidefinite(model.p0())),
+            x0_mean: model.x0_mean.clone(),
+            p0: Factor::of(&model.p0_factor),
             meas,
+            corrections: model.corrections.clone(),
             seed,
             uniform_process: distribution == NoiseDistribution::Uniform,
             meas_every,
@@ -370,9 +432,39 @@ pub struct PackedSegment {
     lti: Option<std::sync::Arc<PackedStep>>,
     steps: Vec<PackedStep>,
     input: Option<Vec<f64>>,
+    /// The corrections' gains at the measurement epochs the segment observes: epoch and offset
+    /// into `gains` (every correction's G_k, in order, row-major).
+    gain_epochs: Vec<(usize, usize)>,
+    gains: Vec<f64>,
 }
 
 impl PackedSegment {
+    /// Sets the gains of the corrections at the measurement epochs the segment observes:
+    /// `epochs[i]` has `gains[i · per_epoch ..][.. per_epoch]`.
+    pub fn set_gains(&mut self, epochs: &[usize], gains: Vec<f64>) {
+        let per = if epochs.is_empty() {
+            0
+        } else {
+            gains.len() / epochs.len()
+        };
+        assert_eq!(per * epochs.len(), gains.len());
+        self.gain_epochs = epochs
+            .iter()
+            .enumerate()
+            .map(|(i, &k)| (k, i * per))
+            .collect();
+        self.gains = gains;
+    }
+
+    /// The gains at epoch k (empty when the segment has none).
+    #[inline(always)]
+    fn gains_at(&self, k: usize) -> &[f64] {
+        match self.gain_epochs.binary_search_by_key(&k, |e| e.0) {
+            Ok(i) => &self.gains[self.gain_epochs[i].1..],
+            Err(_) => &[],
+        }
+    }
+
     /// `seg` in kernel form; an LTI segment reuses `lti` (the one step, packed once) when given.
     pub fn of(seg: &Segment, lti: Option<&std::sync::Arc<PackedStep>>) -> PackedSegment {
         PackedSegment::refill(None, seg, lti)
@@ -386,10 +478,11 @@ impl PackedSegment {
         lti: Option<&std::sync::Arc<PackedStep>>,
     ) -> PackedSegment {
         let n = seg.n();
-        let (mut spare, mut input) = match old {
-            Some(o) => (o.steps, o.input.unwrap_or_default()),
-            None => (Vec::new(), Vec::new()),
+        let (mut spare, mut input, mut gains) = match old {
+            Some(o) => (o.steps, o.input.unwrap_or_default(), o.gains),
+            None => (Vec::new(), Vec::new(), Vec::new()),
         };
+        gains.clear();
         if seg.is_constant() {
             let packed = match lti {
                 Some(p) => p.clone(),
@@ -409,6 +502,8 @@ impl PackedSegment {
                     input.extend_from_slice(g);
                     input
                 }),
+                gain_epochs: Vec::new(),
+                gains,
             };
         }
         spare.truncate(seg.len());
@@ -429,6 +524,8 @@ impl PackedSegment {
                 input.extend_from_slice(g);
                 input
             }),
+            gain_epochs: Vec::new(),
+            gains,
         }
     }
 
@@ -444,6 +541,7 @@ impl PackedSegment {
     pub fn bytes(&self) -> usize {
         self.steps.iter().map(PackedStep::bytes).sum::<usize>()
             + 8 * self.input.as_ref().map_or(0, Vec::len)
+            + 8 * self.gains.len()
     }
 
     #[inline(always)]
@@ -640,11 +738,15 @@ fn start_block_generic(
     }
 }
 
-/// Records epoch k of the block's current state into `out` (slots of `rec`).
+/// Records epoch k of the block's current state into `out` (slots of `rec`). At a measurement
+/// epoch y is computed first (on the state before any correction), then the corrections with
+/// `seg`'s gains, then the (corrected) state is recorded.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn observe(
     path: SimdPath,
     plan: &ModelPlan,
+    seg: &PackedSegment,
     rec: &SegmentRecording,
     st: &mut BlockState,
     sc: &mut Scratch,
@@ -654,6 +756,55 @@ fn observe(
     let (n, m, stride, runs) = (plan.n, plan.m(), st.stride, st.req.runs);
     let (np, mp) = (n * (n + 1) / 2, m * (m + 1) / 2);
     let i = k - rec.first;
+    let keep = st.req.keep;
+    let meas_epoch = plan.meas.is_some() && k.is_multiple_of(plan.meas_every);
+    // y at a measurement epoch, when anything needs it.
+    let mut y_slot = None;
+    let mut have_y = false;
+    if let (Some(mp_plan), Some(mr)) = (plan.meas.as_ref(), st.meas.as_mut())
+        && meas_epoch
+    {
+        let slot = if st.req.stats {
+            rec.meas_slot[i]
+        } else {
+            NO_SLOT
+        };
+        if keep > 0 || slot != NO_SLOT || !plan.corrections.is_empty() {
+            mr.fill_inline(path, mp_plan.r.dim, &mut sc.v);
+            affine(
+                &mut sc.y,
+                m,
+                stride,
+                &mp_plan.h,
+                &st.x,
+                &mp_plan.r.rows,
+                &sc.v,
+                None,
+            );
+            have_y = true;
+            y_slot = (slot != NO_SLOT).then_some(slot as usize);
+        } else {
+            mr.skip_inline(path, mp_plan.r.dim);
+        }
+    }
+    if have_y && !plan.corrections.is_empty() {
+        let gains = seg.gains_at(k);
+        let mut off = 0;
+        for c in &plan.corrections {
+            let w = c.from.len();
+            for (a, r) in c.rows.clone().enumerate() {
+                let row = &mut st.x[r * stride..(r + 1) * stride];
+                for (b, j) in c.from.clone().enumerate() {
+                    let g = -gains[off + a * w + b];
+                    let src = &sc.y[j * stride..(j + 1) * stride];
+                    for l in 0..stride {
+                        row[l] = g.mul_add(src[l], row[l]);
+                    }
+                }
+            }
+            off += c.len();
+        }
+    }
     if st.req.stats {
         let s = rec.epoch_slot[i];
         if s != NO_SLOT {
@@ -676,9 +827,7 @@ fn observe(
             st.ck[c * n * stride..(c + 1) * n * stride].copy_from_slice(&st.x);
         }
     }
-    let keep = st.req.keep;
     let first_kept = out.kept.len();
-    let meas_epoch = plan.meas.is_some() && k.is_multiple_of(plan.meas_every);
     if k.is_multiple_of(plan.keep_every) || k == plan.steps || meas_epoch {
         for l in 0..keep {
             out.kept.push(KeptState {
@@ -689,45 +838,22 @@ fn observe(
             });
         }
     }
-    if let (Some(mp_plan), Some(mr)) = (plan.meas.as_ref(), st.meas.as_mut())
-        && meas_epoch
-    {
-        let slot = if st.req.stats {
-            rec.meas_slot[i]
-        } else {
-            NO_SLOT
-        };
-        if keep > 0 || slot != NO_SLOT {
-            mr.fill_inline(path, mp_plan.r.dim, &mut sc.v);
-            affine(
-                &mut sc.y,
+    if have_y {
+        if let Some(s) = y_slot {
+            block_moments(
+                &sc.y,
                 m,
                 stride,
-                &mp_plan.h,
-                &st.x,
-                &mp_plan.r.rows,
-                &sc.v,
-                None,
+                &st.mask,
+                runs,
+                &mut out.meas_mean[s * m..(s + 1) * m],
+                &mut out.meas_m2[s * mp..(s + 1) * mp],
+                &mut sc.dev,
+                path,
             );
-            if slot != NO_SLOT {
-                let s = slot as usize;
-                block_moments(
-                    &sc.y,
-                    m,
-                    stride,
-                    &st.mask,
-                    runs,
-                    &mut out.meas_mean[s * m..(s + 1) * m],
-                    &mut out.meas_m2[s * mp..(s + 1) * mp],
-                    &mut sc.dev,
-                    path,
-                );
-            }
-            for (l, ks) in out.kept[first_kept..].iter_mut().enumerate() {
-                ks.y = Some((0..m).map(|r| sc.y[r * stride + l]).collect());
-            }
-        } else {
-            mr.skip_inline(path, mp_plan.r.dim);
+        }
+        for (l, ks) in out.kept[first_kept..].iter_mut().enumerate() {
+            ks.y = Some((0..m).map(|r| sc.y[r * stride + l]).collect());
         }
     }
 }
@@ -771,7 +897,7 @@ fn advance_block_generic(
     out.sized(st.req.runs, rec, n, m, st.req.stats);
     if !st.started {
         debug_assert_eq!((st.k, rec.first), (0, 0));
-        observe(path, plan, rec, st, sc, out, 0);
+        observe(path, plan, seg, rec, st, sc, out, 0);
         st.started = true;
     }
     assert_eq!(
@@ -820,7 +946,7 @@ fn advance_block_generic(
             std::mem::swap(&mut st.x, &mut sc.xn);
             k += 1;
             st.k = k;
-            observe(path, plan, rec, st, sc, out, k);
+            observe(path, plan, seg, rec, st, sc, out, k);
         }
     }
     true

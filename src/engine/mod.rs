@@ -34,11 +34,11 @@ mod simd;
 pub mod stats;
 
 pub use fold::{BlockSegment, BlockTotals, EpochAccumulators, TotalsFold};
-pub use kernel::{KeptRun, NoiseDistribution};
+pub use kernel::{Correction, EngineModel, KeptRun, NoiseDistribution};
 pub use runner::{
     Collect, DEFAULT_SAMPLE_CAP, EnsembleResult, EnsembleSettings, EnsembleSink, EpochVisitor,
-    Execution, Flow, Observer, SegmentSource, replay_run, replay_streamed, run_ensemble,
-    run_streamed,
+    Execution, Flow, Observer, SegmentSource, replay_run, replay_streamed, replay_streamed_on,
+    run_ensemble, run_streamed, run_streamed_on,
 };
 pub use simd::SimdPath;
 pub use stats::{

@@ -47,9 +47,9 @@ use std::time::Duration;
 
 use super::fold::{BlockSegment, BlockTotals, EpochAccumulators, TotalsFold};
 use super::kernel::{
-    BlockFinal, BlockRequest, BlockState, KeptRun, KeptState, ModelPlan, NoiseDistribution,
-    PackedSegment, PackedStep, Recording, Scratch, SegmentOut, SegmentRecording, advance_block,
-    finish_block, start_block,
+    BlockFinal, BlockRequest, BlockState, EngineModel, KeptRun, KeptState, ModelPlan,
+    NoiseDistribution, PackedSegment, PackedStep, Recording, Scratch, SegmentOut, SegmentRecording,
+    advance_block, finish_block, start_block,
 };
 use super::simd::SimdPath;
 use super::stats::{CheckpointSample, Moments, REDUCTION_BLOCK_RUNS, StackedMoments};
@@ -913,9 +913,24 @@ pub fn run_streamed(
     sink: &mut dyn EnsembleSink,
     observer: &mut dyn Observer,
 ) -> Result<EnsembleResult, Error> {
+    run_streamed_on(&EngineModel::of(model), source, cfg, sink, observer)
+}
+
+/// [`run_streamed`] of a model in kernel form (an augmented one: `crate::filter`); the
+/// source's segments are over its `n` states.
+///
+/// # Errors
+/// As [`run_streamed`].
+pub fn run_streamed_on(
+    model: &EngineModel,
+    source: &mut dyn SegmentSource,
+    cfg: &EnsembleSettings,
+    sink: &mut dyn EnsembleSink,
+    observer: &mut dyn Observer,
+) -> Result<EnsembleResult, Error> {
     let steps = source.n_steps();
     let checkpoints = cfg.validate(steps)?;
-    let rec = cfg.recording(steps, checkpoints, model.h().is_some());
+    let rec = cfg.recording(steps, checkpoints, model.measurement.is_some());
     let plan = ModelPlan::new(
         model,
         cfg.seed,
@@ -1302,6 +1317,20 @@ pub fn replay_streamed(
     run: u64,
     visit: &mut EpochVisitor<'_>,
 ) -> Result<(), Error> {
+    replay_streamed_on(&EngineModel::of(model), source, cfg, run, visit)
+}
+
+/// [`replay_streamed`] of a model in kernel form.
+///
+/// # Errors
+/// As [`replay_streamed`].
+pub fn replay_streamed_on(
+    model: &EngineModel,
+    source: &mut dyn SegmentSource,
+    cfg: &EnsembleSettings,
+    run: u64,
+    visit: &mut EpochVisitor<'_>,
+) -> Result<(), Error> {
     if cfg.measurement_every == 0 {
         return Err(InputError::at("ensemble.measurement_every", "must be >= 1, got 0").into());
     }
@@ -1314,7 +1343,7 @@ pub fn replay_streamed(
         cfg.keep_every,
         steps,
     );
-    let rec = cfg.recording(steps, Vec::new(), model.h().is_some());
+    let rec = cfg.recording(steps, Vec::new(), model.measurement.is_some());
     let req = BlockRequest {
         first_run: run,
         runs: 1,

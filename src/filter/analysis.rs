@@ -62,7 +62,7 @@ struct StepMats {
 }
 
 /// The discretization of one side, a segment at a time.
-struct Side<'m> {
+pub(crate) struct Side<'m> {
     disc: Discretizer<'m>,
     seg: Option<Segment>,
 }
@@ -98,7 +98,7 @@ impl<'m> Side<'m> {
 }
 
 /// The design's dynamics step by step.
-enum DesignSide<'m> {
+pub(crate) enum DesignSide<'m> {
     Continuous(Box<Side<'m>>),
     Discrete(Mat<f64>, Mat<f64>),
 }
@@ -189,25 +189,7 @@ fn truth_channels(truth: &LinearModel, design: &FilterDesign) -> (Mat<f64>, Mat<
 
 /// Walks the filter `design` against `truth` on `grid` (measurements every
 /// `measurement_every` steps, step 0 included) and calls `visit` at every step `record` picks.
-///
-/// # Algorithm (SPEC §1.6, in the coordinates [x; e])
-/// The augmented system [x; x̂] is propagated in the equivalent coordinates [x; e],
-/// e = T x − x̂ (an exact linear change of variables), so the error covariance is a propagated
-/// block and never the difference of large, nearly equal ones (the truth's P grows without
-/// bound where the error stays small). With C = [[C_xx, C_xe], [C_ex, C_ee]], from μ_x = μ0,
-/// C_xx = P0, μ_e = Tμ0 − x̂0, C_xe = P0Tᵀ, C_ee = TP0Tᵀ, P̂ = P̂0:
-/// * update at an epoch: S = ĤP̂⁻Ĥᵀ + R̂, K = P̂⁻ĤᵀS⁻¹, A = I − KĤ, P̂ = AP̂⁻Aᵀ + KR̂Kᵀ
-///   (Joseph); x̂ = Ax̂⁻ + K(Hx + v), v ~ N(0, R) the truth's noise on the processed channels,
-///   so e⁺ = E x + A e − K v with E = K(ĤT − H):
-///   μ_e ← Eμ_x + Aμ_e, C_xe ← C_xx Eᵀ + C_xe Aᵀ,
-///   C_ee ← EC_xxEᵀ + EC_xeAᵀ + AC_exEᵀ + AC_eeAᵀ + KRKᵀ;
-///   the innovation ν = (H − ĤT)x + Ĥe + v (its actual moments, from the prior);
-/// * predict: x' = Φx + Γu + w, e' = D x + Φ̂ e + TΓu − Γ̂û + T w with D = TΦ − Φ̂T:
-///   C_xx ← ΦC_xxΦᵀ + Qd, C_xe ← ΦC_xxDᵀ + ΦC_xeΦ̂ᵀ + QdTᵀ,
-///   C_ee ← DC_xxDᵀ + DC_xeΦ̂ᵀ + Φ̂C_exDᵀ + Φ̂C_eeΦ̂ᵀ + TQdTᵀ, P̂ ← Φ̂P̂Φ̂ᵀ + Q̂d.
-///
-/// A matched filter has D = 0 and E = 0 exactly, so its C_ee follows the same operations as P̂.
-/// Every covariance is symmetrized after each step.
+/// [`FilterWalk`] is the same walk one segment at a time, with what the simulator needs.
 ///
 /// # Correctness
 /// `tests/filters.rs`: the matched filter's P_e equals its P̂; the scalar steady state is the
@@ -224,106 +206,235 @@ pub fn analyze(
     record: &dyn Fn(usize) -> bool,
     visit: &mut dyn FnMut(FilterMoments),
 ) -> Result<AnalysisSummary, Error> {
-    let md = design.m_d();
-    let steps = grid.steps();
-    let mut truth_side = Side::new(truth, grid)?;
-    let mut design_side = match &design.dynamics {
-        DesignDynamics::Continuous(m) => DesignSide::Continuous(Box::new(Side::new(m, grid)?)),
-        DesignDynamics::Discrete { phi, qd, .. } => DesignSide::Discrete(phi.clone(), qd.clone()),
-    };
-    let (h_true, r_true) = truth_channels(truth, design);
-    let tm = &design.t;
-    let tt = t(tm);
-    let updates = !design.channels.is_empty() && measurement_every > 0;
-    let h_hat = &design.h;
-    let h_hat_t = t(h_hat);
-    // H − Ĥ T: what the filter's measurement model gets wrong (zero when it is right).
-    let g_meas = {
-        let mut g = h_true.clone();
-        g -= &mm(h_hat, tm);
-        g
-    };
+    let mut walk = FilterWalk::new(truth, grid, measurement_every, design, true, &[])?;
+    let mut sink = VisitMoments { record, visit };
+    walk.advance(grid.steps(), &mut sink)?;
+    Ok(walk.summary())
+}
 
-    let mut mx = truth.x0_mean().to_vec();
-    let mut me: Vec<f64> = mv(tm, &mx)
-        .iter()
-        .zip(design.x0_mean())
-        .map(|(a, b)| a - b)
-        .collect();
-    let mut cxx = truth.p0().clone();
-    let mut cxe = mm(&cxx, &tt);
-    let mut cee = congruence(tm, &cxx);
-    let mut p = design.p0().clone();
-    let mut ratio = vec![0.0f64; md];
+struct VisitMoments<'a, 'b> {
+    record: &'a dyn Fn(usize) -> bool,
+    visit: &'b mut dyn FnMut(FilterMoments),
+}
 
-    for k in 0..=steps {
-        let mut innovation = None;
-        if updates && k % measurement_every == 0 {
-            let mut s = congruence(h_hat, &p);
-            s += &design.r;
-            symmetrize(&mut s);
-            let s_inv = spd_inverse(&s).ok_or_else(|| {
-                NumericalError::new(
-                    format!("filter {:?} at step {k}", design.name),
-                    "the innovation covariance S = Ĥ P̂ Ĥᵀ + R̂ is not positive definite",
-                )
-            })?;
-            let gain = mm(&mm(&p, &h_hat_t), &s_inv);
-            let mut a = Mat::<f64>::identity(md, md);
-            a -= &mm(&gain, h_hat);
-            // E = K(ĤT − H) = −K G.
-            let mut e_map = mm(&gain, &g_meas);
-            e_map *= faer::Scale(-1.0);
-            // The innovation's actual moments, from the prior.
-            let nu_mean: Vec<f64> = mv(&g_meas, &mx)
-                .iter()
-                .zip(mv(h_hat, &me))
-                .map(|(a, b)| a + b)
-                .collect();
-            let cross = mm(&mm(&g_meas, &cxe), &h_hat_t);
-            let mut nu_cov = congruence(&g_meas, &cxx);
-            nu_cov += &cross;
-            nu_cov += &t(&cross);
-            nu_cov += &congruence(h_hat, &cee);
-            nu_cov += &r_true;
-            symmetrize(&mut nu_cov);
-            innovation = Some(Innovation {
-                reported: s,
-                actual_mean: nu_mean,
-                actual_cov: nu_cov,
-            });
-            // The error.
-            me = mv(&e_map, &mx)
-                .iter()
-                .zip(mv(&a, &me))
-                .map(|(x, y)| x + y)
-                .collect();
-            let e_cxe_at = mm(&mm(&e_map, &cxe), &t(&a));
-            let mut cee_new = congruence(&e_map, &cxx);
-            cee_new += &e_cxe_at;
-            cee_new += &t(&e_cxe_at);
-            cee_new += &congruence(&a, &cee);
-            cee_new += &congruence(&gain, &r_true);
-            symmetrize(&mut cee_new);
-            let mut cxe_new = mm(&cxx, &t(&e_map));
-            cxe_new += &mm(&cxe, &t(&a));
-            cxe = cxe_new;
-            cee = cee_new;
-            // The filter's own covariance, Joseph form.
-            let mut p_new = congruence(&a, &p);
-            p_new += &congruence(&gain, &design.r);
-            symmetrize(&mut p_new);
-            p = p_new;
+impl WalkSink for VisitMoments<'_, '_> {
+    fn wants_moments(&self, k: usize) -> bool {
+        (self.record)(k)
+    }
+    fn moments(&mut self, m: FilterMoments) {
+        (self.visit)(m)
+    }
+}
+
+/// What a [`FilterWalk`] hands out as it goes; every method defaults to ignoring it.
+pub trait WalkSink {
+    /// The design's step k → k + 1: Φ̂_k and Γ̂_k û_k (None without a known input).
+    fn design_step(&mut self, _k: usize, _phi: &Mat<f64>, _input: Option<&[f64]>) {}
+    /// The gain K_k (m_d × channels) at measurement epoch k.
+    fn gain(&mut self, _k: usize, _gain: &Mat<f64>) {}
+    /// Whether the moments at epoch k are wanted (an analytic walk only).
+    fn wants_moments(&self, _k: usize) -> bool {
+        false
+    }
+    /// The moments at an epoch [`wants_moments`](Self::wants_moments) picked.
+    fn moments(&mut self, _m: FilterMoments) {}
+}
+
+/// The cross-epoch covariance of the error between two epochs k_i < k_j of the walk's joint
+/// steps: Cov(e_{k_j}, e_{k_i}) (m_d × m_d).
+#[derive(Debug, Clone)]
+pub struct ErrorCross {
+    /// k_i.
+    pub from: usize,
+    /// k_j.
+    pub to: usize,
+    /// Cov(e_{k_j}, e_{k_i}).
+    pub cov: Mat<f64>,
+}
+
+/// The filter against the truth, walked epoch after epoch and resumable: the filter's own
+/// recursion (P̂, the gains K_k, its Φ̂_k) always, and with `analytic` the covariance analysis
+/// of the augmented [x; e] as in [`analyze`] (and the cross-epoch error covariances between
+/// the joint steps).
+///
+/// # Algorithm (SPEC §1.6, in the coordinates [x; e])
+/// The augmented system [x; x̂] is propagated in the equivalent coordinates [x; e],
+/// e = T x − x̂ (an exact linear change of variables), so the error covariance is a propagated
+/// block and never the difference of large, nearly equal ones (the truth's P grows without
+/// bound where the error stays small). With C = [[C_xx, C_xe], [C_ex, C_ee]], from μ_x = μ0,
+/// C_xx = P0, μ_e = Tμ0 − x̂0, C_xe = P0Tᵀ, C_ee = TP0Tᵀ, P̂ = P̂0:
+/// * update at an epoch: S = ĤP̂⁻Ĥᵀ + R̂, K = P̂⁻ĤᵀS⁻¹, A = I − KĤ, P̂ = AP̂⁻Aᵀ + KR̂Kᵀ
+///   (Joseph); x̂ = Ax̂⁻ + K(Hx + v), v ~ N(0, R) the truth's noise on the processed channels,
+///   so e⁺ = E x + A e − K v with E = K(ĤT − H):
+///   μ_e ← Eμ_x + Aμ_e, C_xe ← C_xx Eᵀ + C_xe Aᵀ,
+///   C_ee ← EC_xxEᵀ + EC_xeAᵀ + AC_exEᵀ + AC_eeAᵀ + KRKᵀ;
+///   the innovation ν = (H − ĤT)x + Ĥe + v (its actual moments, from the prior);
+/// * predict: x' = Φx + Γu + w, e' = D x + Φ̂ e + TΓu − Γ̂û + T w with D = TΦ − Φ̂T:
+///   C_xx ← ΦC_xxΦᵀ + Qd, C_xe ← ΦC_xxDᵀ + ΦC_xeΦ̂ᵀ + QdTᵀ,
+///   C_ee ← DC_xxDᵀ + DC_xeΦ̂ᵀ + Φ̂C_exDᵀ + Φ̂C_eeΦ̂ᵀ + TQdTᵀ, P̂ ← Φ̂P̂Φ̂ᵀ + Q̂d.
+/// * cross-epoch: X = Cov(z_k, z_{k_i}) starts at C_{k_i} and is carried by the noise-free
+///   maps, [[Φ, 0], [D, Φ̂]] X at a prediction and [[I, 0], [E, A]] X at an update.
+///
+/// A matched filter has D = 0 and E = 0 exactly, so its C_ee follows the same operations as P̂.
+/// Every covariance is symmetrized after each step.
+pub struct FilterWalk<'m> {
+    design: &'m FilterDesign,
+    truth_side: Option<Side<'m>>,
+    design_side: DesignSide<'m>,
+    r_true: Mat<f64>,
+    g_meas: Mat<f64>,
+    h_hat_t: Mat<f64>,
+    tt: Mat<f64>,
+    updates: bool,
+    measurement_every: usize,
+    steps: usize,
+    mx: Vec<f64>,
+    me: Vec<f64>,
+    cxx: Mat<f64>,
+    cxe: Mat<f64>,
+    cee: Mat<f64>,
+    p: Mat<f64>,
+    ratio: Vec<f64>,
+    /// The next epoch to process.
+    next: usize,
+    joint: Vec<usize>,
+    /// (k_i, Cov(z_k, z_{k_i})) for the joint steps passed.
+    cross: Vec<(usize, Mat<f64>)>,
+    crossed: Vec<ErrorCross>,
+}
+
+impl<'m> FilterWalk<'m> {
+    /// A walk at epoch 0 (nothing processed). Without `analytic` only the filter's own
+    /// recursion runs (the truth is not discretized). `joint`: the steps between which the
+    /// cross-epoch error covariances are kept (analytic only).
+    ///
+    /// # Errors
+    /// A discretization failure.
+    pub fn new(
+        truth: &'m LinearModel,
+        grid: &TimeGrid,
+        measurement_every: usize,
+        design: &'m FilterDesign,
+        analytic: bool,
+        joint: &[usize],
+    ) -> Result<Self, Error> {
+        let truth_side = if analytic {
+            Some(Side::new(truth, grid)?)
+        } else {
+            None
+        };
+        let design_side = match &design.dynamics {
+            DesignDynamics::Continuous(m) => DesignSide::Continuous(Box::new(Side::new(m, grid)?)),
+            DesignDynamics::Discrete { phi, qd, .. } => {
+                DesignSide::Discrete(phi.clone(), qd.clone())
+            }
+        };
+        let (h_true, r_true) = truth_channels(truth, design);
+        let tm = &design.t;
+        let g_meas = {
+            let mut g = h_true;
+            g -= &mm(&design.h, tm);
+            g
+        };
+        let mx = truth.x0_mean().to_vec();
+        let me: Vec<f64> = mv(tm, &mx)
+            .iter()
+            .zip(design.x0_mean())
+            .map(|(a, b)| a - b)
+            .collect();
+        let cxx = truth.p0().clone();
+        let cxe = mm(&cxx, &t(tm));
+        let cee = congruence(tm, &cxx);
+        let mut joint = joint.to_vec();
+        joint.sort_unstable();
+        joint.dedup();
+        Ok(FilterWalk {
+            design,
+            truth_side,
+            design_side,
+            r_true,
+            g_meas,
+            h_hat_t: t(&design.h),
+            tt: t(tm),
+            updates: !design.channels.is_empty() && measurement_every > 0,
+            measurement_every,
+            steps: grid.steps(),
+            mx,
+            me,
+            cxx,
+            cxe,
+            cee,
+            p: design.p0().clone(),
+            ratio: vec![0.0; design.m_d()],
+            next: 0,
+            joint,
+            cross: Vec::new(),
+            crossed: Vec::new(),
+        })
+    }
+
+    /// The summary of the epochs processed so far.
+    pub fn summary(&self) -> AnalysisSummary {
+        AnalysisSummary {
+            max_sigma_ratio: self.ratio.clone(),
         }
-        for (i, r) in ratio.iter_mut().enumerate() {
-            if !(cee[(i, i)].is_finite() && p[(i, i)].is_finite()) {
+    }
+
+    /// The cross-epoch error covariances between the joint steps passed so far.
+    pub fn crossed(&self) -> &[ErrorCross] {
+        &self.crossed
+    }
+
+    /// The next epoch the walk will process.
+    pub fn next_epoch(&self) -> usize {
+        self.next
+    }
+
+    fn analytic(&self) -> bool {
+        self.truth_side.is_some()
+    }
+
+    /// Processes the epochs up to `k1` (inclusive): before each epoch k > 0 the prediction over
+    /// step k − 1, then the update when k is a measurement epoch, then the moments.
+    ///
+    /// # Errors
+    /// A discretization failure, an innovation covariance that is not positive definite, a
+    /// non-finite error covariance.
+    pub fn advance(&mut self, k1: usize, sink: &mut dyn WalkSink) -> Result<(), Error> {
+        let k1 = k1.min(self.steps);
+        while self.next <= k1 {
+            let k = self.next;
+            if k > 0 {
+                self.predict(k - 1, sink)?;
+            }
+            let innovation = self.update(k, sink)?;
+            self.epoch_done(k, innovation, sink)?;
+            self.next += 1;
+        }
+        Ok(())
+    }
+
+    fn epoch_done(
+        &mut self,
+        k: usize,
+        innovation: Option<Innovation>,
+        sink: &mut dyn WalkSink,
+    ) -> Result<(), Error> {
+        let md = self.design.m_d();
+        for (i, r) in self.ratio.iter_mut().enumerate() {
+            let pe = if self.truth_side.is_some() {
+                self.cee[(i, i)]
+            } else {
+                0.0
+            };
+            if !(pe.is_finite() && self.p[(i, i)].is_finite()) {
                 return Err(NumericalError::new(
-                    format!("filter {:?} at step {k}", design.name),
+                    format!("filter {:?} at step {k}", self.design.name),
                     "its error covariance is not finite (the filter or the truth diverges in double precision)",
                 )
                 .into());
             }
-            let (a, b) = (cee[(i, i)].max(0.0), p[(i, i)]);
+            let (a, b) = (pe.max(0.0), self.p[(i, i)]);
             let q = if b > 0.0 {
                 (a / b).sqrt()
             } else if a > 0.0 {
@@ -333,33 +444,145 @@ pub fn analyze(
             };
             *r = r.max(q);
         }
-        if record(k) {
-            visit(FilterMoments {
+        if !self.analytic() {
+            return Ok(());
+        }
+        if self.joint.binary_search(&k).is_ok() {
+            let n = self.cxx.nrows();
+            for (from, x) in &self.cross {
+                self.crossed.push(ErrorCross {
+                    from: *from,
+                    to: k,
+                    cov: Mat::from_fn(md, md, |i, j| x[(n + i, n + j)]),
+                });
+            }
+            let c = Mat::from_fn(n + md, n + md, |i, j| match (i < n, j < n) {
+                (true, true) => self.cxx[(i, j)],
+                (true, false) => self.cxe[(i, j - n)],
+                (false, true) => self.cxe[(j, i - n)],
+                (false, false) => self.cee[(i - n, j - n)],
+            });
+            self.cross.push((k, c));
+        }
+        if sink.wants_moments(k) {
+            sink.moments(FilterMoments {
                 step: k,
-                error_mean: me.clone(),
-                error_cov: cee.clone(),
-                reported: p.clone(),
+                error_mean: self.me.clone(),
+                error_cov: self.cee.clone(),
+                reported: self.p.clone(),
                 innovation,
             });
         }
-        if k == steps {
-            break;
+        Ok(())
+    }
+
+    /// The update at epoch k, when it is a measurement epoch.
+    fn update(&mut self, k: usize, sink: &mut dyn WalkSink) -> Result<Option<Innovation>, Error> {
+        if !(self.updates && k.is_multiple_of(self.measurement_every)) {
+            return Ok(None);
         }
-        // Predict k → k + 1.
-        let StepMats { phi, qd, input: gu } = truth_side.step(k)?;
+        let design = self.design;
+        let md = design.m_d();
+        let h_hat = &design.h;
+        let mut s = congruence(h_hat, &self.p);
+        s += &design.r;
+        symmetrize(&mut s);
+        let s_inv = spd_inverse(&s).ok_or_else(|| {
+            NumericalError::new(
+                format!("filter {:?} at step {k}", design.name),
+                "the innovation covariance S = Ĥ P̂ Ĥᵀ + R̂ is not positive definite",
+            )
+        })?;
+        let gain = mm(&mm(&self.p, &self.h_hat_t), &s_inv);
+        sink.gain(k, &gain);
+        let mut a = Mat::<f64>::identity(md, md);
+        a -= &mm(&gain, h_hat);
+        // The filter's own covariance, Joseph form.
+        let mut p_new = congruence(&a, &self.p);
+        p_new += &congruence(&gain, &design.r);
+        symmetrize(&mut p_new);
+        self.p = p_new;
+        if !self.analytic() {
+            return Ok(None);
+        }
+        // E = K(ĤT − H) = −K G.
+        let mut e_map = mm(&gain, &self.g_meas);
+        e_map *= faer::Scale(-1.0);
+        // The innovation's actual moments, from the prior.
+        let nu_mean: Vec<f64> = mv(&self.g_meas, &self.mx)
+            .iter()
+            .zip(mv(h_hat, &self.me))
+            .map(|(a, b)| a + b)
+            .collect();
+        let cross = mm(&mm(&self.g_meas, &self.cxe), &self.h_hat_t);
+        let mut nu_cov = congruence(&self.g_meas, &self.cxx);
+        nu_cov += &cross;
+        nu_cov += &t(&cross);
+        nu_cov += &congruence(h_hat, &self.cee);
+        nu_cov += &self.r_true;
+        symmetrize(&mut nu_cov);
+        // The error.
+        self.me = mv(&e_map, &self.mx)
+            .iter()
+            .zip(mv(&a, &self.me))
+            .map(|(x, y)| x + y)
+            .collect();
+        let e_cxe_at = mm(&mm(&e_map, &self.cxe), &t(&a));
+        let mut cee_new = congruence(&e_map, &self.cxx);
+        cee_new += &e_cxe_at;
+        cee_new += &t(&e_cxe_at);
+        cee_new += &congruence(&a, &self.cee);
+        cee_new += &congruence(&gain, &self.r_true);
+        symmetrize(&mut cee_new);
+        let mut cxe_new = mm(&self.cxx, &t(&e_map));
+        cxe_new += &mm(&self.cxe, &t(&a));
+        self.cxe = cxe_new;
+        self.cee = cee_new;
+        let n = self.cxx.nrows();
+        for (_, x) in &mut self.cross {
+            // Rows e of [[I, 0], [E, A]] X.
+            let xs = Mat::from_fn(n, x.ncols(), |i, j| x[(i, j)]);
+            let xe = Mat::from_fn(md, x.ncols(), |i, j| x[(n + i, j)]);
+            let mut ye = mm(&e_map, &xs);
+            ye += &mm(&a, &xe);
+            for i in 0..md {
+                for j in 0..x.ncols() {
+                    x[(n + i, j)] = ye[(i, j)];
+                }
+            }
+        }
+        Ok(Some(Innovation {
+            reported: s,
+            actual_mean: nu_mean,
+            actual_cov: nu_cov,
+        }))
+    }
+
+    /// The prediction over step k (epoch k → k + 1).
+    fn predict(&mut self, k: usize, sink: &mut dyn WalkSink) -> Result<(), Error> {
         let StepMats {
             phi: phi_h,
             qd: qd_h,
             input: gu_h,
-        } = design_side.step(k)?;
+        } = self.design_side.step(k)?;
+        sink.design_step(k, &phi_h, gu_h.as_deref());
+        let mut p_new = congruence(&phi_h, &self.p);
+        p_new += &qd_h;
+        symmetrize(&mut p_new);
+        self.p = p_new;
+        let Some(truth_side) = &mut self.truth_side else {
+            return Ok(());
+        };
+        let StepMats { phi, qd, input: gu } = truth_side.step(k)?;
+        let tm = &self.design.t;
         let d = {
             let mut d = mm(tm, &phi);
             d -= &mm(&phi_h, tm);
             d
         };
-        let mut me_new: Vec<f64> = mv(&d, &mx)
+        let mut me_new: Vec<f64> = mv(&d, &self.mx)
             .iter()
-            .zip(mv(&phi_h, &me))
+            .zip(mv(&phi_h, &self.me))
             .map(|(a, b)| a + b)
             .collect();
         if let Some(g) = &gu {
@@ -368,33 +591,46 @@ pub fn analyze(
         if let Some(g) = &gu_h {
             me_new.iter_mut().zip(g).for_each(|(x, g)| *x -= g);
         }
-        me = me_new;
-        mx = mv(&phi, &mx);
+        self.me = me_new;
+        self.mx = mv(&phi, &self.mx);
         if let Some(g) = &gu {
-            mx.iter_mut().zip(g).for_each(|(x, g)| *x += g);
+            self.mx.iter_mut().zip(g).for_each(|(x, g)| *x += g);
         }
-        let d_cxe_pht = mm(&mm(&d, &cxe), &t(&phi_h));
-        let mut cee_new = congruence(&d, &cxx);
+        let (cxx, cxe, cee) = (&self.cxx, &self.cxe, &self.cee);
+        let d_cxe_pht = mm(&mm(&d, cxe), &t(&phi_h));
+        let mut cee_new = congruence(&d, cxx);
         cee_new += &d_cxe_pht;
         cee_new += &t(&d_cxe_pht);
-        cee_new += &congruence(&phi_h, &cee);
+        cee_new += &congruence(&phi_h, cee);
         cee_new += &congruence(tm, &qd);
         symmetrize(&mut cee_new);
-        let mut cxe_new = mm(&mm(&phi, &cxx), &t(&d));
-        cxe_new += &mm(&mm(&phi, &cxe), &t(&phi_h));
-        cxe_new += &mm(&qd, &tt);
-        let mut cxx_new = congruence(&phi, &cxx);
+        let mut cxe_new = mm(&mm(&phi, cxx), &t(&d));
+        cxe_new += &mm(&mm(&phi, cxe), &t(&phi_h));
+        cxe_new += &mm(&qd, &self.tt);
+        let mut cxx_new = congruence(&phi, cxx);
         cxx_new += &qd;
         symmetrize(&mut cxx_new);
-        cxx = cxx_new;
-        cxe = cxe_new;
-        cee = cee_new;
-        let mut p_new = congruence(&phi_h, &p);
-        p_new += &qd_h;
-        symmetrize(&mut p_new);
-        p = p_new;
+        self.cxx = cxx_new;
+        self.cxe = cxe_new;
+        self.cee = cee_new;
+        let n = phi.nrows();
+        let md = self.design.m_d();
+        for (_, x) in &mut self.cross {
+            // [[Φ, 0], [D, Φ̂]] X.
+            let xs = Mat::from_fn(n, x.ncols(), |i, j| x[(i, j)]);
+            let xe = Mat::from_fn(md, x.ncols(), |i, j| x[(n + i, j)]);
+            let ys = mm(&phi, &xs);
+            let mut ye = mm(&d, &xs);
+            ye += &mm(&phi_h, &xe);
+            for j in 0..x.ncols() {
+                for i in 0..n {
+                    x[(i, j)] = ys[(i, j)];
+                }
+                for i in 0..md {
+                    x[(n + i, j)] = ye[(i, j)];
+                }
+            }
+        }
+        Ok(())
     }
-    Ok(AnalysisSummary {
-        max_sigma_ratio: ratio,
-    })
 }

@@ -13,7 +13,12 @@
 //! tables) and draws no random number.
 
 pub mod analysis;
+pub mod augment;
 pub mod design;
+pub mod ride;
 
-pub use analysis::{AnalysisSummary, FilterMoments, Innovation, analyze, spd_inverse};
+pub use analysis::{
+    AnalysisSummary, ErrorCross, FilterMoments, FilterWalk, Innovation, WalkSink, analyze,
+    spd_inverse,
+};
 pub use design::{DesignDynamics, FilterDesign};

@@ -21,7 +21,10 @@ pub mod schema;
 pub mod writer;
 
 pub use metadata::{AcceptanceSummary, FORMAT, RunConfig, Status};
-pub use reader::{AttachmentData, LoggedRun, LoggedSample, RunLog, RunState, TopicInfo};
+pub use reader::{
+    AttachmentData, FilterStatistic, LoggedFilter, LoggedRun, LoggedSample, RunLog, RunState,
+    TopicInfo,
+};
 pub use writer::{LogOptions, LogWriter, MomentsAt, exit_removing_unfinished};
 
 /// One acceptance-test result, as logged on `/acceptance/results` (`docs/log-format.md`).

@@ -43,6 +43,47 @@ pub struct LoggedRun {
     pub states: Vec<RunState>,
 }
 
+/// A design filter's records in a log (`/filter/<name>/…`), each list in file order.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LoggedFilter {
+    /// `error/moments`: the ensemble's error moments at the recorded epochs.
+    pub error: Vec<Moments>,
+    /// `analytic/moments`: μ_e, P_e at the recorded epochs.
+    pub analytic: Vec<Moments>,
+    /// `reported/moments`: the filter's P̂ at the recorded epochs.
+    pub reported: Vec<Moments>,
+    /// `checkpoints/moments`: the error moments at the checkpoints.
+    pub checkpoints: Vec<Moments>,
+    /// `nees`, at the checkpoints.
+    pub nees: Vec<FilterStatistic>,
+    /// `nis`, at the checkpoints that are measurement epochs.
+    pub nis: Vec<FilterStatistic>,
+    /// `consistency`: the NEES and NIS tests with their Holm-adjusted p-values.
+    pub consistency: Vec<AcceptanceRecord>,
+}
+
+/// A `/filter/<f>/nees` or `/filter/<f>/nis` message.
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct FilterStatistic {
+    /// t_k.
+    pub t: f64,
+    /// k.
+    pub step: u64,
+    /// Runs.
+    pub runs: u64,
+    /// Mean NEES over the runs (the nees topic).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mean_nees: Option<f64>,
+    /// Mean NIS over the runs (the nis topic).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mean_nis: Option<f64>,
+    /// Degrees of freedom per run.
+    pub dof: u64,
+    /// Two-sided p-value against χ²(runs · dof).
+    pub p_value: f64,
+}
+
 /// The bounded raw sample at one checkpoint, reassembled from its blocks.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LoggedSample {
@@ -114,6 +155,8 @@ pub struct RunLog {
     pub samples: Vec<LoggedSample>,
     /// Kept runs in run order.
     pub runs: Vec<LoggedRun>,
+    /// The design filters' records, by filter name.
+    pub filters: BTreeMap<String, LoggedFilter>,
     /// In file order.
     pub acceptance: Vec<AcceptanceRecord>,
     /// Attachments in file order: `scenario.toml` and the files it references.
@@ -219,6 +262,7 @@ impl At<'_> {
 /// Collects the messages of a topic, then checks and orders them.
 #[derive(Default)]
 struct Collected {
+    filters: BTreeMap<String, LoggedFilter>,
     analytic: Vec<Moments>,
     ensemble: Vec<Moments>,
     measurements: Vec<Moments>,
@@ -233,6 +277,59 @@ struct Collected {
 }
 
 impl Collected {
+    /// Checks and stores one message of a design filter's topic.
+    fn add_filter(
+        &mut self,
+        cfg: &RunConfig,
+        topic: &str,
+        h: &MessageHeader,
+        data: &[u8],
+    ) -> Result<(), InputError> {
+        let (name, what) = schema::parse_filter_topic(topic).expect("a filter topic");
+        let f = self.filters.entry(name.to_string()).or_default();
+        match what {
+            "error/moments" | "analytic/moments" | "reported/moments" | "checkpoints/moments" => {
+                let v: MomentsMsg = json(topic, h.sequence, data)?;
+                let at = epoch(cfg, topic, v.step, Some(v.t), h)?;
+                let d = v.mean.len();
+                let analytic = what != "error/moments" && what != "checkpoints/moments";
+                let m = moments(at, d, analytic, v)?;
+                match what {
+                    "error/moments" => f.error.push(m),
+                    "analytic/moments" => f.analytic.push(m),
+                    "reported/moments" => f.reported.push(m),
+                    _ => f.checkpoints.push(m),
+                }
+            }
+            "nees" | "nis" => {
+                let v: FilterStatistic = json(topic, h.sequence, data)?;
+                epoch(cfg, topic, v.step, Some(v.t), h)?;
+                if what == "nees" {
+                    f.nees.push(v);
+                } else {
+                    f.nis.push(v);
+                }
+            }
+            "consistency" => {
+                let v: AcceptanceMsg = json(topic, h.sequence, data)?;
+                epoch(cfg, topic, v.step, None, h)?;
+                f.consistency.push(AcceptanceRecord {
+                    test: v.test,
+                    state: v.state,
+                    step: v.step,
+                    statistic: v.statistic,
+                    dof: v.dof,
+                    p_value: v.p_value,
+                    p_adjusted: v.p_adjusted,
+                    passed: v.passed,
+                });
+            }
+            // The error stack, the error sample and the kept runs' errors: listed, not read.
+            _ => {}
+        }
+        Ok(())
+    }
+
     /// Checks and stores one message of `channel`.
     fn add(
         &mut self,
@@ -330,6 +427,9 @@ impl Collected {
                     p_adjusted: v.p_adjusted,
                     passed: v.passed,
                 });
+            }
+            _ if schema::parse_filter_topic(topic).is_some() => {
+                self.add_filter(cfg, topic, h, data)?;
             }
             _ => {
                 let run = schema::parse_run_topic(topic).expect("schema_of matched a run topic");
@@ -797,6 +897,7 @@ impl RunLog {
             joint: got.joint,
             samples,
             runs,
+            filters: got.filters,
             acceptance: got.acceptance,
             attachments,
             metadata,

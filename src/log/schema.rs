@@ -49,8 +49,43 @@ pub fn parse_run_topic(topic: &str) -> Option<u64> {
     rest.parse().ok()
 }
 
+/// Prefix of a design filter's topics, `/filter/<name>/…`.
+pub const FILTER_PREFIX: &str = "/filter/";
+
+/// `/filter/<f>/<what>` for design filter `f`.
+pub fn filter_topic(filter: &str, what: &str) -> String {
+    format!("{FILTER_PREFIX}{filter}/{what}")
+}
+
+/// The filter name and the rest of a `/filter/<f>/<what>` topic (the name holds no `/`).
+pub fn parse_filter_topic(topic: &str) -> Option<(&str, &str)> {
+    let rest = topic.strip_prefix(FILTER_PREFIX)?;
+    let (name, what) = rest.split_once('/')?;
+    (!name.is_empty()).then_some((name, what))
+}
+
+/// The schema of a design filter's topic, by what follows its name.
+fn filter_schema(what: &str) -> Option<&'static str> {
+    match what {
+        "error/moments" | "analytic/moments" | "reported/moments" | "checkpoints/moments" => {
+            Some(SCHEMA_MOMENTS)
+        }
+        "checkpoints/joint" => Some(SCHEMA_JOINT),
+        "checkpoints/samples" => Some(SCHEMA_SAMPLES),
+        "consistency" => Some(SCHEMA_ACCEPTANCE),
+        "nees" | "nis" => Some(SCHEMA_FILTER_STATISTIC),
+        _ => {
+            let run = what.strip_prefix("runs/")?.strip_suffix("/error")?;
+            parse_run_topic(&format!("/runs/{run}/state")).map(|_| SCHEMA_FILTER_RUN)
+        }
+    }
+}
+
 /// The schema of a truthsim topic (kept runs included); `None` for any other topic.
 pub fn schema_of(topic: &str) -> Option<&'static str> {
+    if let Some((_, what)) = parse_filter_topic(topic) {
+        return filter_schema(what);
+    }
     match topic {
         TOPIC_ANALYTIC | TOPIC_ENSEMBLE | TOPIC_MEASUREMENTS | TOPIC_CHECKPOINT_MOMENTS => {
             Some(SCHEMA_MOMENTS)
@@ -67,6 +102,10 @@ pub fn schema_of(topic: &str) -> Option<&'static str> {
 pub const SCHEMA_MOMENTS: &str = "truthsim.Moments";
 /// Schema name of the kept-run topics `/runs/<i>/state`.
 pub const SCHEMA_RUN_STATE: &str = "truthsim.RunState";
+/// Schema name of a filter's `/filter/<f>/nees` and `/filter/<f>/nis`.
+pub const SCHEMA_FILTER_STATISTIC: &str = "truthsim.FilterStatistic";
+/// Schema name of a filter's kept-run topics `/filter/<f>/runs/<i>/error`.
+pub const SCHEMA_FILTER_RUN: &str = "truthsim.FilterRun";
 /// Schema name of [`TOPIC_CHECKPOINT_JOINT`].
 pub const SCHEMA_JOINT: &str = "truthsim.JointMoments";
 /// Schema name of [`TOPIC_CHECKPOINT_SAMPLES`].
@@ -164,13 +203,51 @@ pub const ACCEPTANCE_JSON: &str = r#"{
   "additionalProperties": false
 }"#;
 
+/// `/filter/<f>/nees` and `/filter/<f>/nis`.
+pub const FILTER_STATISTIC_JSON: &str = r#"{
+  "$schema": "https://json-schema.org/draft/2020-12/schema",
+  "title": "truthsim.FilterStatistic",
+  "description": "A design filter's NEES (at a checkpoint) or NIS (at a checkpoint that is a measurement epoch) over the ensemble, against chi-square with runs * dof degrees of freedom, two-sided.",
+  "type": "object",
+  "properties": {
+    "t": { "type": "number", "description": "epoch time [s]" },
+    "step": { "type": "integer", "minimum": 0, "description": "epoch index k; log_time = k * dt_ns" },
+    "runs": { "type": "integer", "minimum": 0, "description": "number of runs" },
+    "mean_nees": { "type": "number", "minimum": 0, "description": "mean over the runs of e' P^-1 e (the nees topic)" },
+    "mean_nis": { "type": "number", "minimum": 0, "description": "mean over the runs of nu' S^-1 nu (the nis topic)" },
+    "dof": { "type": "integer", "minimum": 1, "description": "degrees of freedom per run: design states (nees) or channels processed (nis)" },
+    "p_value": { "type": "number", "minimum": 0, "maximum": 1, "description": "two-sided p-value of the sum against chi-square(runs * dof)" }
+  },
+  "required": ["t", "step", "runs", "dof", "p_value"],
+  "additionalProperties": false
+}"#;
+
+/// `/filter/<f>/runs/<i>/error`.
+pub const FILTER_RUN_JSON: &str = r#"{
+  "$schema": "https://json-schema.org/draft/2020-12/schema",
+  "title": "truthsim.FilterRun",
+  "description": "A design filter on one kept run at one epoch: its estimate x_hat and its estimation error e = T x - x_hat (posterior at measurement epochs).",
+  "type": "object",
+  "properties": {
+    "t": { "type": "number", "description": "epoch time [s]" },
+    "step": { "type": "integer", "minimum": 0, "description": "epoch index k; log_time = k * dt_ns" },
+    "run": { "type": "integer", "minimum": 0, "description": "run index i" },
+    "x_hat": { "type": "array", "items": { "type": "number" }, "description": "the estimate, one entry per design state" },
+    "e": { "type": "array", "items": { "type": "number" }, "description": "the estimation error T x - x_hat, one entry per design state" }
+  },
+  "required": ["t", "step", "run", "x_hat", "e"],
+  "additionalProperties": false
+}"#;
+
 /// Every schema with its name, in a fixed order (used by tests and docs).
-pub const ALL: [(&str, &str); 5] = [
+pub const ALL: [(&str, &str); 7] = [
     (SCHEMA_MOMENTS, MOMENTS_JSON),
     (SCHEMA_RUN_STATE, RUN_STATE_JSON),
     (SCHEMA_JOINT, JOINT_JSON),
     (SCHEMA_SAMPLES, SAMPLES_JSON),
     (SCHEMA_ACCEPTANCE, ACCEPTANCE_JSON),
+    (SCHEMA_FILTER_STATISTIC, FILTER_STATISTIC_JSON),
+    (SCHEMA_FILTER_RUN, FILTER_RUN_JSON),
 ];
 
 /// The schema text for a schema name.

@@ -231,6 +231,8 @@ pub struct LogWriter {
     runs: BTreeMap<u64, Channel>,
     /// Schema-less channels ([`LogWriter::write_raw`]).
     raw: BTreeMap<&'static str, Channel>,
+    /// The design filters' topics, by name.
+    named: BTreeMap<String, Channel>,
     attachments: BTreeMap<String, Vec<u8>>,
     acceptance_written: bool,
     /// A partial `/checkpoints/samples` block waiting for the rest of its runs.
@@ -458,6 +460,7 @@ impl LogWriter {
             fixed: [None; Fixed::COUNT],
             runs: BTreeMap::new(),
             raw: BTreeMap::new(),
+            named: BTreeMap::new(),
             attachments: BTreeMap::new(),
             acceptance_written: false,
             pending: None,
@@ -954,6 +957,71 @@ impl LogWriter {
         let r = self.emit_bytes(&mut channel, step, payload);
         self.runs.insert(run, channel);
         r
+    }
+
+    /// A message of a design filter's topic `/filter/<f>/…` (`docs/log-format.md` §8) at
+    /// `step`: `numbers` are checked finite first (JSON cannot hold NaN), then `msg` is written.
+    ///
+    /// # Errors
+    /// A non-finite number; the file's I/O errors.
+    pub fn write_filter<T: Serialize>(
+        &mut self,
+        topic: &str,
+        step: u64,
+        msg: &T,
+        numbers: &[&[f64]],
+    ) -> Result<()> {
+        assert!(
+            schema::parse_filter_topic(topic).is_some() && schema::schema_of(topic).is_some(),
+            "{topic} is not a filter topic"
+        );
+        for xs in numbers {
+            finite(xs, "value", || format!("log {topic} at step {step}"))?;
+        }
+        to_json(&mut self.json, msg);
+        let mut channel = match self.named.get(topic) {
+            Some(c) => *c,
+            None => self.add_channel(topic)?,
+        };
+        let r = self.emit(&mut channel, step);
+        self.named.insert(topic.to_string(), channel);
+        r
+    }
+
+    /// A moments message (`truthsim.Moments`) on a design filter's topic.
+    ///
+    /// # Errors
+    /// As [`write_filter`](Self::write_filter); a negative variance.
+    pub fn write_filter_moments(
+        &mut self,
+        topic: &str,
+        step: u64,
+        runs: u64,
+        mean: &[f64],
+        cov: &[f64],
+    ) -> Result<()> {
+        let d = mean.len();
+        assert_eq!(cov.len(), d * d, "{topic}: cov is not {d}×{d}");
+        if let Some(i) = (0..d).find(|&i| cov[i * d + i] < 0.0) {
+            return Err(NumericalError::new(
+                format!("log {topic} at step {step}"),
+                format!(
+                    "variance cov[{i}][{i}] = {} is negative",
+                    f64_text(cov[i * d + i])
+                ),
+            )
+            .into());
+        }
+        let std: Vec<f64> = (0..d).map(|i| cov[i * d + i].sqrt()).collect();
+        let msg = MomentsMsg {
+            t: self.config.time(step),
+            step,
+            runs,
+            mean,
+            std: &std,
+            cov,
+        };
+        self.write_filter(topic, step, &msg, &[mean, cov])
     }
 
     /// A record of a schema-less channel `topic` with message encoding `encoding` at `step`

@@ -9,12 +9,15 @@
 
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 
+use super::row_major;
 use super::streamed::AnalyticRecords;
 use super::{Design, Evidence, Prepared, write_acceptance, write_checkpoints};
 use crate::acceptance::{AcceptanceConfig, AcceptanceReport, try_evaluate_with};
 use crate::engine::{BlockSegment, BlockTotals, EnsembleResult, EnsembleSink, Execution, Observer};
 use crate::error::Error;
+use crate::filter::ride::{FilterRecords, FilterTarget};
 use crate::log::LogWriter;
+use crate::log::schema::filter_topic;
 use crate::moments::Moments;
 use crate::shard::record::{self, SHARD_ENCODING};
 use crate::timing;
@@ -37,6 +40,19 @@ enum Record {
         step: usize,
         x: Vec<f64>,
         y: Option<Vec<f64>>,
+    },
+    /// A design filter's moments (error, analytic or reported) on its topic.
+    FilterMoments {
+        topic: String,
+        m: Moments,
+    },
+    /// A design filter on a kept run: its estimate and its error.
+    FilterRun {
+        topic: String,
+        run: u64,
+        step: usize,
+        x_hat: Vec<f64>,
+        e: Vec<f64>,
     },
     /// A shard record (`crate::shard::record`).
     Shard {
@@ -61,6 +77,25 @@ fn write_records(log: &mut LogWriter, rx: Receiver<Vec<Record>>) -> Result<(), E
                 Record::Kept { run, step, x, y } => {
                     log.write_run_state(run, step as u64, &x, y.as_deref())?
                 }
+                Record::FilterMoments { topic, m } => {
+                    log.write_filter_moments(&topic, m.step as u64, m.runs, &m.mean, &m.cov)?
+                }
+                Record::FilterRun {
+                    topic,
+                    run,
+                    step,
+                    x_hat,
+                    e,
+                } => {
+                    let msg = FilterRunMsg {
+                        t: log.config().time(step as u64),
+                        step: step as u64,
+                        run,
+                        x_hat: &x_hat,
+                        e: &e,
+                    };
+                    log.write_filter(&topic, step as u64, &msg, &[&x_hat, &e])?
+                }
                 Record::Shard { topic, step, bytes } => {
                     log.write_raw(topic, SHARD_ENCODING, step as u64, &bytes)?
                 }
@@ -70,9 +105,24 @@ fn write_records(log: &mut LogWriter, rx: Receiver<Vec<Record>>) -> Result<(), E
     Ok(())
 }
 
+/// `/filter/<f>/runs/<i>/error`.
+#[derive(serde::Serialize)]
+struct FilterRunMsg<'a> {
+    t: f64,
+    step: u64,
+    run: u64,
+    x_hat: &'a [f64],
+    e: &'a [f64],
+}
+
 /// The sink of a logged run: batches of records to the log thread, and the moments the
 /// acceptance tests need kept aside.
 struct LogSink<'a> {
+    /// The design filters: name and T (for x̂ = T x − e), and their analytic records.
+    filters: Vec<(String, &'a faer::Mat<f64>)>,
+    filter_records: &'a FilterRecords,
+    /// The last kept state (run, step, x), for the filters' estimates.
+    last_kept: Option<(u64, usize, Vec<f64>)>,
     tx: Option<SyncSender<Vec<Record>>>,
     batch: Vec<Record>,
     analytic: &'a AnalyticRecords,
@@ -121,6 +171,34 @@ impl EnsembleSink for LogSink<'_> {
         while q.front().is_some_and(|m| m.step <= k1) {
             let m = q.pop_front().expect("a front record");
             self.batch.push(Record::Analytic(m));
+        }
+        drop(q);
+        let mut q = self
+            .filter_records
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        while q.front().is_some_and(|(_, m)| m.step <= k1) {
+            let (f, m) = q.pop_front().expect("a front record");
+            let name = &self.filters[f].0;
+            let (e_cov, p_cov) = (row_major(&m.error_cov), row_major(&m.reported));
+            self.batch.push(Record::FilterMoments {
+                topic: filter_topic(name, "analytic/moments"),
+                m: Moments {
+                    step: m.step,
+                    runs: 0,
+                    mean: m.error_mean.clone(),
+                    cov: e_cov,
+                },
+            });
+            self.batch.push(Record::FilterMoments {
+                topic: filter_topic(name, "reported/moments"),
+                m: Moments {
+                    step: m.step,
+                    runs: 0,
+                    mean: vec![0.0; m.error_mean.len()],
+                    cov: p_cov,
+                },
+            });
         }
         drop(q);
         self.send()
@@ -182,6 +260,9 @@ impl EnsembleSink for LogSink<'_> {
     fn kept(&mut self, run: u64, step: usize, x: &[f64], y: Option<&[f64]>) -> Result<(), Error> {
         // Kept runs follow the moment topics' cadence, plus every measurement epoch.
         if step.is_multiple_of(self.record_every) || step == self.steps || y.is_some() {
+            if !self.filters.is_empty() {
+                self.last_kept = Some((run, step, x.to_vec()));
+            }
             self.batch.push(Record::Kept {
                 run,
                 step,
@@ -189,6 +270,37 @@ impl EnsembleSink for LogSink<'_> {
                 y: y.map(<[f64]>::to_vec),
             });
         }
+        Ok(())
+    }
+}
+
+impl FilterTarget for LogSink<'_> {
+    fn filter_error(&mut self, f: usize, m: &Moments) -> Result<(), Error> {
+        self.batch.push(Record::FilterMoments {
+            topic: filter_topic(&self.filters[f].0, "error/moments"),
+            m: m.clone(),
+        });
+        Ok(())
+    }
+
+    fn filter_run(&mut self, f: usize, run: u64, step: usize, e: &[f64]) -> Result<(), Error> {
+        let Some((r, k, x)) = &self.last_kept else {
+            return Ok(());
+        };
+        if (*r, *k) != (run, step) {
+            return Ok(());
+        }
+        let t = self.filters[f].1;
+        let x_hat = (0..t.nrows())
+            .map(|a| (0..t.ncols()).map(|j| t[(a, j)] * x[j]).sum::<f64>() - e[a])
+            .collect();
+        self.batch.push(Record::FilterRun {
+            topic: filter_topic(&self.filters[f].0, &format!("runs/{run}/error")),
+            run,
+            step,
+            x_hat,
+            e: e.to_vec(),
+        });
         Ok(())
     }
 }
@@ -242,7 +354,11 @@ impl Prepared {
         let records = AnalyticRecords::default();
         let (tx, rx) = sync_channel::<Vec<Record>>(QUEUE_BATCHES);
         let s = &self.scenario;
+        let filter_records = FilterRecords::default();
         let mut sink = LogSink {
+            filters: s.filters.iter().map(|d| (d.name.clone(), &d.t)).collect(),
+            filter_records: &filter_records,
+            last_kept: None,
             tx: Some(tx),
             batch: Vec::new(),
             analytic: &records,
@@ -269,7 +385,15 @@ impl Prepared {
                 }
             };
             let every = sink.record_every;
-            let streamed = self.stream(design, execution, every, observer, &mut sink, &records);
+            let streamed = self.stream_with(
+                design,
+                execution,
+                every,
+                observer,
+                &mut sink,
+                &records,
+                &filter_records,
+            );
             // The last segment's records, then close the queue.
             let flushed = sink.send();
             sink.tx = None;

@@ -15,11 +15,18 @@ use crate::discrete::{
     DiscretizationReport, Discretizer, QdMethod, Segment, SegmentReport, StepData,
 };
 use crate::engine::kernel::{PackedSegment, PackedStep};
-use crate::engine::runner::{SegmentSource, replay_streamed, run_streamed, step_bytes_estimate};
-use crate::engine::{
-    Collect, EnsembleResult, EnsembleSink, EpochVisitor, Execution, Flow, Observer,
+use crate::engine::runner::{
+    SegmentSource, replay_streamed_on, run_streamed_on, step_bytes_estimate,
 };
-use crate::error::Error;
+use crate::engine::{
+    CheckpointSample, Collect, EngineModel, EnsembleResult, EpochVisitor, Execution, Flow,
+    Observer, StackedMoments,
+};
+use crate::error::{Error, InputError};
+use crate::filter::augment::engine_model;
+use crate::filter::ride::{
+    FilterAnalytic, FilterRecords, FilterSide, FilterTarget, SplitSink, split_result,
+};
 use crate::moments::Moments;
 use crate::propagate::{AnalyticPlan, AnalyticSide, AnalyticStream, MomentVisitor};
 use crate::scenario::Scenario;
@@ -83,6 +90,8 @@ struct RunSource<'p> {
     /// What the exact segments reported so far (the simulated side's go into `sim_done`).
     done: SegmentReport,
     sim_done: SegmentReport,
+    /// The design filters riding along, and their analytic records.
+    filters: Option<(FilterSide<'p>, &'p FilterRecords)>,
 }
 
 impl SegmentSource for RunSource<'_> {
@@ -91,10 +100,14 @@ impl SegmentSource for RunSource<'_> {
     }
 
     fn step_bytes(&self) -> usize {
-        if self.exact.is_constant() {
+        let n = match &self.filters {
+            Some((f, _)) => f.layout().n_aug(),
+            None => self.exact.n(),
+        };
+        if self.exact.is_constant() && self.filters.is_none() {
             0
         } else {
-            step_bytes_estimate(self.exact.n())
+            step_bytes_estimate(n)
         }
     }
 
@@ -139,15 +152,23 @@ impl SegmentSource for RunSource<'_> {
             }
             None => (exact, None),
         };
-        let packed = Arc::new(PackedSegment::refill(
-            self.spare.take(),
-            &seg,
-            self.lti.as_ref(),
-        ));
-        if seg.is_constant() && self.lti.is_none() {
+        let (aug, gains) = match &mut self.filters {
+            Some((side, records)) => {
+                let (aug, epochs, gains) = side.segment(&seg, wave, records)?;
+                (Some(aug), Some((epochs, gains)))
+            }
+            None => (None, None),
+        };
+        let packing = aug.as_ref().unwrap_or(&seg);
+        let mut packed = PackedSegment::refill(self.spare.take(), packing, self.lti.as_ref());
+        if let Some((epochs, gains)) = gains {
+            packed.set_gains(&epochs, gains);
+        }
+        let packed = Arc::new(packed);
+        if packing.is_constant() && self.lti.is_none() {
             self.lti = Some(Arc::new(PackedStep::of(
-                seg.lti_step().expect("an LTI segment has its step"),
-                seg.n(),
+                packing.lti_step().expect("an LTI segment has its step"),
+                packing.n(),
             )));
         }
         if let Some(cache) = &mut self.cache {
@@ -179,6 +200,23 @@ pub struct Streamed {
     pub exact: SegmentReport,
     /// The simulated side's segments (empty unless a mutation discretizes it otherwise).
     pub simulated: SegmentReport,
+    /// The design filters' part of the run (empty without `[[filter]]`), in scenario order.
+    pub filters: Vec<FilterRun>,
+}
+
+/// One design filter's part of a streamed run.
+#[derive(Debug, Clone)]
+pub struct FilterRun {
+    /// The analytic side: μ_e, P_e, P̂ at the checkpoints, the cross-epoch covariances.
+    pub analytic: FilterAnalytic,
+    /// The ensemble's error moments at the checkpoints.
+    pub errors: Vec<crate::moments::Moments>,
+    /// The ensemble's innovation moments at the checkpoints that are measurement epochs.
+    pub innovations: Vec<crate::moments::Moments>,
+    /// The error stacked over the checkpoints.
+    pub joint: StackedMoments,
+    /// The errors of the first runs at the checkpoints.
+    pub sample: CheckpointSample,
 }
 
 impl Prepared {
@@ -197,10 +235,39 @@ impl Prepared {
         execution: Execution,
         keep_every: usize,
         observer: &mut dyn Observer,
-        sink: &mut dyn EnsembleSink,
+        sink: &mut dyn FilterTarget,
         records: &AnalyticRecords,
     ) -> Result<Streamed, Error> {
+        let filter_records = FilterRecords::default();
+        self.stream_with(
+            design,
+            execution,
+            keep_every,
+            observer,
+            sink,
+            records,
+            &filter_records,
+        )
+    }
+
+    /// [`stream`](Self::stream) with the design filters' analytic records (μ_e, P_e, P̂ at the
+    /// recorded epochs) going to `filter_records`, in step order, like `records`.
+    ///
+    /// # Errors
+    /// As [`stream`](Self::stream); a shard of a scenario with filters is an input error.
+    #[allow(clippy::too_many_arguments)]
+    pub fn stream_with(
+        &self,
+        design: &Design,
+        execution: Execution,
+        keep_every: usize,
+        observer: &mut dyn Observer,
+        sink: &mut dyn FilterTarget,
+        records: &AnalyticRecords,
+        filter_records: &FilterRecords,
+    ) -> Result<Streamed, Error> {
         let (exact, sim) = self.discretizers()?;
+        let (model, filters) = self.engine_model(design, filter_records)?;
         let mut source = RunSource {
             prepared: self,
             exact,
@@ -213,10 +280,45 @@ impl Prepared {
             spare_exact: None,
             done: SegmentReport::default(),
             sim_done: SegmentReport::default(),
+            filters,
         };
         let mut cfg = self.ensemble_settings(&design.checkpoints, execution);
         cfg.keep_every = keep_every;
-        let ensemble = run_streamed(&self.scenario.model, &mut source, &cfg, sink, observer)?;
+        let (mut ensemble, split) = match source.filters.as_ref().map(|(f, _)| f.layout().clone()) {
+            Some(layout) => {
+                let mut split = SplitSink::new(sink, &layout, &design.checkpoints);
+                let r = run_streamed_on(&model, &mut source, &cfg, &mut split, observer)?;
+                let (errors, innovations) = (split.errors, split.innovations);
+                (r, Some((layout, errors, innovations)))
+            }
+            None => (
+                run_streamed_on(&model, &mut source, &cfg, sink, observer)?,
+                None,
+            ),
+        };
+        let mut filters = Vec::new();
+        if let Some((layout, errors, innovations)) = split {
+            let stacks = split_result(&mut ensemble, &layout);
+            let analytic = source
+                .filters
+                .take()
+                .map(|(f, _)| f.finish())
+                .unwrap_or_default();
+            for (((a, e), i), (joint, sample)) in analytic
+                .into_iter()
+                .zip(errors)
+                .zip(innovations)
+                .zip(stacks)
+            {
+                filters.push(FilterRun {
+                    analytic: a,
+                    errors: e,
+                    innovations: i,
+                    joint,
+                    sample,
+                });
+            }
+        }
         Ok(Streamed {
             ensemble,
             analytic: source
@@ -226,7 +328,40 @@ impl Prepared {
                 .unwrap_or_default(),
             exact: source.done,
             simulated: source.sim_done,
+            filters,
         })
+    }
+
+    /// The kernel form of the run: the truth alone, or with its design filters riding along
+    /// (their walks recording every `record_every` epochs into `filter_records`).
+    fn engine_model<'p>(
+        &'p self,
+        design: &Design,
+        filter_records: &'p FilterRecords,
+    ) -> Result<(EngineModel, Option<(FilterSide<'p>, &'p FilterRecords)>), Error> {
+        let s = &self.scenario;
+        if s.filters.is_empty() {
+            return Ok((EngineModel::of(&s.model), None));
+        }
+        if self.shard().is_some() {
+            return Err(InputError::at(
+                "filter",
+                "a shard of a scenario with [[filter]] tables is not supported yet: run it whole",
+            )
+            .into());
+        }
+        let (model, layout) = engine_model(&s.model, &s.filters);
+        let side = FilterSide::new(
+            &s.model,
+            &s.grid,
+            s.measurement_every,
+            &s.filters,
+            layout,
+            s.record_every.max(1),
+            &design.checkpoints,
+            &design.joint,
+        )?;
+        Ok((model, Some((side, filter_records))))
     }
 
     /// Replays run `run` of the simulated side alone, one segment at a time:
@@ -237,6 +372,14 @@ impl Prepared {
     pub fn replay(&self, run: u64, visit: &mut EpochVisitor<'_>) -> Result<(), Error> {
         let (exact, sim) = self.discretizers()?;
         let records = AnalyticRecords::default();
+        let filter_records = FilterRecords::default();
+        let design = Design {
+            checkpoints: Vec::new(),
+            joint: Vec::new(),
+            normality: Vec::new(),
+        };
+        let (model, filters) = self.engine_model(&design, &filter_records)?;
+        let (n, m) = (self.n(), self.scenario.model.m());
         let mut source = RunSource {
             prepared: self,
             exact,
@@ -249,9 +392,12 @@ impl Prepared {
             spare_exact: None,
             done: SegmentReport::default(),
             sim_done: SegmentReport::default(),
+            filters,
         };
         let cfg = self.ensemble_settings(&[], Execution::Serial);
-        replay_streamed(&self.scenario.model, &mut source, &cfg, run, visit)
+        replay_streamed_on(&model, &mut source, &cfg, run, &mut |k, x, y| {
+            visit(k, &x[..n], y.map(|y| &y[..m]))
+        })
     }
 
     /// Simulates the ensemble streamed through time on the design's checkpoints, collecting its
