@@ -78,6 +78,10 @@ pub struct RunArgs {
     /// a resubmitted Slurm index).
     #[arg(long, value_name = "K", allow_negative_numbers = true)]
     pub shards: Option<usize>,
+    /// Exit 1 unless every design filter's consistency verdict is `consistent` (by default
+    /// the verdict about the user's filter does not change the exit code; docs/filters.md §5).
+    #[arg(long = "require-consistent-filter")]
+    pub require_consistent_filter: bool,
 }
 
 #[derive(Debug, Args)]

@@ -424,13 +424,6 @@ pub fn run(args: RunArgs) -> Outcome {
     }
 
     timing::mark("scenario loaded");
-    if !s.filters.is_empty() && !args.quiet {
-        eprintln!(
-            "note: the {} [[filter]] design(s) of {} are analysed by `truthsim analytic` (exact covariance analysis); `run` simulates the truth model only and does not run the filters",
-            s.filters.len(),
-            s.name
-        );
-    }
     let mut prepared = Prepared::new(s)?;
     if let Some(run) = args.replay_run {
         if args.shard.is_some() {
@@ -490,7 +483,7 @@ pub fn run(args: RunArgs) -> Outcome {
     let run = prepared.run_logged(&mut log, &design, execution, &mut bar);
     bar.0.finish();
     let run = run?;
-    let (result, report) = (run.ensemble, run.report);
+    let (result, report, filters) = (run.ensemble, run.report, run.filters);
 
     if result.interrupted {
         // Never clobber an existing log with a partial one: finish_log writes beside it.
@@ -537,9 +530,71 @@ pub fn run(args: RunArgs) -> Outcome {
             prepared.simulated_description()
         ));
         emit(&report.table());
+        emit(&filter_block(s, &filters));
         emit(&format!("log: {}\n", out.display()));
     }
-    Ok(if report.accepted() { 0 } else { 1 })
+    let consistent = filters
+        .iter()
+        .all(|f| f.consistency.verdict == truthsim::filter::consistency::Consistency::Consistent);
+    Ok(
+        if !report.accepted() || (args.require_consistent_filter && !consistent) {
+            1
+        } else {
+            0
+        },
+    )
+}
+
+/// One block per design filter: its consistency verdict, the NEES and NIS tests' extremes and
+/// the analytic actual / reported σ (`docs/filters.md` §5).
+fn filter_block(s: &truthsim::scenario::Scenario, filters: &[pipeline::FilterVerdicts]) -> String {
+    use std::fmt::Write as _;
+    let mut out = String::new();
+    for (d, f) in s.filters.iter().zip(filters) {
+        let c = &f.consistency;
+        let _ = writeln!(
+            out,
+            "\nfilter {} ({} states): {} (NEES at {} checkpoints, Holm at α = {}; the verdict is about the filter, not truthsim)",
+            d.name,
+            d.m_d(),
+            c.verdict.as_str().to_uppercase(),
+            c.nees.len(),
+            s.acceptance.alpha
+        );
+        for (kind, tests) in [("NEES", &c.nees), ("NIS", &c.nis)] {
+            if tests.is_empty() {
+                continue;
+            }
+            let worst = tests
+                .iter()
+                .min_by(|a, b| a.p_value.total_cmp(&b.p_value))
+                .expect("non-empty");
+            let rejected = tests.iter().filter(|t| !t.passed).count();
+            let (lo, hi) = tests.iter().fold((f64::MAX, f64::MIN), |(lo, hi), t| {
+                (lo.min(t.mean / t.dof as f64), hi.max(t.mean / t.dof as f64))
+            });
+            let _ = writeln!(
+                out,
+                "  {kind}: {} tests, {rejected} rejected; mean / dof in [{lo:.3}, {hi:.3}]; smallest p {:.3e} at step {} (adj {:.3e})",
+                tests.len(),
+                worst.p_value,
+                worst.step,
+                worst.p_adjusted
+            );
+        }
+        let ratios: Vec<String> = d
+            .states
+            .iter()
+            .zip(&f.max_sigma_ratio)
+            .map(|(st, r)| format!("{} {r:.3}", st.name))
+            .collect();
+        let _ = writeln!(
+            out,
+            "  largest actual σ / reported σ (analytic): {}",
+            ratios.join(", ")
+        );
+    }
+    out
 }
 
 /// `--replay-run I`: run I alone, printed as CSV `run,step,t,<states>[,<measurements>]`.

@@ -17,7 +17,7 @@ use crate::error::InputError;
 use super::design::AcceptanceConfig;
 use super::family::{Family, checkpoint_tests, joint_tests, normality_tests};
 use super::holm::holm_adjust;
-use super::input::{AcceptanceInput, CheckpointMoments, View};
+use super::input::{AcceptanceInput, CheckpointMoments, ErrorSet, View};
 use super::report::{
     AcceptanceReport, CheckpointSummary, INNOVATION_PREFIX, MEASUREMENT_PREFIX, StructuralFinding,
     Verdict, sanitize,
@@ -50,8 +50,28 @@ pub fn try_evaluate_with(
     alpha: f64,
     config: &AcceptanceConfig,
 ) -> Result<AcceptanceReport, InputError> {
+    try_evaluate_family(input, &[], alpha, config)
+}
+
+/// [`try_evaluate_with`] with design filters' estimation errors in the same Holm family: each
+/// [`ErrorSet`]'s checkpoints, joint stacks and normality samples go through the structural
+/// pass and the tests of the states, named with its prefix (after every test of `input`).
+///
+/// # Errors
+/// As [`try_evaluate_with`]; an error set's invalid input names `errors[i]`.
+pub fn try_evaluate_family(
+    input: &AcceptanceInput,
+    errors: &[ErrorSet],
+    alpha: f64,
+    config: &AcceptanceConfig,
+) -> Result<AcceptanceReport, InputError> {
     check_alpha(alpha)?;
     input.validate()?;
+    for (i, e) in errors.iter().enumerate() {
+        e.input
+            .validate()
+            .map_err(|err| InputError::at(format!("errors[{i}]"), err.to_string()))?;
+    }
     let mut ev = Evaluation {
         input,
         config,
@@ -64,6 +84,28 @@ pub fn try_evaluate_with(
     let joint_steps = ev.joint()?;
     ev.normality(&whitenings);
     ev.external();
+    // The errors' magnitude floors would be in their own units: none apply.
+    let e_config = AcceptanceConfig {
+        zero_magnitude_floor_per_state: Vec::new(),
+        ..config.clone()
+    };
+    for e in errors {
+        let mut sub = Evaluation {
+            input: &e.input,
+            config: &e_config,
+            structural: Vec::new(),
+            fam: Family::new(),
+        };
+        let w = sub.checkpoints()?;
+        sub.joint()?;
+        sub.normality(&w);
+        ev.structural
+            .extend(sub.structural.into_iter().map(|mut f| {
+                f.check = format!("{}{}", e.prefix, f.check);
+                f
+            }));
+        ev.fam.absorb(sub.fam, &e.prefix);
+    }
     Ok(ev.decide(alpha, joint_steps))
 }
 

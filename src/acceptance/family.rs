@@ -265,6 +265,18 @@ impl Family {
         });
     }
 
+    /// Takes in every test and skipped test of `other`, their names prefixed with `prefix`.
+    pub fn absorb(&mut self, other: Family, prefix: &str) {
+        self.tests.extend(other.tests.into_iter().map(|mut t| {
+            t.test = format!("{prefix}{}", t.test);
+            t
+        }));
+        self.skipped.extend(other.skipped.into_iter().map(|mut t| {
+            t.test = format!("{prefix}{}", t.test);
+            t
+        }));
+    }
+
     /// Records a test that could not be computed.
     pub fn skip(&mut self, test: &str, state: i64, step: usize, reason: &str) {
         self.skipped.push(SkippedTest {

@@ -128,6 +128,20 @@ pub struct AcceptanceInput {
     pub innovations: Vec<InnovationSample>,
 }
 
+/// A design filter's estimation errors e = T x − x̂ (`docs/filters.md` §5), tested like the
+/// states — the per-checkpoint tests, the joint-in-time tests, Anderson–Darling — against the
+/// covariance analysis (μ_e, P_e), in the same Holm family as the states, every test and check
+/// named with `prefix` (`e_<filter>_`). `input` holds the design states, the checkpoints, the
+/// joint stacks and the normality samples of e (no measurements, innovations or external
+/// tests: e alone is not Markov, so no one-step test applies).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ErrorSet {
+    /// `e_<filter>_`.
+    pub prefix: String,
+    /// The error's moments, as for the states.
+    pub input: AcceptanceInput,
+}
+
 /// Rows/columns of a stack over `all_steps` (each block `n` wide) restricted to the steps in
 /// `subset`, in `subset` order: returns (mean, cov) of the sub-stack, or `None` when a step of
 /// `subset` is not in `all_steps` or the lengths do not match. Use it to cut the joint-in-time

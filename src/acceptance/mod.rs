@@ -87,13 +87,13 @@ mod whiten;
 
 pub use calibration::{clopper_pearson, ks_uniform};
 pub use design::{AcceptanceConfig, default_checkpoints, default_joint_steps};
-pub use evaluation::{evaluate, evaluate_with, try_evaluate_with};
+pub use evaluation::{evaluate, evaluate_with, try_evaluate_family, try_evaluate_with};
 pub use holm::{holm_adjust, holm_family_p};
 pub use input::{
-    AcceptanceInput, CheckpointMoments, ExternalTest, InnovationSample, JointMoments,
+    AcceptanceInput, CheckpointMoments, ErrorSet, ExternalTest, InnovationSample, JointMoments,
     NormalitySample, select_stack, split_checkpoint_sample,
 };
 pub use report::{
-    AcceptanceReport, CheckpointSummary, INNOVATION_PREFIX, MEASUREMENT_PREFIX, SkippedTest,
-    StructuralFinding, TestResult, Verdict, format_table,
+    AcceptanceReport, CheckpointSummary, ERROR_PREFIX, INNOVATION_PREFIX, MEASUREMENT_PREFIX,
+    SkippedTest, StructuralFinding, TestResult, Verdict, format_table,
 };

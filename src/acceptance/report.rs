@@ -17,6 +17,10 @@ pub const MEASUREMENT_PREFIX: &str = "y_";
 /// Prefix of the names of the tests and structural checks on one-step innovations.
 pub const INNOVATION_PREFIX: &str = "w_";
 
+/// Prefix of the tests and checks of a design filter's estimation error: `e_<filter>_`
+/// ([`ErrorSet`](super::ErrorSet)).
+pub const ERROR_PREFIX: &str = "e_";
+
 /// The decision.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -202,9 +206,14 @@ fn is_innovation(name: &str) -> bool {
     name.starts_with(INNOVATION_PREFIX)
 }
 
-/// Tests and checks of the state moments themselves (not of y, not of the innovations).
+fn is_error(name: &str) -> bool {
+    name.starts_with(ERROR_PREFIX)
+}
+
+/// Tests and checks of the state moments themselves (not of y, not of the innovations, not of
+/// a filter's error).
 fn is_state_moment(name: &str) -> bool {
-    !is_measurement(name) && !is_innovation(name)
+    !is_measurement(name) && !is_innovation(name) && !is_error(name)
 }
 
 /// Who a test or structural finding is about: a state name, a measurement component `y[i]`
@@ -352,6 +361,7 @@ fn checkpoint_block(
             format!("innovations w ({} → {})", cp.step, cp.step + 1),
             is_innovation,
         ),
+        ("filter errors e".to_string(), is_error),
     ];
     for (label, belongs) in what {
         summary_line(out, r, cp.step, &label, belongs);

@@ -14,6 +14,7 @@
 
 pub mod analysis;
 pub mod augment;
+pub mod consistency;
 pub mod design;
 pub mod ride;
 

@@ -20,6 +20,9 @@ pub const ACCEPTANCE: &str = "truthsim.acceptance";
 /// Name of the metadata record holding the [`Status`] and the number of completed runs; the last
 /// record of a log, and a log without it is refused as unfinished.
 pub const RUN_STATUS: &str = "truthsim.run_status";
+/// Name of the design filters' metadata record (key `filters`: a JSON list of
+/// `{name, states, verdict, max_sigma_ratio}`).
+pub const FILTERS: &str = "truthsim.filters";
 
 /// The effective configuration of a run, after command-line overrides: what `check` re-runs the
 /// tests with.
@@ -145,6 +148,9 @@ impl RunConfig {
     pub fn index_bound(&self, test: &str) -> usize {
         if test.starts_with(crate::acceptance::MEASUREMENT_PREFIX) {
             self.m()
+        } else if test.starts_with(crate::acceptance::ERROR_PREFIX) {
+            // A design state index: the log's config does not bound it.
+            i64::MAX as usize
         } else {
             self.n()
         }

@@ -988,6 +988,19 @@ impl LogWriter {
         r
     }
 
+    /// The design filters' metadata record ([`metadata::FILTERS`]).
+    ///
+    /// # Errors
+    /// The file's I/O errors.
+    pub fn write_metadata(&mut self, name: &str, map: BTreeMap<String, String>) -> Result<()> {
+        assert_eq!(
+            name,
+            metadata::FILTERS,
+            "the writer's other records have their own calls"
+        );
+        self.metadata(name, map)
+    }
+
     /// A moments message (`truthsim.Moments`) on a design filter's topic.
     ///
     /// # Errors

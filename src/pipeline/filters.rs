@@ -1,7 +1,17 @@
-//! The covariance analysis of a scenario's design filters (`docs/filters.md` §3): each
-//! `[[filter]]` walked against the scenario's truth model, its moments kept at the steps asked.
+//! The design filters of a scenario (`docs/filters.md` §3, §5): the covariance analysis of each
+//! `[[filter]]` against the truth model ([`analyze_filters`]), and a run's two verdicts per
+//! filter — its error tests for the Holm family and its consistency ([`filter_verdicts`]).
 
+use faer::Mat;
+
+use super::streamed::FilterRun;
+use super::{Design, row_major};
+use crate::acceptance::{
+    AcceptanceInput, CheckpointMoments, ERROR_PREFIX, ErrorSet, JointMoments, select_stack,
+    split_checkpoint_sample,
+};
 use crate::error::Error;
+use crate::filter::consistency::{ConsistencyReport, ConsistencySet, judge};
 use crate::filter::{AnalysisSummary, FilterMoments, analyze};
 use crate::scenario::Scenario;
 
@@ -44,6 +54,171 @@ pub fn analyze_filters(
                 moments,
                 summary,
             })
+        })
+        .collect()
+}
+
+/// What the acceptance tests and the consistency verdict look at for one filter of a run.
+#[derive(Debug, Clone)]
+pub struct FilterVerdicts {
+    /// Its error tests (in the Holm family of the run).
+    pub errors: ErrorSet,
+    /// Its consistency verdict.
+    pub consistency: ConsistencyReport,
+    /// Per design state, the largest actual / reported σ (the analytic figure).
+    pub max_sigma_ratio: Vec<f64>,
+}
+
+/// The error tests and the consistency verdict of every filter of a run under `design` at
+/// level `alpha` (`docs/filters.md` §5): the ensemble's error moments at the checkpoints, its
+/// error stack over the joint steps and its early samples against the covariance analysis; its
+/// NEES against P̂ and its NIS against S.
+pub fn filter_verdicts(
+    s: &Scenario,
+    design: &Design,
+    runs: u64,
+    filters: &[FilterRun],
+    alpha: f64,
+) -> Vec<FilterVerdicts> {
+    s.filters
+        .iter()
+        .zip(filters)
+        .map(|(d, f)| {
+            let md = d.m_d();
+            let at = |k: usize| f.analytic.checkpoints.iter().find(|m| m.step == k);
+            let checkpoints: Vec<CheckpointMoments> = f
+                .errors
+                .iter()
+                .filter_map(|e| {
+                    let a = at(e.step)?;
+                    Some(CheckpointMoments {
+                        step: e.step,
+                        runs: runs as usize,
+                        analytic_mean: a.error_mean.clone(),
+                        analytic_cov: row_major(&a.error_cov),
+                        sample_mean: e.mean.clone(),
+                        sample_cov: e.cov.clone(),
+                    })
+                })
+                .collect();
+            let mut joint = Vec::new();
+            let steps: Vec<usize> = design
+                .joint
+                .iter()
+                .copied()
+                .filter(|k| f.joint.steps.contains(k) && at(*k).is_some())
+                .collect();
+            if steps.len() >= 2
+                && let Some((sample_mean, sample_cov)) =
+                    select_stack(&f.joint.steps, md, &f.joint.mean, &f.joint.cov, &steps)
+            {
+                let dim = steps.len() * md;
+                let mut mean = Vec::with_capacity(dim);
+                let mut cov = vec![0.0; dim * dim];
+                let mut complete = true;
+                for (bi, &ki) in steps.iter().enumerate() {
+                    let a = at(ki).expect("filtered");
+                    mean.extend_from_slice(&a.error_mean);
+                    for (bj, &kj) in steps.iter().enumerate() {
+                        // Block (bi, bj) = Cov(e_ki, e_kj).
+                        let block: Option<Mat<f64>> = if ki == kj {
+                            Some(a.error_cov.clone())
+                        } else if ki > kj {
+                            f.analytic
+                                .crossed
+                                .iter()
+                                .find(|c| c.to == ki && c.from == kj)
+                                .map(|c| c.cov.clone())
+                        } else {
+                            f.analytic
+                                .crossed
+                                .iter()
+                                .find(|c| c.to == kj && c.from == ki)
+                                .map(|c| c.cov.transpose().to_owned())
+                        };
+                        let Some(b) = block else {
+                            complete = false;
+                            continue;
+                        };
+                        for i in 0..md {
+                            for j in 0..md {
+                                cov[(bi * md + i) * dim + bj * md + j] = b[(i, j)];
+                            }
+                        }
+                    }
+                }
+                if complete {
+                    // Exactly symmetric, as the states' stack is.
+                    for i in 0..dim {
+                        for j in 0..i {
+                            let v = 0.5 * (cov[i * dim + j] + cov[j * dim + i]);
+                            cov[i * dim + j] = v;
+                            cov[j * dim + i] = v;
+                        }
+                    }
+                    joint.push(JointMoments {
+                        steps,
+                        runs: runs as usize,
+                        analytic_mean: mean,
+                        analytic_cov: cov,
+                        sample_mean,
+                        sample_cov,
+                    });
+                }
+            }
+            let normality = if f.sample.runs > 0 && !f.joint.steps.is_empty() {
+                split_checkpoint_sample(&f.joint.steps, md, &f.sample.states)
+                    .into_iter()
+                    .filter(|n| {
+                        design.normality.contains(&n.step)
+                            && n.states.len() >= 2 * md
+                            && checkpoints.iter().any(|c| c.step == n.step)
+                    })
+                    .collect()
+            } else {
+                Vec::new()
+            };
+            let errors = ErrorSet {
+                prefix: format!("{ERROR_PREFIX}{}_", d.name),
+                input: AcceptanceInput {
+                    states: d.states.clone(),
+                    checkpoints,
+                    joint,
+                    normality,
+                    ..AcceptanceInput::default()
+                },
+            };
+            let nees: Vec<ConsistencySet> = f
+                .errors
+                .iter()
+                .filter_map(|e| {
+                    Some(ConsistencySet {
+                        step: e.step,
+                        runs,
+                        sample_mean: e.mean.clone(),
+                        sample_cov: e.cov.clone(),
+                        reported: at(e.step)?.reported.clone(),
+                    })
+                })
+                .collect();
+            let nis: Vec<ConsistencySet> = f
+                .innovations
+                .iter()
+                .filter_map(|nu| {
+                    Some(ConsistencySet {
+                        step: nu.step,
+                        runs,
+                        sample_mean: nu.mean.clone(),
+                        sample_cov: nu.cov.clone(),
+                        reported: at(nu.step)?.innovation.as_ref()?.reported.clone(),
+                    })
+                })
+                .collect();
+            FilterVerdicts {
+                errors,
+                consistency: judge(&d.name, &nees, &nis, alpha),
+                max_sigma_ratio: f.analytic.max_sigma_ratio.clone(),
+            }
         })
         .collect()
 }

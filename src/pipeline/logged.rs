@@ -11,8 +11,11 @@ use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 
 use super::row_major;
 use super::streamed::AnalyticRecords;
-use super::{Design, Evidence, Prepared, write_acceptance, write_checkpoints};
-use crate::acceptance::{AcceptanceConfig, AcceptanceReport, try_evaluate_with};
+use super::{
+    Design, Evidence, FilterVerdicts, Prepared, filter_verdicts, write_acceptance,
+    write_checkpoints, write_filter_verdicts,
+};
+use crate::acceptance::{AcceptanceConfig, AcceptanceReport, try_evaluate_family};
 use crate::engine::{BlockSegment, BlockTotals, EnsembleResult, EnsembleSink, Execution, Observer};
 use crate::error::Error;
 use crate::filter::ride::{FilterRecords, FilterTarget};
@@ -314,6 +317,9 @@ pub struct LoggedRun {
     pub evidence: Evidence,
     /// The verdict; None for an interrupted run (no tests on a partial ensemble).
     pub report: Option<AcceptanceReport>,
+    /// Each design filter's error tests (inside `report`) and consistency verdict (empty for
+    /// an interrupted run).
+    pub filters: Vec<FilterVerdicts>,
 }
 
 impl Prepared {
@@ -406,12 +412,19 @@ impl Prepared {
                     std::mem::take(&mut sink.at_checkpoints),
                     std::mem::take(&mut sink.measurements),
                 );
-                let report = if streamed.ensemble.interrupted {
-                    None
+                let (report, filters) = if streamed.ensemble.interrupted {
+                    (None, Vec::new())
                 } else {
                     let input = self.acceptance_input_with(&evidence, design, &streamed.analytic);
                     let config = AcceptanceConfig::default();
-                    Some(try_evaluate_with(&input, s.acceptance.alpha, &config)?)
+                    let alpha = s.acceptance.alpha;
+                    let filters =
+                        filter_verdicts(s, design, evidence.runs, &streamed.filters, alpha);
+                    let errors: Vec<_> = filters.iter().map(|f| f.errors.clone()).collect();
+                    (
+                        Some(try_evaluate_family(&input, &errors, alpha, &config)?),
+                        filters,
+                    )
                 };
                 timing::mark("acceptance evaluated");
                 let mut ensemble = streamed.ensemble;
@@ -425,6 +438,7 @@ impl Prepared {
                     ensemble,
                     evidence,
                     report,
+                    filters,
                 })
             });
             let written = writer
@@ -437,6 +451,7 @@ impl Prepared {
         timing::mark("ensemble records logged");
         write_checkpoints(log, &run.evidence)?;
         if let Some(report) = &run.report {
+            write_filter_verdicts(log, &self.scenario, &run.filters)?;
             write_acceptance(log, report)?;
         }
         timing::mark("acceptance logged");

@@ -222,3 +222,73 @@ pub fn write_acceptance(log: &mut LogWriter, report: &AcceptanceReport) -> Resul
     log.write_acceptance(&recs, &summary)?;
     Ok(())
 }
+
+/// `/filter/<f>/nees`, `/filter/<f>/nis` and `/filter/<f>/consistency` of every design filter,
+/// then the `truthsim.filters` metadata (`docs/log-format.md` §8).
+///
+/// # Errors
+/// The log's I/O errors; a non-finite value.
+pub fn write_filter_verdicts(
+    log: &mut LogWriter,
+    s: &crate::scenario::Scenario,
+    filters: &[super::FilterVerdicts],
+) -> Result<(), Error> {
+    if filters.is_empty() {
+        return Ok(());
+    }
+    let mut list = Vec::new();
+    for (d, f) in s.filters.iter().zip(filters) {
+        let c = &f.consistency;
+        for t in c.nees.iter().chain(&c.nis) {
+            let msg = crate::log::FilterStatistic {
+                t: log.config().time(t.step as u64),
+                step: t.step as u64,
+                runs: t.runs,
+                mean_nees: (t.test == "nees").then_some(t.mean),
+                mean_nis: (t.test == "nis").then_some(t.mean),
+                dof: t.dof as u64,
+                p_value: t.p_value,
+            };
+            let topic = crate::log::schema::filter_topic(&d.name, &t.test);
+            log.write_filter(&topic, t.step as u64, &msg, &[&[t.mean, t.p_value]])?;
+        }
+        let topic = crate::log::schema::filter_topic(&d.name, "consistency");
+        for t in c.nees.iter().chain(&c.nis) {
+            let rec = serde_json::json!({
+                "test": t.test,
+                "state": -1,
+                "step": t.step,
+                "statistic": t.statistic,
+                "dof": (t.runs as f64) * t.dof as f64,
+                "p_value": t.p_value,
+                "p_adjusted": t.p_adjusted,
+                "passed": t.passed,
+            });
+            log.write_filter(&topic, t.step as u64, &rec, &[&[t.statistic, t.p_value]])?;
+        }
+        // JSON cannot hold ∞: an infinite ratio (P̂_ii = 0 < P_e,ii) is the string "inf".
+        let ratios: Vec<serde_json::Value> = f
+            .max_sigma_ratio
+            .iter()
+            .map(|&r| {
+                if r.is_finite() {
+                    serde_json::json!(r)
+                } else {
+                    serde_json::json!("inf")
+                }
+            })
+            .collect();
+        list.push(serde_json::json!({
+            "name": d.name,
+            "states": d.state_names(),
+            "verdict": c.verdict.as_str(),
+            "max_sigma_ratio": ratios,
+        }));
+    }
+    let mut map = std::collections::BTreeMap::new();
+    map.insert(
+        "filters".to_string(),
+        serde_json::Value::Array(list).to_string(),
+    );
+    log.write_metadata(crate::log::metadata::FILTERS, map)
+}
