@@ -5,6 +5,7 @@ mod calibration;
 mod cli;
 mod discretization;
 mod engine;
+mod filter_runs;
 mod filters;
 mod hostile;
 mod ins;

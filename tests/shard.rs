@@ -162,13 +162,17 @@ fn shard_and_merge(dir: &TempDir, scenario: &str, k: usize, single: &Digest, sin
 }
 
 /// The shipped scenarios: every built-in one (measurements, known inputs, time-varying) and
-/// two must-fail variants (a rejected verdict must merge to the same rejection).
+/// two must-fail variants (a rejected verdict must merge to the same rejection). Scenarios with
+/// `[[filter]]` tables are left out: their shards are an input error for now
+/// (`tests/filter_runs.rs`).
 fn shipped() -> Vec<String> {
     let mut v: Vec<String> = std::fs::read_dir(manifest("scenarios"))
         .expect("scenarios/")
         .filter_map(|e| {
             let p = e.expect("an entry").path();
-            (p.extension().is_some_and(|x| x == "toml")).then(|| p.display().to_string())
+            let filters = std::fs::read_to_string(&p).is_ok_and(|t| t.contains("[[filter]]"));
+            (p.extension().is_some_and(|x| x == "toml") && !filters)
+                .then(|| p.display().to_string())
         })
         .collect();
     v.sort();
@@ -187,7 +191,7 @@ fn shipped() -> Vec<String> {
 #[test]
 fn every_shipped_scenario_merges_to_the_single_machine_log_at_k_1_2_3_7() {
     let scenarios = shipped();
-    assert!(scenarios.len() >= 14, "{scenarios:?}");
+    assert!(scenarios.len() >= 12, "{scenarios:?}");
     std::thread::scope(|scope| {
         // Two scenarios at a time (each process uses two threads).
         for chunk in scenarios.chunks(scenarios.len().div_ceil(2)) {

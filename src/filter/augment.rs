@@ -214,8 +214,8 @@ pub fn augment_segment(
                 }
                 row[s.state.start..s.state.end].copy_from_slice(&ph[a * md..(a + 1) * md]);
                 let frow = &mut factor[r * na..(r + 1) * na];
-                for j in 0..n {
-                    frow[j] = (0..n).map(|l| tm[(a, l)] * st.factor[l * n + j]).sum();
+                for (j, v) in frow[..n].iter_mut().enumerate() {
+                    *v = (0..n).map(|l| tm[(a, l)] * st.factor[l * n + j]).sum();
                 }
             }
         }

@@ -73,6 +73,9 @@ fn stream_of(p: &Prepared, plan: AnalyticPlan) -> AnalyticStream {
     AnalyticStream::new(m.x0_mean(), m.p0().as_ref(), p.scenario.grid.steps(), plan)
 }
 
+/// The design filters riding along a run, and where their analytic records go.
+type Riding<'p> = (FilterSide<'p>, &'p FilterRecords);
+
 /// The segments of a run for the engine, with the analytic side on the way.
 struct RunSource<'p> {
     prepared: &'p Prepared,
@@ -91,7 +94,7 @@ struct RunSource<'p> {
     done: SegmentReport,
     sim_done: SegmentReport,
     /// The design filters riding along, and their analytic records.
-    filters: Option<(FilterSide<'p>, &'p FilterRecords)>,
+    filters: Option<Riding<'p>>,
 }
 
 impl SegmentSource for RunSource<'_> {
@@ -338,7 +341,7 @@ impl Prepared {
         &'p self,
         design: &Design,
         filter_records: &'p FilterRecords,
-    ) -> Result<(EngineModel, Option<(FilterSide<'p>, &'p FilterRecords)>), Error> {
+    ) -> Result<(EngineModel, Option<Riding<'p>>), Error> {
         let s = &self.scenario;
         if s.filters.is_empty() {
             return Ok((EngineModel::of(&s.model), None));

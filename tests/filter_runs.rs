@@ -1,0 +1,264 @@
+//! The design filters inside the simulator (`docs/filters.md` §4–§5): the truth's runs are the
+//! runs without filters, bit for bit; the filters' errors do not depend on the thread count;
+//! the error tests reject a wrong analytic side (a test double without the K R Kᵀ term); the
+//! consistency verdict sees a filter tuned with Q̂ = Q/4 (optimistic) and Q̂ = 4Q
+//! (pessimistic); the log carries the filter topics and `truthsim.filters`;
+//! `--require-consistent-filter` turns an optimistic filter into exit 1. Every statistical
+//! test here runs at the scenario's α = 0.01 on a fixed seed.
+
+use truthsim::acceptance::{AcceptanceConfig, ErrorSet, try_evaluate_family};
+use truthsim::engine::{Collect, Execution};
+use truthsim::filter::analyze;
+use truthsim::log::RunLog;
+use truthsim::pipeline::{
+    AnalyticRecords, Design, FilterRun, Prepared, filter_verdicts, row_major,
+};
+use truthsim::scenario::{Scenario, builtin_text};
+
+use crate::cli::{TempDir, truthsim};
+
+fn scenario(text: &str) -> Scenario {
+    let none = |n: &str| -> Result<Vec<u8>, String> { Err(format!("no file {n}")) };
+    Scenario::from_str(text, "test.toml", &none).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// The streamed run of `s` on `threads` threads: the truth's recorded moments and the filters.
+fn stream(s: Scenario, threads: usize) -> (Vec<truthsim::moments::Moments>, Vec<FilterRun>) {
+    let p = Prepared::new(s).expect("prepared");
+    let design = Design::of(&p.scenario);
+    let mut sink = Collect::new(p.n(), p.scenario.grid.steps());
+    let records = AnalyticRecords::default();
+    let st = p
+        .stream(
+            &design,
+            Execution::Parallel { threads },
+            1,
+            &mut (),
+            &mut sink,
+            &records,
+        )
+        .expect("run");
+    let r = sink.into_result(st.ensemble);
+    (r.epochs, st.filters)
+}
+
+/// `text` without its `[[filter]]` tables.
+fn without_filters(text: &str) -> String {
+    text[..text.find("[[filter]]").expect("a filter")].to_string()
+}
+
+#[test]
+fn the_truths_runs_do_not_change_when_filters_ride_along() {
+    let text = builtin_text("ex4_18_filters").expect("built-in");
+    let (with, filters) = stream(scenario(text), 2);
+    let (alone, none) = stream(scenario(&without_filters(text)), 2);
+    assert_eq!(filters.len(), 2);
+    assert!(none.is_empty());
+    assert_eq!(with, alone, "the truth's moments changed with the filters");
+}
+
+#[test]
+fn the_filters_errors_are_the_same_at_any_thread_count() {
+    let text = builtin_text("double_integrator_tracking").expect("built-in");
+    let (a, fa) = stream(scenario(text), 1);
+    let (b, fb) = stream(scenario(text), 2);
+    assert_eq!(a, b);
+    for (x, y) in fa.iter().zip(&fb) {
+        assert_eq!(x.errors, y.errors);
+        assert_eq!(x.innovations, y.innovations);
+        assert_eq!(x.joint, y.joint);
+        assert_eq!(x.sample, y.sample);
+    }
+}
+
+/// Example 4.18's scenario with its reduced filter's R̂ written out and the truth's position
+/// fix at σ = `sigma` m.
+fn ex4_18_explicit_r(sigma: &str) -> String {
+    builtin_text("ex4_18_filters")
+        .expect("built-in")
+        .replace("inflate_R = 1.25", "R = [[1.25]]")
+        .replace(
+            "sigma = \"1.0 m\"                    # μ",
+            &format!("sigma = \"{sigma} m\""),
+        )
+}
+
+#[test]
+fn the_error_tests_reject_an_analysis_without_the_k_r_kt_term() {
+    // The ensemble of the true scenario; the analytic side of a test double: the same filters
+    // analysed against a truth whose measurement noise is (almost) zero, i.e. P_e without the
+    // K R Kᵀ term of the update (R̂ is written out, so the filter itself is unchanged).
+    let real = scenario(&ex4_18_explicit_r("1.0"));
+    assert!(
+        (real.model.r().expect("R")[(0, 0)] - 1.0).abs() < 1e-12,
+        "the truth's σ edit did not apply"
+    );
+    let twin = scenario(&ex4_18_explicit_r("0.000001"));
+    let p = Prepared::new(real.clone()).expect("prepared");
+    let mut design = Design::of(&p.scenario);
+    design.joint.clear();
+    let mut sink = Collect::new(p.n(), p.scenario.grid.steps());
+    let records = AnalyticRecords::default();
+    let st = p
+        .stream(
+            &design,
+            Execution::default(),
+            1,
+            &mut (),
+            &mut sink,
+            &records,
+        )
+        .expect("run");
+    let alpha = real.acceptance.alpha;
+    // The truth's own tests are not the point here: only its states.
+    let input = truthsim::acceptance::AcceptanceInput {
+        states: real.model.states().to_vec(),
+        ..Default::default()
+    };
+    let verdicts = filter_verdicts(
+        &real,
+        &design,
+        st.ensemble.runs_completed,
+        &st.filters,
+        alpha,
+    );
+    let config = AcceptanceConfig::default();
+    // The right analysis: accepted.
+    let errors: Vec<ErrorSet> = verdicts.iter().map(|v| v.errors.clone()).collect();
+    let right = try_evaluate_family(&input, &errors, alpha, &config).expect("valid");
+    assert!(right.accepted(), "{}", right.table());
+    // The double: every checkpoint's μ_e, P_e from the twin.
+    let mut doubled = errors.clone();
+    for (f, set) in doubled.iter_mut().enumerate() {
+        let mut at = Vec::new();
+        analyze(
+            &twin.model,
+            &twin.grid,
+            twin.measurement_every,
+            &twin.filters[f],
+            &|k| design.checkpoints.contains(&k),
+            &mut |m| at.push(m),
+        )
+        .expect("analysis");
+        for c in &mut set.input.checkpoints {
+            let m = at.iter().find(|m| m.step == c.step).expect("checkpoint");
+            c.analytic_mean = m.error_mean.clone();
+            c.analytic_cov = row_major(&m.error_cov);
+        }
+    }
+    let wrong = try_evaluate_family(&input, &doubled, alpha, &config).expect("valid");
+    assert!(!wrong.accepted(), "the double was not rejected");
+    let rejected: Vec<&str> = wrong.rejected_tests().map(|t| t.test.as_str()).collect();
+    assert!(
+        rejected.iter().all(|t| t.starts_with("e_")),
+        "only the error tests may reject: {rejected:?}"
+    );
+    assert!(rejected.iter().any(|t| t.starts_with("e_matched_")));
+}
+
+/// Double-integrator tracking with one filter, the matched model but Q̂ = `q` (the truth: 1).
+fn tuned(q: &str) -> String {
+    let base = builtin_text("double_integrator_tracking").expect("built-in");
+    format!(
+        r#"{}[[filter]]
+name = "tuned"
+states = ["p", "v"]
+
+[filter.model]
+F = [[0.0, 1.0], [0.0, 0.0]]
+G = [[0.0], [1.0]]
+Q = [[{q}]]
+P0 = [[1.0, 0.0], [0.0, 1.0]]
+
+[filter.measurement]
+channels = ["y_p"]
+H = [[1.0, 0.0]]
+R = [[1.0]]
+"#,
+        without_filters(base)
+    )
+}
+
+#[test]
+fn a_filter_tuned_with_a_quarter_of_q_is_optimistic_and_with_four_times_pessimistic() {
+    let dir = TempDir::new("filter-tuned");
+    for (q, verdict) in [
+        ("0.25", "OPTIMISTIC"),
+        ("4.0", "PESSIMISTIC"),
+        ("1.0", "CONSISTENT"),
+    ] {
+        std::fs::write(dir.join("t.toml"), tuned(q)).expect("write");
+        let o = truthsim(&dir.0, &["run", "t.toml", "--out", "t.mcap"]);
+        assert_eq!(o.code, Some(0), "{}", o.stderr);
+        assert!(
+            o.stdout
+                .contains(&format!("filter tuned (2 states): {verdict}")),
+            "Q̂ = {q}: {}",
+            o.stdout
+        );
+    }
+}
+
+#[test]
+fn the_log_has_the_filter_topics_and_require_consistent_filter_sets_the_exit_code() {
+    let dir = TempDir::new("filter-log");
+    let o = truthsim(
+        &dir.0,
+        &["run", "ex4_18_filters", "--out", "f.mcap", "--quiet"],
+    );
+    assert_eq!(o.code, Some(0), "{}", o.stderr);
+    let log = RunLog::open(dir.join("f.mcap")).expect("log");
+    for name in ["matched", "reduced"] {
+        let f = &log.filters[name];
+        assert_eq!(f.error.len(), f.analytic.len());
+        assert_eq!(f.error.len(), f.reported.len());
+        assert_eq!(f.nees.len(), 9, "one NEES per checkpoint");
+        assert_eq!(
+            f.nis.len(),
+            5,
+            "one NIS per checkpoint that is a measurement epoch"
+        );
+        assert_eq!(f.consistency.len(), 14);
+        // The reported moments: mean zero, the filter's P̂.
+        assert!(f.reported.iter().all(|m| m.mean.iter().all(|&v| v == 0.0)));
+    }
+    let meta = &log.metadata["truthsim.filters"]["filters"];
+    let list: serde_json::Value = serde_json::from_str(meta).expect("json");
+    assert_eq!(list[0]["verdict"], "consistent");
+    assert_eq!(list[1]["verdict"], "optimistic");
+    assert_eq!(list[1]["states"].as_array().map(Vec::len), Some(3));
+    // The acceptance family holds the error tests.
+    assert!(
+        log.acceptance
+            .iter()
+            .any(|r| r.test.starts_with("e_reduced_"))
+    );
+    let o = truthsim(
+        &dir.0,
+        &[
+            "run",
+            "ex4_18_filters",
+            "--out",
+            "g.mcap",
+            "--quiet",
+            "--require-consistent-filter",
+        ],
+    );
+    assert_eq!(
+        o.code,
+        Some(1),
+        "the reduced filter is optimistic: {}",
+        o.stderr
+    );
+}
+
+#[test]
+fn a_shard_of_a_scenario_with_filters_is_an_input_error() {
+    let dir = TempDir::new("filter-shard");
+    let o = truthsim(
+        &dir.0,
+        &["run", "ex4_18_filters", "--shard", "0/2", "--out", "s.mcap"],
+    );
+    assert_eq!(o.code, Some(2), "{}", o.stderr);
+    assert!(o.stderr.contains("filter"), "{}", o.stderr);
+}
