@@ -13,7 +13,7 @@ use faer::Mat;
 use super::design::{DesignDynamics, FilterDesign};
 use crate::discrete::{Discretizer, QdMethod, Segment};
 use crate::error::{Error, NumericalError};
-use crate::linalg::{matmul, sandwich, symmetrize};
+use crate::linalg::Dense;
 use crate::model::{LinearModel, TimeGrid};
 
 /// Steps per discretization segment of the walk.
@@ -56,9 +56,19 @@ pub struct AnalysisSummary {
 
 /// One step's Φ_k, Qd_k and Γ_k u_k (when there is a known input).
 struct StepMats {
-    phi: Mat<f64>,
-    qd: Mat<f64>,
+    phi: Dense,
+    qd: Dense,
     input: Option<Vec<f64>>,
+}
+
+impl StepMats {
+    fn of(s: crate::discrete::StepRef<'_>, n: usize) -> Self {
+        StepMats {
+            phi: Dense::from_fn(n, n, |i, j| s.phi[i * n + j]),
+            qd: Dense::from_fn(n, n, |i, j| s.qd[i * n + j]),
+            input: s.input.map(<[f64]>::to_vec),
+        }
+    }
 }
 
 /// The discretization of one side, a segment at a time.
@@ -87,20 +97,14 @@ impl<'m> Side<'m> {
             self.seg = Some(self.disc.segment_into(k, k1, reuse)?.0);
         }
         let s = self.seg.as_ref().expect("a segment").step(k);
-        let n = self.disc.n();
-        let mat = |v: &[f64]| Mat::from_fn(n, n, |i, j| v[i * n + j]);
-        Ok(StepMats {
-            phi: mat(s.phi),
-            qd: mat(s.qd),
-            input: s.input.map(<[f64]>::to_vec),
-        })
+        Ok(StepMats::of(s, self.disc.n()))
     }
 }
 
 /// The design's dynamics step by step.
 pub(crate) enum DesignSide<'m> {
     Continuous(Box<Side<'m>>),
-    Discrete(Mat<f64>, Mat<f64>),
+    Discrete(Dense, Dense),
 }
 
 impl DesignSide<'_> {
@@ -117,23 +121,94 @@ impl DesignSide<'_> {
 }
 
 /// A · v.
-fn mv(a: &Mat<f64>, v: &[f64]) -> Vec<f64> {
-    (0..a.nrows())
-        .map(|i| (0..a.ncols()).map(|j| a[(i, j)] * v[j]).sum())
+fn mv(a: &Dense, v: &[f64]) -> Vec<f64> {
+    (0..a.rows())
+        .map(|i| (0..a.cols()).map(|j| a[(i, j)] * v[j]).sum())
         .collect()
 }
 
-fn t(a: &Mat<f64>) -> Mat<f64> {
-    a.transpose().to_owned()
+fn dense(a: &Mat<f64>) -> Dense {
+    Dense::from_mat(a.as_ref())
 }
 
-fn mm(a: &Mat<f64>, b: &Mat<f64>) -> Mat<f64> {
-    matmul(a.as_ref(), b.as_ref())
+fn t(a: &Dense) -> Dense {
+    Dense::from_fn(a.cols(), a.rows(), |i, j| a[(j, i)])
+}
+
+/// Largest dimension the walk multiplies with plain loops (no dispatch: a walk makes a dozen
+/// small products per step per filter); larger ones go through [`Dense`]'s kernel.
+const LOOP_DIM: usize = 8;
+
+fn small(a: &Dense, b: &Dense) -> bool {
+    a.rows().max(a.cols()).max(b.rows()).max(b.cols()) <= LOOP_DIM
+}
+
+fn mm(a: &Dense, b: &Dense) -> Dense {
+    if !small(a, b) {
+        return Dense::matmul(a, b);
+    }
+    let (m, k, n) = (a.rows(), a.cols(), b.cols());
+    assert_eq!(k, b.rows(), "mm: inner dimensions differ");
+    let (ad, bd) = (a.data(), b.data());
+    let mut c = Dense::zeros(m, n);
+    let cd = c.data_mut();
+    for i in 0..m {
+        for p in 0..k {
+            let aip = ad[i * k + p];
+            for j in 0..n {
+                cd[i * n + j] += aip * bd[p * n + j];
+            }
+        }
+    }
+    c
+}
+
+/// A · Bᵀ.
+fn mm_t(a: &Dense, b: &Dense) -> Dense {
+    let mut c = Dense::zeros(a.rows(), b.rows());
+    if !small(a, b) {
+        Dense::matmul_bt_into(&mut c, a, b);
+        return c;
+    }
+    let (m, k, n) = (a.rows(), a.cols(), b.rows());
+    assert_eq!(k, b.cols(), "mm_t: inner dimensions differ");
+    let (ad, bd) = (a.data(), b.data());
+    let cd = c.data_mut();
+    for i in 0..m {
+        for j in 0..n {
+            let mut acc = 0.0;
+            for p in 0..k {
+                acc += ad[i * k + p] * bd[j * k + p];
+            }
+            cd[i * n + j] = acc;
+        }
+    }
+    c
 }
 
 /// A X Aᵀ (X symmetric), exactly symmetric.
-fn congruence(a: &Mat<f64>, x: &Mat<f64>) -> Mat<f64> {
-    sandwich(a.as_ref(), x.as_ref())
+fn congruence(a: &Dense, x: &Dense) -> Dense {
+    if !small(a, x) {
+        return Dense::sandwich(a, x);
+    }
+    let ax = mm(a, x);
+    let mut out = mm_t(&ax, a);
+    out.symmetrize();
+    out
+}
+
+/// a ← a + b.
+fn add(a: &mut Dense, b: &Dense) {
+    a.axpy(1.0, b);
+}
+
+/// a ← a + bᵀ.
+fn add_t(a: &mut Dense, b: &Dense) {
+    for i in 0..a.rows() {
+        for j in 0..a.cols() {
+            a[(i, j)] += b[(j, i)];
+        }
+    }
 }
 
 /// The inverse of a symmetric positive definite matrix by Cholesky; `None` when it is not
@@ -170,20 +245,21 @@ pub fn spd_inverse(a: &Mat<f64>) -> Option<Mat<f64>> {
             li[(i, c)] = s / l[(i, i)];
         }
     }
+    let li = dense(&li);
     let mut inv = mm(&t(&li), &li);
-    symmetrize(&mut inv);
-    Some(inv)
+    inv.symmetrize();
+    Some(inv.to_mat())
 }
 
 /// The truth's H rows of the processed channels and its R on them.
-fn truth_channels(truth: &LinearModel, design: &FilterDesign) -> (Mat<f64>, Mat<f64>) {
+fn truth_channels(truth: &LinearModel, design: &FilterDesign) -> (Dense, Dense) {
     let (n, c) = (truth.n(), design.channels.len());
     let h = truth.h().cloned().unwrap_or_else(|| Mat::zeros(0, n));
     let r = truth.r().cloned().unwrap_or_else(|| Mat::zeros(0, 0));
     let ch = &design.channels;
     (
-        Mat::from_fn(c, n, |i, j| h[(ch[i], j)]),
-        Mat::from_fn(c, c, |i, j| r[(ch[i], ch[j])]),
+        Dense::from_fn(c, n, |i, j| h[(ch[i], j)]),
+        Dense::from_fn(c, c, |i, j| r[(ch[i], ch[j])]),
     )
 }
 
@@ -279,27 +355,36 @@ pub struct ErrorCross {
 /// Every covariance is symmetrized after each step.
 pub struct FilterWalk<'m> {
     design: &'m FilterDesign,
+    truth: &'m LinearModel,
+    grid: TimeGrid,
+    analytic: bool,
     truth_side: Option<Side<'m>>,
     design_side: DesignSide<'m>,
-    r_true: Mat<f64>,
-    g_meas: Mat<f64>,
-    h_hat_t: Mat<f64>,
-    tt: Mat<f64>,
+    tm: Dense,
+    /// When every row of T is a unit row: the truth state each design state selects (the
+    /// products with T are then exact copies, done as such).
+    select: Option<Vec<usize>>,
+    h_hat: Dense,
+    r_hat: Dense,
+    r_true: Dense,
+    g_meas: Dense,
+    h_hat_t: Dense,
+    tt: Dense,
     updates: bool,
     measurement_every: usize,
     steps: usize,
     mx: Vec<f64>,
     me: Vec<f64>,
-    cxx: Mat<f64>,
-    cxe: Mat<f64>,
-    cee: Mat<f64>,
-    p: Mat<f64>,
+    cxx: Dense,
+    cxe: Dense,
+    cee: Dense,
+    p: Dense,
     ratio: Vec<f64>,
     /// The next epoch to process.
     next: usize,
     joint: Vec<usize>,
     /// (k_i, Cov(z_k, z_{k_i})) for the joint steps passed.
-    cross: Vec<(usize, Mat<f64>)>,
+    cross: Vec<(usize, Dense)>,
     crossed: Vec<ErrorCross>,
 }
 
@@ -318,44 +403,53 @@ impl<'m> FilterWalk<'m> {
         analytic: bool,
         joint: &[usize],
     ) -> Result<Self, Error> {
-        let truth_side = if analytic {
-            Some(Side::new(truth, grid)?)
-        } else {
-            None
-        };
         let design_side = match &design.dynamics {
             DesignDynamics::Continuous(m) => DesignSide::Continuous(Box::new(Side::new(m, grid)?)),
-            DesignDynamics::Discrete { phi, qd, .. } => {
-                DesignSide::Discrete(phi.clone(), qd.clone())
-            }
+            DesignDynamics::Discrete { phi, qd, .. } => DesignSide::Discrete(dense(phi), dense(qd)),
         };
         let (h_true, r_true) = truth_channels(truth, design);
-        let tm = &design.t;
+        let tm = dense(&design.t);
+        let h_hat = dense(&design.h);
         let g_meas = {
             let mut g = h_true;
-            g -= &mm(&design.h, tm);
+            g.axpy(-1.0, &mm(&h_hat, &tm));
             g
         };
         let mx = truth.x0_mean().to_vec();
-        let me: Vec<f64> = mv(tm, &mx)
+        let me: Vec<f64> = mv(&tm, &mx)
             .iter()
             .zip(design.x0_mean())
             .map(|(a, b)| a - b)
             .collect();
-        let cxx = truth.p0().clone();
-        let cxe = mm(&cxx, &t(tm));
-        let cee = congruence(tm, &cxx);
+        let cxx = dense(truth.p0());
+        let cxe = mm_t(&cxx, &tm);
+        let cee = congruence(&tm, &cxx);
         let mut joint = joint.to_vec();
         joint.sort_unstable();
         joint.dedup();
+        let select = (0..tm.rows())
+            .map(|a| {
+                let row = &tm.data()[a * tm.cols()..(a + 1) * tm.cols()];
+                let ones: Vec<usize> = (0..row.len()).filter(|&j| row[j] == 1.0).collect();
+                (ones.len() == 1 && row.iter().filter(|&&v| v != 0.0).count() == 1)
+                    .then(|| ones[0])
+            })
+            .collect::<Option<Vec<usize>>>();
         Ok(FilterWalk {
             design,
-            truth_side,
+            truth,
+            select,
+            grid: grid.clone(),
+            analytic,
+            truth_side: None,
             design_side,
+            h_hat_t: t(&h_hat),
+            tt: t(&tm),
+            tm,
+            h_hat,
+            r_hat: dense(&design.r),
             r_true,
             g_meas,
-            h_hat_t: t(&design.h),
-            tt: t(tm),
             updates: !design.channels.is_empty() && measurement_every > 0,
             measurement_every,
             steps: grid.steps(),
@@ -364,7 +458,7 @@ impl<'m> FilterWalk<'m> {
             cxx,
             cxe,
             cee,
-            p: design.p0().clone(),
+            p: dense(design.p0()),
             ratio: vec![0.0; design.m_d()],
             next: 0,
             joint,
@@ -390,10 +484,6 @@ impl<'m> FilterWalk<'m> {
         self.next
     }
 
-    fn analytic(&self) -> bool {
-        self.truth_side.is_some()
-    }
-
     /// Processes the epochs up to `k1` (inclusive): before each epoch k > 0 the prediction over
     /// step k − 1, then the update when k is a measurement epoch, then the moments.
     ///
@@ -401,11 +491,25 @@ impl<'m> FilterWalk<'m> {
     /// A discretization failure, an innovation covariance that is not positive definite, a
     /// non-finite error covariance.
     pub fn advance(&mut self, k1: usize, sink: &mut dyn WalkSink) -> Result<(), Error> {
+        self.advance_on(k1, None, sink)
+    }
+
+    /// [`advance`](Self::advance) with the truth's exact steps taken from `truth` where it
+    /// holds them (the run's own exact segment: the truth is not discretized twice).
+    ///
+    /// # Errors
+    /// As [`advance`](Self::advance).
+    pub fn advance_on(
+        &mut self,
+        k1: usize,
+        truth: Option<&Segment>,
+        sink: &mut dyn WalkSink,
+    ) -> Result<(), Error> {
         let k1 = k1.min(self.steps);
         while self.next <= k1 {
             let k = self.next;
             if k > 0 {
-                self.predict(k - 1, sink)?;
+                self.predict(k - 1, truth, sink)?;
             }
             let innovation = self.update(k, sink)?;
             self.epoch_done(k, innovation, sink)?;
@@ -422,11 +526,7 @@ impl<'m> FilterWalk<'m> {
     ) -> Result<(), Error> {
         let md = self.design.m_d();
         for (i, r) in self.ratio.iter_mut().enumerate() {
-            let pe = if self.truth_side.is_some() {
-                self.cee[(i, i)]
-            } else {
-                0.0
-            };
+            let pe = if self.analytic { self.cee[(i, i)] } else { 0.0 };
             if !(pe.is_finite() && self.p[(i, i)].is_finite()) {
                 return Err(NumericalError::new(
                     format!("filter {:?} at step {k}", self.design.name),
@@ -444,11 +544,11 @@ impl<'m> FilterWalk<'m> {
             };
             *r = r.max(q);
         }
-        if !self.analytic() {
+        if !self.analytic {
             return Ok(());
         }
         if self.joint.binary_search(&k).is_ok() {
-            let n = self.cxx.nrows();
+            let n = self.cxx.rows();
             for (from, x) in &self.cross {
                 self.crossed.push(ErrorCross {
                     from: *from,
@@ -456,7 +556,7 @@ impl<'m> FilterWalk<'m> {
                     cov: Mat::from_fn(md, md, |i, j| x[(n + i, n + j)]),
                 });
             }
-            let c = Mat::from_fn(n + md, n + md, |i, j| match (i < n, j < n) {
+            let c = Dense::from_fn(n + md, n + md, |i, j| match (i < n, j < n) {
                 (true, true) => self.cxx[(i, j)],
                 (true, false) => self.cxe[(i, j - n)],
                 (false, true) => self.cxe[(j, i - n)],
@@ -468,8 +568,8 @@ impl<'m> FilterWalk<'m> {
             sink.moments(FilterMoments {
                 step: k,
                 error_mean: self.me.clone(),
-                error_cov: self.cee.clone(),
-                reported: self.p.clone(),
+                error_cov: self.cee.to_mat(),
+                reported: self.p.to_mat(),
                 innovation,
             });
         }
@@ -483,31 +583,31 @@ impl<'m> FilterWalk<'m> {
         }
         let design = self.design;
         let md = design.m_d();
-        let h_hat = &design.h;
+        let h_hat = &self.h_hat;
         let mut s = congruence(h_hat, &self.p);
-        s += &design.r;
-        symmetrize(&mut s);
-        let s_inv = spd_inverse(&s).ok_or_else(|| {
+        add(&mut s, &self.r_hat);
+        s.symmetrize();
+        let s_inv = spd_inverse(&s.to_mat()).ok_or_else(|| {
             NumericalError::new(
                 format!("filter {:?} at step {k}", design.name),
                 "the innovation covariance S = Ĥ P̂ Ĥᵀ + R̂ is not positive definite",
             )
         })?;
-        let gain = mm(&mm(&self.p, &self.h_hat_t), &s_inv);
-        sink.gain(k, &gain);
-        let mut a = Mat::<f64>::identity(md, md);
-        a -= &mm(&gain, h_hat);
+        let gain = mm(&mm(&self.p, &self.h_hat_t), &dense(&s_inv));
+        sink.gain(k, &gain.to_mat());
+        let mut a = Dense::identity(md);
+        a.axpy(-1.0, &mm(&gain, h_hat));
         // The filter's own covariance, Joseph form.
         let mut p_new = congruence(&a, &self.p);
-        p_new += &congruence(&gain, &design.r);
-        symmetrize(&mut p_new);
+        add(&mut p_new, &congruence(&gain, &self.r_hat));
+        p_new.symmetrize();
         self.p = p_new;
-        if !self.analytic() {
+        if !self.analytic {
             return Ok(None);
         }
         // E = K(ĤT − H) = −K G.
         let mut e_map = mm(&gain, &self.g_meas);
-        e_map *= faer::Scale(-1.0);
+        e_map.scale(-1.0);
         // The innovation's actual moments, from the prior.
         let nu_mean: Vec<f64> = mv(&self.g_meas, &self.mx)
             .iter()
@@ -516,77 +616,124 @@ impl<'m> FilterWalk<'m> {
             .collect();
         let cross = mm(&mm(&self.g_meas, &self.cxe), &self.h_hat_t);
         let mut nu_cov = congruence(&self.g_meas, &self.cxx);
-        nu_cov += &cross;
-        nu_cov += &t(&cross);
-        nu_cov += &congruence(h_hat, &self.cee);
-        nu_cov += &self.r_true;
-        symmetrize(&mut nu_cov);
+        add(&mut nu_cov, &cross);
+        add_t(&mut nu_cov, &cross);
+        add(&mut nu_cov, &congruence(h_hat, &self.cee));
+        add(&mut nu_cov, &self.r_true);
+        nu_cov.symmetrize();
         // The error.
         self.me = mv(&e_map, &self.mx)
             .iter()
             .zip(mv(&a, &self.me))
             .map(|(x, y)| x + y)
             .collect();
-        let e_cxe_at = mm(&mm(&e_map, &self.cxe), &t(&a));
+        let e_cxe_at = mm_t(&mm(&e_map, &self.cxe), &a);
         let mut cee_new = congruence(&e_map, &self.cxx);
-        cee_new += &e_cxe_at;
-        cee_new += &t(&e_cxe_at);
-        cee_new += &congruence(&a, &self.cee);
-        cee_new += &congruence(&gain, &self.r_true);
-        symmetrize(&mut cee_new);
-        let mut cxe_new = mm(&self.cxx, &t(&e_map));
-        cxe_new += &mm(&self.cxe, &t(&a));
+        add(&mut cee_new, &e_cxe_at);
+        add_t(&mut cee_new, &e_cxe_at);
+        add(&mut cee_new, &congruence(&a, &self.cee));
+        add(&mut cee_new, &congruence(&gain, &self.r_true));
+        cee_new.symmetrize();
+        let mut cxe_new = mm_t(&self.cxx, &e_map);
+        add(&mut cxe_new, &mm_t(&self.cxe, &a));
         self.cxe = cxe_new;
         self.cee = cee_new;
-        let n = self.cxx.nrows();
+        let n = self.cxx.rows();
         for (_, x) in &mut self.cross {
             // Rows e of [[I, 0], [E, A]] X.
-            let xs = Mat::from_fn(n, x.ncols(), |i, j| x[(i, j)]);
-            let xe = Mat::from_fn(md, x.ncols(), |i, j| x[(n + i, j)]);
+            let w = x.cols();
+            let xs = Dense::from_fn(n, w, |i, j| x[(i, j)]);
+            let xe = Dense::from_fn(md, w, |i, j| x[(n + i, j)]);
             let mut ye = mm(&e_map, &xs);
-            ye += &mm(&a, &xe);
+            add(&mut ye, &mm(&a, &xe));
             for i in 0..md {
-                for j in 0..x.ncols() {
+                for j in 0..w {
                     x[(n + i, j)] = ye[(i, j)];
                 }
             }
         }
         Ok(Some(Innovation {
-            reported: s,
+            reported: s.to_mat(),
             actual_mean: nu_mean,
-            actual_cov: nu_cov,
+            actual_cov: nu_cov.to_mat(),
         }))
     }
 
+    /// The truth's step k: from `seg` when it holds it, else from the walk's own discretization.
+    fn truth_step(&mut self, k: usize, seg: Option<&Segment>) -> Result<StepMats, Error> {
+        if let Some(seg) = seg.filter(|s| (s.k0()..s.k1()).contains(&k)) {
+            return Ok(StepMats::of(seg.step(k), seg.n()));
+        }
+        if self.truth_side.is_none() {
+            self.truth_side = Some(Side::new(self.truth, &self.grid)?);
+        }
+        self.truth_side.as_mut().expect("just set").step(k)
+    }
+
     /// The prediction over step k (epoch k → k + 1).
-    fn predict(&mut self, k: usize, sink: &mut dyn WalkSink) -> Result<(), Error> {
+    fn predict(
+        &mut self,
+        k: usize,
+        truth: Option<&Segment>,
+        sink: &mut dyn WalkSink,
+    ) -> Result<(), Error> {
         let StepMats {
             phi: phi_h,
             qd: qd_h,
             input: gu_h,
         } = self.design_side.step(k)?;
-        sink.design_step(k, &phi_h, gu_h.as_deref());
+        sink.design_step(k, &phi_h.to_mat(), gu_h.as_deref());
         let mut p_new = congruence(&phi_h, &self.p);
-        p_new += &qd_h;
-        symmetrize(&mut p_new);
+        add(&mut p_new, &qd_h);
+        p_new.symmetrize();
         self.p = p_new;
-        let Some(truth_side) = &mut self.truth_side else {
+        if !self.analytic {
             return Ok(());
+        }
+        let StepMats { phi, qd, input: gu } = self.truth_step(k, truth)?;
+        let tm = &self.tm;
+        let n = phi.rows();
+        let md = self.design.m_d();
+        // T·A, A·Tᵀ, T·A·Tᵀ: copies of rows, columns, entries when T selects.
+        let sel = self.select.as_deref();
+        let t_rows = |a: &Dense| match sel {
+            Some(sel) => Dense::from_fn(md, a.cols(), |i, j| a[(sel[i], j)]),
+            None => mm(tm, a),
         };
-        let StepMats { phi, qd, input: gu } = truth_side.step(k)?;
-        let tm = &self.design.t;
         let d = {
-            let mut d = mm(tm, &phi);
-            d -= &mm(&phi_h, tm);
+            let mut d = t_rows(&phi);
+            let pt = match sel {
+                Some(sel) => {
+                    let mut pt = Dense::zeros(md, n);
+                    for a in 0..md {
+                        for (b, &j) in sel.iter().enumerate() {
+                            pt[(a, j)] += phi_h[(a, b)];
+                        }
+                    }
+                    pt
+                }
+                None => mm(&phi_h, tm),
+            };
+            d.axpy(-1.0, &pt);
             d
         };
-        let mut me_new: Vec<f64> = mv(&d, &self.mx)
-            .iter()
-            .zip(mv(&phi_h, &self.me))
-            .map(|(a, b)| a + b)
-            .collect();
+        // D = 0 exactly (a matched filter): its terms are exact zeros, not computed.
+        let d_zero = d.data().iter().all(|&v| v == 0.0);
+        let mut me_new: Vec<f64> = if d_zero {
+            mv(&phi_h, &self.me)
+        } else {
+            mv(&d, &self.mx)
+                .iter()
+                .zip(mv(&phi_h, &self.me))
+                .map(|(a, b)| a + b)
+                .collect()
+        };
         if let Some(g) = &gu {
-            me_new.iter_mut().zip(mv(tm, g)).for_each(|(x, g)| *x += g);
+            let tg: Vec<f64> = match sel {
+                Some(sel) => sel.iter().map(|&j| g[j]).collect(),
+                None => mv(tm, g),
+            };
+            me_new.iter_mut().zip(tg).for_each(|(x, g)| *x += g);
         }
         if let Some(g) = &gu_h {
             me_new.iter_mut().zip(g).for_each(|(x, g)| *x -= g);
@@ -597,32 +744,45 @@ impl<'m> FilterWalk<'m> {
             self.mx.iter_mut().zip(g).for_each(|(x, g)| *x += g);
         }
         let (cxx, cxe, cee) = (&self.cxx, &self.cxe, &self.cee);
-        let d_cxe_pht = mm(&mm(&d, cxe), &t(&phi_h));
-        let mut cee_new = congruence(&d, cxx);
-        cee_new += &d_cxe_pht;
-        cee_new += &t(&d_cxe_pht);
-        cee_new += &congruence(&phi_h, cee);
-        cee_new += &congruence(tm, &qd);
-        symmetrize(&mut cee_new);
-        let mut cxe_new = mm(&mm(&phi, cxx), &t(&d));
-        cxe_new += &mm(&mm(&phi, cxe), &t(&phi_h));
-        cxe_new += &mm(&qd, &self.tt);
+        let tqt = match sel {
+            Some(sel) => Dense::from_fn(md, md, |a, b| qd[(sel[a], sel[b])]),
+            None => congruence(tm, &qd),
+        };
+        let qtt = match sel {
+            Some(sel) => Dense::from_fn(n, md, |i, b| qd[(i, sel[b])]),
+            None => mm(&qd, &self.tt),
+        };
+        let mut cee_new = Dense::zeros(md, md);
+        let mut cxe_new = Dense::zeros(n, md);
+        if !d_zero {
+            let d_cxe_pht = mm_t(&mm(&d, cxe), &phi_h);
+            cee_new = congruence(&d, cxx);
+            add(&mut cee_new, &d_cxe_pht);
+            add_t(&mut cee_new, &d_cxe_pht);
+            cxe_new = mm_t(&mm(&phi, cxx), &d);
+        }
+        add(&mut cee_new, &congruence(&phi_h, cee));
+        add(&mut cee_new, &tqt);
+        cee_new.symmetrize();
+        add(&mut cxe_new, &mm_t(&mm(&phi, cxe), &phi_h));
+        add(&mut cxe_new, &qtt);
         let mut cxx_new = congruence(&phi, cxx);
-        cxx_new += &qd;
-        symmetrize(&mut cxx_new);
+        add(&mut cxx_new, &qd);
+        cxx_new.symmetrize();
         self.cxx = cxx_new;
         self.cxe = cxe_new;
         self.cee = cee_new;
-        let n = phi.nrows();
-        let md = self.design.m_d();
         for (_, x) in &mut self.cross {
             // [[Φ, 0], [D, Φ̂]] X.
-            let xs = Mat::from_fn(n, x.ncols(), |i, j| x[(i, j)]);
-            let xe = Mat::from_fn(md, x.ncols(), |i, j| x[(n + i, j)]);
+            let w = x.cols();
+            let xs = Dense::from_fn(n, w, |i, j| x[(i, j)]);
+            let xe = Dense::from_fn(md, w, |i, j| x[(n + i, j)]);
             let ys = mm(&phi, &xs);
-            let mut ye = mm(&d, &xs);
-            ye += &mm(&phi_h, &xe);
-            for j in 0..x.ncols() {
+            let mut ye = mm(&phi_h, &xe);
+            if !d_zero {
+                add(&mut ye, &mm(&d, &xs));
+            }
+            for j in 0..w {
                 for i in 0..n {
                     x[(i, j)] = ys[(i, j)];
                 }

@@ -155,8 +155,8 @@ impl<'m> FilterSide<'m> {
         &self.layout
     }
 
-    /// The augmented steps of the simulated truth segment `seg` (steps k0 … k1 − 1) for wave
-    /// `wave`, with the gains at the measurement epochs the segment observes (epochs, and every
+    /// The augmented steps of the simulated truth segment `seg` (steps k0 … k1 − 1; `exact`:
+    /// the same steps of the exact truth, for the analysis) for wave `wave`, with the gains at the measurement epochs the segment observes (epochs, and every
     /// correction's K_k in order, row-major); in wave 0 the analytic moments of the recorded
     /// epochs go to `records`.
     ///
@@ -165,6 +165,7 @@ impl<'m> FilterSide<'m> {
     pub fn segment(
         &mut self,
         seg: &Segment,
+        exact: &Segment,
         wave: usize,
         records: &FilterRecords,
     ) -> Result<(Segment, Vec<usize>, Vec<f64>), Error> {
@@ -196,7 +197,7 @@ impl<'m> FilterSide<'m> {
                 wants: &wants_last,
                 moments: Vec::new(),
             };
-            walk.advance(k1, &mut c)?;
+            walk.advance_on(k1, Some(exact), &mut c)?;
             let constant = match &d.dynamics {
                 DesignDynamics::Discrete { .. } => true,
                 DesignDynamics::Continuous(_) => false,

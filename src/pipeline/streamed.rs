@@ -157,7 +157,8 @@ impl SegmentSource for RunSource<'_> {
         };
         let (aug, gains) = match &mut self.filters {
             Some((side, records)) => {
-                let (aug, epochs, gains) = side.segment(&seg, wave, records)?;
+                let truth = exact.as_ref().unwrap_or(&seg);
+                let (aug, epochs, gains) = side.segment(&seg, truth, wave, records)?;
                 (Some(aug), Some((epochs, gains)))
             }
             None => (None, None),
