@@ -78,10 +78,23 @@ fn main() {
         ta.push(walks(&s, true));
     }
     let (w, o, g, a) = (median(tw), median(to), median(tg), median(ta));
-    println!("ex4_18_filters, {} runs × {} steps, {reps} repetitions (medians)", s.ensemble.runs, s.grid.steps());
+    println!(
+        "ex4_18_filters, {} runs × {} steps, {reps} repetitions (medians)",
+        s.ensemble.runs,
+        s.grid.steps()
+    );
     println!("  process without [[filter]]   {o:8.3} s");
-    println!("  process with both filters    {w:8.3} s   ratio {:.2} (bound 1.8)", w / o);
-    println!("  gains K_k, P̂_k (shared)      {g:8.3} s   {:.1} % of the run with filters (bound 10 %)", 100.0 * g / w);
-    println!("  gains + covariance analysis  {a:8.3} s   {:.1} % of the run with filters", 100.0 * a / w);
+    println!(
+        "  process with both filters    {w:8.3} s   ratio {:.2} (bound 1.8)",
+        w / o
+    );
+    println!(
+        "  gains K_k, P̂_k (shared)      {g:8.3} s   {:.1} % of the run with filters (bound 10 %)",
+        100.0 * g / w
+    );
+    println!(
+        "  gains + covariance analysis  {a:8.3} s   {:.1} % of the run with filters",
+        100.0 * a / w
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

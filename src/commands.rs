@@ -817,6 +817,8 @@ pub fn check(args: CheckArgs) -> Outcome {
     let mut partial: Option<(u64, u64)> = None;
     // The significant digits of text samples (None: the states are doubles).
     let mut text_digits: Option<usize> = None;
+    // A log's design filters, read back (None for --samples).
+    let mut logged_filters: Option<(Vec<pipeline::FilterRun>, Vec<String>)> = None;
     let (prepared, ev, design) = match (&args.log, &args.samples) {
         (Some(_), Some(_)) => {
             return Err(
@@ -886,6 +888,16 @@ pub fn check(args: CheckArgs) -> Outcome {
             {
                 design.joint = joint;
             }
+            if !prepared.scenario.filters.is_empty() {
+                let (runs, missing) =
+                    pipeline::filter_runs_from_log(&prepared.scenario, &design, &log)?;
+                for name in &missing {
+                    eprintln!(
+                        "note: the log holds no checkpoint records of filter {name:?}: its verdicts are not re-run"
+                    );
+                }
+                logged_filters = Some((runs, missing));
+            }
             (prepared, ev, design)
         }
         (None, Some(samples)) => {
@@ -923,7 +935,20 @@ pub fn check(args: CheckArgs) -> Outcome {
         );
     }
     timing::mark("check evaluated");
-    let report = acceptance::try_evaluate_with(&input, alpha, &config)?;
+    // Only the filters the log holds, in scenario order.
+    let mut checked = prepared.scenario.clone();
+    let filters = match &logged_filters {
+        Some((runs, missing)) => {
+            checked.filters.retain(|d| !missing.contains(&d.name));
+            pipeline::filter_verdicts(&checked, &design, ev.runs, runs, alpha)
+        }
+        None => {
+            checked.filters.clear();
+            Vec::new()
+        }
+    };
+    let errors: Vec<acceptance::ErrorSet> = filters.iter().map(|f| f.errors.clone()).collect();
+    let report = acceptance::try_evaluate_family(&input, &errors, alpha, &config)?;
     if args.json {
         let v = serde_json::to_value(&report).map_err(|e| {
             NumericalError::new(
@@ -945,6 +970,16 @@ pub fn check(args: CheckArgs) -> Outcome {
             "verdict": report.verdict.as_str(),
             "alpha": report.alpha,
             "report": v,
+            "filters": filters.iter().zip(&checked.filters).map(|(f, d)| json!({
+                "name": d.name,
+                "states": d.state_names(),
+                "verdict": f.consistency.verdict.as_str(),
+                "nees": f.consistency.nees,
+                "nis": f.consistency.nis,
+                "max_sigma_ratio": f.max_sigma_ratio.iter().map(|&r| {
+                    if r.is_finite() { json!(r) } else { json!("inf") }
+                }).collect::<Vec<_>>(),
+            })).collect::<Vec<_>>(),
         });
         emit(&format!("{v}\n"));
     } else {
@@ -959,6 +994,7 @@ pub fn check(args: CheckArgs) -> Outcome {
             ));
         }
         emit(&report.table());
+        emit(&filter_block(&checked, &filters));
     }
     Ok(if report.accepted() { 0 } else { 1 })
 }

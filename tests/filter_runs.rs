@@ -262,3 +262,40 @@ fn a_shard_of_a_scenario_with_filters_is_an_input_error() {
     assert_eq!(o.code, Some(2), "{}", o.stderr);
     assert!(o.stderr.contains("filter"), "{}", o.stderr);
 }
+
+#[test]
+fn check_re_runs_both_filter_verdicts_from_the_log_and_inspect_lists_them() {
+    let dir = TempDir::new("filter-check");
+    let run = truthsim(&dir.0, &["run", "ex4_18_filters", "--out", "f.mcap"]);
+    assert_eq!(run.code, Some(0), "{}", run.stderr);
+    let check = truthsim(&dir.0, &["check", "f.mcap"]);
+    assert_eq!(check.code, Some(0), "{}", check.stderr);
+    // The same tests, the same p-values, the same filter blocks: everything after the header.
+    let body = |t: &str| -> String {
+        t.lines()
+            .skip(1)
+            .filter(|l| !l.starts_with("log:"))
+            .collect::<Vec<_>>()
+            .join("\n")
+    };
+    assert_eq!(body(&run.stdout), body(&check.stdout));
+    assert!(
+        check
+            .stdout
+            .contains("filter reduced (3 states): OPTIMISTIC")
+    );
+    let json = truthsim(&dir.0, &["check", "f.mcap", "--json"]);
+    let v: serde_json::Value = serde_json::from_str(&json.stdout).expect("json");
+    assert_eq!(v["filters"][0]["verdict"], "consistent");
+    assert_eq!(v["filters"][1]["verdict"], "optimistic");
+    assert_eq!(v["filters"][1]["nees"].as_array().map(Vec::len), Some(9));
+    let inspect = truthsim(&dir.0, &["inspect", "f.mcap"]);
+    assert_eq!(inspect.code, Some(0), "{}", inspect.stderr);
+    assert!(
+        inspect
+            .stdout
+            .contains("filter        reduced (3 states): optimistic"),
+        "{}",
+        inspect.stdout
+    );
+}

@@ -404,6 +404,10 @@ impl<'m> FilterWalk<'m> {
         joint: &[usize],
     ) -> Result<Self, Error> {
         let design_side = match &design.dynamics {
+            // The matched filter's steps are the truth's (`truth_step`).
+            _ if design.same_as_truth => {
+                DesignSide::Discrete(Dense::zeros(0, 0), Dense::zeros(0, 0))
+            }
             DesignDynamics::Continuous(m) => DesignSide::Continuous(Box::new(Side::new(m, grid)?)),
             DesignDynamics::Discrete { phi, qd, .. } => DesignSide::Discrete(dense(phi), dense(qd)),
         };
@@ -431,8 +435,7 @@ impl<'m> FilterWalk<'m> {
             .map(|a| {
                 let row = &tm.data()[a * tm.cols()..(a + 1) * tm.cols()];
                 let ones: Vec<usize> = (0..row.len()).filter(|&j| row[j] == 1.0).collect();
-                (ones.len() == 1 && row.iter().filter(|&&v| v != 0.0).count() == 1)
-                    .then(|| ones[0])
+                (ones.len() == 1 && row.iter().filter(|&&v| v != 0.0).count() == 1).then(|| ones[0])
             })
             .collect::<Option<Vec<usize>>>();
         Ok(FilterWalk {
@@ -681,7 +684,11 @@ impl<'m> FilterWalk<'m> {
             phi: phi_h,
             qd: qd_h,
             input: gu_h,
-        } = self.design_side.step(k)?;
+        } = if self.design.same_as_truth {
+            self.truth_step(k, truth)?
+        } else {
+            self.design_side.step(k)?
+        };
         sink.design_step(k, &phi_h.to_mat(), gu_h.as_deref());
         let mut p_new = congruence(&phi_h, &self.p);
         add(&mut p_new, &qd_h);

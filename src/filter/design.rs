@@ -51,6 +51,9 @@ pub struct FilterDesign {
     pub h: Mat<f64>,
     /// R̂ (channels × channels), positive definite.
     pub r: Mat<f64>,
+    /// Built by [`FilterDesign::matched`]: its dynamics are the truth's own model, so its
+    /// Φ̂_k, Q̂d_k are the truth's exact steps (taken from them, not discretized again).
+    pub same_as_truth: bool,
 }
 
 impl FilterDesign {
@@ -67,6 +70,7 @@ impl FilterDesign {
             channels: (0..m).collect(),
             h: truth.h().cloned().unwrap_or_else(|| Mat::zeros(0, n)),
             r: truth.r().cloned().unwrap_or_else(|| Mat::zeros(0, 0)),
+            same_as_truth: true,
         }
     }
 

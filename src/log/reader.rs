@@ -54,6 +54,13 @@ pub struct LoggedFilter {
     pub reported: Vec<Moments>,
     /// `checkpoints/moments`: the error moments at the checkpoints.
     pub checkpoints: Vec<Moments>,
+    /// `checkpoints/innovations`: the innovation moments at the checkpoints that are
+    /// measurement epochs.
+    pub innovations: Vec<Moments>,
+    /// `checkpoints/joint`: the error stacked over every checkpoint.
+    pub joint: Option<StackedMoments>,
+    /// `checkpoints/samples`: the sample's errors per checkpoint step (runs × m_d, row-major).
+    pub samples: Vec<(u64, u64, Vec<f64>)>,
     /// `nees`, at the checkpoints.
     pub nees: Vec<FilterStatistic>,
     /// `nis`, at the checkpoints that are measurement epochs.
@@ -288,16 +295,38 @@ impl Collected {
         let (name, what) = schema::parse_filter_topic(topic).expect("a filter topic");
         let f = self.filters.entry(name.to_string()).or_default();
         match what {
-            "error/moments" | "analytic/moments" | "reported/moments" | "checkpoints/moments" => {
+            "checkpoints/joint" => {
+                let v: JointMsg = json(topic, h.sequence, data)?;
+                let at = epoch(cfg, topic, v.step, Some(v.t), h)?;
+                let d = v.mean.len();
+                at.len("cov", v.cov.len(), d * d)?;
+                f.joint = Some(StackedMoments {
+                    steps: v.steps.iter().map(|&k| k as usize).collect(),
+                    runs: v.runs,
+                    mean: v.mean,
+                    cov: v.cov,
+                });
+            }
+            "checkpoints/samples" => {
+                let v: SamplesMsg = json(topic, h.sequence, data)?;
+                epoch(cfg, topic, v.step, Some(v.t), h)?;
+                f.samples.push((v.step, v.runs, v.x));
+            }
+            "error/moments"
+            | "analytic/moments"
+            | "reported/moments"
+            | "checkpoints/moments"
+            | "checkpoints/innovations" => {
                 let v: MomentsMsg = json(topic, h.sequence, data)?;
                 let at = epoch(cfg, topic, v.step, Some(v.t), h)?;
                 let d = v.mean.len();
-                let analytic = what != "error/moments" && what != "checkpoints/moments";
+                let analytic = what == "analytic/moments" || what == "reported/moments";
                 let m = moments(at, d, analytic, v)?;
                 match what {
                     "error/moments" => f.error.push(m),
                     "analytic/moments" => f.analytic.push(m),
                     "reported/moments" => f.reported.push(m),
+                    "checkpoints/innovations" => f.innovations.push(m),
                     _ => f.checkpoints.push(m),
                 }
             }
@@ -1049,6 +1078,35 @@ impl RunLog {
             }
             None => {
                 let _ = writeln!(s, "  acceptance    not run");
+            }
+        }
+        // The design filters and their consistency verdicts (`truthsim.filters`).
+        if let Some(list) = self
+            .metadata
+            .get(super::metadata::FILTERS)
+            .and_then(|m| m.get("filters"))
+            .and_then(|t| serde_json::from_str::<Vec<serde_json::Value>>(t).ok())
+        {
+            for f in list {
+                let ratios: Vec<String> = f["max_sigma_ratio"]
+                    .as_array()
+                    .map(|a| {
+                        a.iter()
+                            .map(|v| match v.as_f64() {
+                                Some(x) => format!("{x:.3}"),
+                                None => v.as_str().unwrap_or("?").to_string(),
+                            })
+                            .collect()
+                    })
+                    .unwrap_or_default();
+                let _ = writeln!(
+                    s,
+                    "  filter        {} ({} states): {} (as stored); largest actual σ / reported σ: [{}]",
+                    f["name"].as_str().unwrap_or("?"),
+                    f["states"].as_array().map_or(0, Vec::len),
+                    f["verdict"].as_str().unwrap_or("?"),
+                    ratios.join(", ")
+                );
             }
         }
         match self.time_range_ns {

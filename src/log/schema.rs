@@ -67,9 +67,11 @@ pub fn parse_filter_topic(topic: &str) -> Option<(&str, &str)> {
 /// The schema of a design filter's topic, by what follows its name.
 fn filter_schema(what: &str) -> Option<&'static str> {
     match what {
-        "error/moments" | "analytic/moments" | "reported/moments" | "checkpoints/moments" => {
-            Some(SCHEMA_MOMENTS)
-        }
+        "error/moments"
+        | "analytic/moments"
+        | "reported/moments"
+        | "checkpoints/moments"
+        | "checkpoints/innovations" => Some(SCHEMA_MOMENTS),
         "checkpoints/joint" => Some(SCHEMA_JOINT),
         "checkpoints/samples" => Some(SCHEMA_SAMPLES),
         "consistency" => Some(SCHEMA_ACCEPTANCE),

@@ -10,9 +10,12 @@ use crate::acceptance::{
     AcceptanceInput, CheckpointMoments, ERROR_PREFIX, ErrorSet, JointMoments, select_stack,
     split_checkpoint_sample,
 };
+use crate::engine::{CheckpointSample, StackedMoments};
 use crate::error::Error;
 use crate::filter::consistency::{ConsistencyReport, ConsistencySet, judge};
-use crate::filter::{AnalysisSummary, FilterMoments, analyze};
+use crate::filter::ride::FilterAnalytic;
+use crate::filter::{AnalysisSummary, FilterMoments, FilterWalk, WalkSink, analyze};
+use crate::log::RunLog;
 use crate::scenario::Scenario;
 
 /// One filter's analysis.
@@ -221,4 +224,99 @@ pub fn filter_verdicts(
             }
         })
         .collect()
+}
+
+/// The design filters' part of a logged run read back from its `/filter/<f>/checkpoints/…`
+/// records, with the covariance analysis walked again from the scenario `s` under `design`:
+/// what `check` re-runs the two verdicts on. A filter the log holds no checkpoint records of is
+/// left out (with its name in the second list).
+///
+/// # Errors
+/// A discretization failure of the analysis.
+pub fn filter_runs_from_log(
+    s: &Scenario,
+    design: &Design,
+    log: &RunLog,
+) -> Result<(Vec<FilterRun>, Vec<String>), Error> {
+    let mut runs = Vec::new();
+    let mut missing = Vec::new();
+    for d in &s.filters {
+        let Some(lf) = log
+            .filters
+            .get(&d.name)
+            .filter(|f| !f.checkpoints.is_empty())
+        else {
+            missing.push(d.name.clone());
+            continue;
+        };
+        let mut walk = FilterWalk::new(
+            &s.model,
+            &s.grid,
+            s.measurement_every,
+            d,
+            true,
+            &design.joint,
+        )?;
+        let mut sink = AtSteps {
+            steps: &design.checkpoints,
+            kept: Vec::new(),
+        };
+        walk.advance(s.grid.steps(), &mut sink)?;
+        let joint = lf.joint.clone().unwrap_or(StackedMoments {
+            steps: Vec::new(),
+            runs: 0,
+            mean: Vec::new(),
+            cov: Vec::new(),
+        });
+        // [run][checkpoint][state] over the stack's steps, from one message per step.
+        let md = d.m_d();
+        let per_step: Vec<&(u64, u64, Vec<f64>)> = joint
+            .steps
+            .iter()
+            .filter_map(|&k| lf.samples.iter().find(|(st, _, _)| *st as usize == k))
+            .collect();
+        let sample = if !per_step.is_empty() && per_step.len() == joint.steps.len() {
+            let r = per_step.iter().map(|(_, r, _)| *r).min().unwrap_or(0) as usize;
+            let states = (0..r)
+                .flat_map(|run| {
+                    per_step
+                        .iter()
+                        .flat_map(move |(_, _, x)| x[run * md..(run + 1) * md].iter().copied())
+                })
+                .collect();
+            CheckpointSample { runs: r, states }
+        } else {
+            CheckpointSample {
+                runs: 0,
+                states: Vec::new(),
+            }
+        };
+        runs.push(FilterRun {
+            analytic: FilterAnalytic {
+                checkpoints: sink.kept,
+                crossed: walk.crossed().to_vec(),
+                max_sigma_ratio: walk.summary().max_sigma_ratio,
+            },
+            errors: lf.checkpoints.clone(),
+            innovations: lf.innovations.clone(),
+            joint,
+            sample,
+        });
+    }
+    Ok((runs, missing))
+}
+
+/// Keeps a walk's moments at the given (sorted) steps.
+struct AtSteps<'a> {
+    steps: &'a [usize],
+    kept: Vec<FilterMoments>,
+}
+
+impl WalkSink for AtSteps<'_> {
+    fn wants_moments(&self, k: usize) -> bool {
+        self.steps.binary_search(&k).is_ok()
+    }
+    fn moments(&mut self, m: FilterMoments) {
+        self.kept.push(m);
+    }
 }

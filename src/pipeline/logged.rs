@@ -12,8 +12,8 @@ use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use super::row_major;
 use super::streamed::AnalyticRecords;
 use super::{
-    Design, Evidence, FilterVerdicts, Prepared, filter_verdicts, write_acceptance,
-    write_checkpoints, write_filter_verdicts,
+    Design, Evidence, FilterRun, FilterVerdicts, Prepared, filter_verdicts, write_acceptance,
+    write_checkpoints, write_filter_checkpoints, write_filter_verdicts,
 };
 use crate::acceptance::{AcceptanceConfig, AcceptanceReport, try_evaluate_family};
 use crate::engine::{BlockSegment, BlockTotals, EnsembleResult, EnsembleSink, Execution, Observer};
@@ -320,6 +320,8 @@ pub struct LoggedRun {
     /// Each design filter's error tests (inside `report`) and consistency verdict (empty for
     /// an interrupted run).
     pub filters: Vec<FilterVerdicts>,
+    /// Each design filter's part of the ensemble (what `check` re-runs the verdicts from).
+    pub filter_runs: Vec<FilterRun>,
 }
 
 impl Prepared {
@@ -412,6 +414,7 @@ impl Prepared {
                     std::mem::take(&mut sink.at_checkpoints),
                     std::mem::take(&mut sink.measurements),
                 );
+                let filter_runs = streamed.filters.clone();
                 let (report, filters) = if streamed.ensemble.interrupted {
                     (None, Vec::new())
                 } else {
@@ -439,6 +442,7 @@ impl Prepared {
                     evidence,
                     report,
                     filters,
+                    filter_runs,
                 })
             });
             let written = writer
@@ -451,6 +455,7 @@ impl Prepared {
         timing::mark("ensemble records logged");
         write_checkpoints(log, &run.evidence)?;
         if let Some(report) = &run.report {
+            write_filter_checkpoints(log, &self.scenario, &run.filter_runs)?;
             write_filter_verdicts(log, &self.scenario, &run.filters)?;
             write_acceptance(log, report)?;
         }

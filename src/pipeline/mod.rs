@@ -32,7 +32,9 @@ mod to_log;
 
 pub use design::Design;
 pub use evidence::{Evidence, RowSource};
-pub use filters::{FilterAnalysis, FilterVerdicts, analyze_filters, filter_verdicts};
+pub use filters::{
+    FilterAnalysis, FilterVerdicts, analyze_filters, filter_runs_from_log, filter_verdicts,
+};
 pub use inputs::row_major;
 pub use limits::{
     MAX_CHECKPOINTS, MAX_KEPT_BYTES, MAX_KEPT_RUNS, MAX_STACK_DIM, check_checkpoint_count,
@@ -43,7 +45,7 @@ pub use overrides::{Overrides, check_alpha, execution};
 pub use prepared::{Prepared, ensemble_settings, recorded_steps};
 pub use record::{
     MEASUREMENTS_SKIPPED, attached_scenario, records, scenario_for_log, write_acceptance,
-    write_checkpoints, write_filter_verdicts,
+    write_checkpoints, write_filter_checkpoints, write_filter_verdicts,
 };
 pub use streamed::{AnalyticRecords, AnalyticWalk, FilterRun, Streamed, walk_analytic};
 pub use to_log::{create_log, finish_log, interrupted_path};

@@ -292,3 +292,67 @@ pub fn write_filter_verdicts(
     );
     log.write_metadata(crate::log::metadata::FILTERS, map)
 }
+
+/// What `check` needs to re-run a design filter's two verdicts from the log alone
+/// (`docs/filters.md` §4.3): per filter `/filter/<f>/checkpoints/moments` (its error moments at
+/// every checkpoint), `/filter/<f>/checkpoints/innovations` (its innovation moments at the
+/// checkpoints that are measurement epochs), `/filter/<f>/checkpoints/joint` (its error stacked
+/// over every checkpoint) and `/filter/<f>/checkpoints/samples` (the errors of the bounded
+/// sample's runs, one message per checkpoint).
+///
+/// # Errors
+/// The log's I/O errors; a non-finite value.
+pub fn write_filter_checkpoints(
+    log: &mut LogWriter,
+    s: &crate::scenario::Scenario,
+    runs: &[super::FilterRun],
+) -> Result<(), Error> {
+    use crate::log::schema::filter_topic;
+    for (d, f) in s.filters.iter().zip(runs) {
+        for (what, list) in [
+            ("checkpoints/moments", &f.errors),
+            ("checkpoints/innovations", &f.innovations),
+        ] {
+            let topic = filter_topic(&d.name, what);
+            for m in list {
+                log.write_filter_moments(&topic, m.step as u64, m.runs, &m.mean, &m.cov)?;
+            }
+        }
+        let j = &f.joint;
+        if j.runs >= 2 && !j.steps.is_empty() && !j.mean.is_empty() {
+            let last = *j.steps.iter().max().expect("steps") as u64;
+            let msg = serde_json::json!({
+                "t": log.config().time(last),
+                "step": last,
+                "runs": j.runs,
+                "steps": j.steps,
+                "mean": j.mean,
+                "cov": j.cov,
+            });
+            let topic = filter_topic(&d.name, "checkpoints/joint");
+            log.write_filter(&topic, last, &msg, &[&j.mean, &j.cov])?;
+        }
+        let md = d.m_d();
+        let c = j.steps.len();
+        if f.sample.runs > 0 && c > 0 && f.sample.states.len() == f.sample.runs * c * md {
+            let topic = filter_topic(&d.name, "checkpoints/samples");
+            for (b, &k) in j.steps.iter().enumerate() {
+                let x: Vec<f64> = (0..f.sample.runs)
+                    .flat_map(|r| {
+                        let at = (r * c + b) * md;
+                        f.sample.states[at..at + md].iter().copied()
+                    })
+                    .collect();
+                let msg = serde_json::json!({
+                    "t": log.config().time(k as u64),
+                    "step": k,
+                    "first_run": 0,
+                    "runs": f.sample.runs,
+                    "x": x,
+                });
+                log.write_filter(&topic, k as u64, &msg, &[&x])?;
+            }
+        }
+    }
+    Ok(())
+}

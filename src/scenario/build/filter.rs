@@ -220,6 +220,7 @@ fn design(
         channels,
         h,
         r,
+        same_as_truth: false,
     })
 }
 
