@@ -52,6 +52,7 @@ const C_GRID: &str = "#e4e4e4";
 const C_CHECK: &str = "#8c8c8c";
 const C_REJECT: &str = "#d62728";
 const C_PASS: &str = "#2ca02c";
+const C_REPORTED: &str = "#6a3d9a";
 const FONT: &str = "DejaVu Sans, Helvetica, Arial, sans-serif";
 
 /// Renders the report of `log` as an SVG document.
@@ -69,7 +70,42 @@ pub fn report_svg(log: &RunLog) -> Result<String, InputError> {
     let runs = log.ensemble.last().map_or(0, |m| m.runs);
     let bands = Bands::new(runs, alpha);
     let time = TimeAxis::new(cfg.duration_s());
-    let height = HEADER + ROW * n as f64 + FOOTER;
+    // One row per state, then one per design state of each filter (its estimation error).
+    let mut rows: Vec<Row<'_>> = (0..n)
+        .map(|i| Row {
+            title: cfg.states[i].clone(),
+            label: cfg.states[i].clone(),
+            unit: cfg.units[i].clone(),
+            analytic: &log.analytic,
+            ensemble: &log.ensemble,
+            reported: None,
+            i,
+            marks: checkpoint_marks(log, i),
+        })
+        .collect();
+    for (name, states) in filter_list(log) {
+        let Some(f) = log.filters.get(&name) else {
+            continue;
+        };
+        for (i, st) in states.iter().enumerate() {
+            let unit = cfg
+                .states
+                .iter()
+                .position(|s| s == st)
+                .map_or(String::new(), |k| cfg.units[k].clone());
+            rows.push(Row {
+                title: format!("{name} e({st})"),
+                label: format!("e {st}"),
+                unit,
+                analytic: &f.analytic,
+                ensemble: &f.error,
+                reported: Some(&f.reported),
+                i,
+                marks: Vec::new(),
+            });
+        }
+    }
+    let height = HEADER + ROW * rows.len() as f64 + FOOTER;
 
     let mut svg = String::with_capacity(1 << 16);
     let _ = writeln!(
@@ -80,44 +116,48 @@ pub fn report_svg(log: &RunLog) -> Result<String, InputError> {
     header(&mut svg, log, &bands, runs);
 
     let panel_w = (WIDTH - MARGIN_LEFT - MARGIN_RIGHT - GAP) / 2.0;
-    for i in 0..n {
-        let top = HEADER + ROW * i as f64 + 34.0;
-        let name = &cfg.states[i];
-        let unit = &cfg.units[i];
-        let marks = checkpoint_marks(log, i);
-        let bottom_row = i + 1 == n;
+    let count = rows.len();
+    for (r, row) in rows.iter().enumerate() {
+        let top = HEADER + ROW * r as f64 + 34.0;
+        let (name, unit, i, marks) = (&row.title, &row.unit, row.i, &row.marks);
+        let bottom_row = r + 1 == count;
 
-        // σ panel.
-        let a_sd = series(cfg, &log.analytic, |m| m.std_of(i));
-        let s_sd = series(cfg, &log.ensemble, |m| m.std_of(i));
+        // σ panel (a filter's: actual σ of the ensemble, analytic σ_e and reported σ̂).
+        let a_sd = series(cfg, row.analytic, |m| m.std_of(i));
+        let s_sd = series(cfg, row.ensemble, |m| m.std_of(i));
+        let r_sd = row
+            .reported
+            .map_or(Vec::new(), |rep| series(cfg, rep, |m| m.std_of(i)));
         let (lo, hi) = match &bands.sigma {
             Some((qlo, qhi)) => (scaled(&a_sd, *qlo), scaled(&a_sd, *qhi)),
             None => (Vec::new(), Vec::new()),
         };
+        let all_sd: Vec<(f64, f64)> = a_sd.iter().chain(&r_sd).copied().collect();
         let left = Panel::new(
             MARGIN_LEFT,
             top,
             panel_w,
             &time,
-            [&a_sd, &s_sd, &lo, &hi],
-            &format!("σ({name})"),
+            [&all_sd, &s_sd, &lo, &hi],
+            &format!("σ({})", row.label),
             unit,
             bottom_row,
         );
-        left.draw(
-            &mut svg,
-            &format!("{name}: standard deviation"),
-            &marks,
-            |svg, p| {
-                p.band(svg, &lo, &hi);
-                p.line(svg, &a_sd, C_ANALYTIC, 2.0, false);
-                p.line(svg, &s_sd, C_SAMPLE, 1.3, true);
-            },
-        );
+        let title = if row.reported.is_some() {
+            format!("{name}: σ ensemble, analytic, reported (dashed)")
+        } else {
+            format!("{name}: standard deviation")
+        };
+        left.draw(&mut svg, &title, marks, |svg, p| {
+            p.band(svg, &lo, &hi);
+            p.line(svg, &a_sd, C_ANALYTIC, 2.0, false);
+            p.dashed(svg, &r_sd, C_REPORTED, 1.8);
+            p.line(svg, &s_sd, C_SAMPLE, 1.3, true);
+        });
 
         // Mean panel.
-        let a_mu = series(cfg, &log.analytic, |m| m.mean[i]);
-        let s_mu = series(cfg, &log.ensemble, |m| m.mean[i]);
+        let a_mu = series(cfg, row.analytic, |m| m.mean[i]);
+        let s_mu = series(cfg, row.ensemble, |m| m.mean[i]);
         let (lo, hi) = match bands.z {
             Some(z) if runs > 0 => {
                 let half = z / (runs as f64).sqrt();
@@ -141,11 +181,11 @@ pub fn report_svg(log: &RunLog) -> Result<String, InputError> {
             panel_w,
             &time,
             [&a_mu, &s_mu, &lo, &hi],
-            &format!("mean({name})"),
+            &format!("mean({})", row.label),
             unit,
             bottom_row,
         );
-        right.draw(&mut svg, &format!("{name}: mean"), &marks, |svg, p| {
+        right.draw(&mut svg, &format!("{name}: mean"), marks, |svg, p| {
             p.band(svg, &lo, &hi);
             p.line(svg, &a_mu, C_ANALYTIC, 2.0, false);
             p.line(svg, &s_mu, C_SAMPLE, 1.3, true);
@@ -160,6 +200,40 @@ pub fn report_svg(log: &RunLog) -> Result<String, InputError> {
     );
     svg.push_str("</svg>\n");
     Ok(svg)
+}
+
+/// One row of panels: a state, or one design state's estimation error of a filter.
+struct Row<'a> {
+    title: String,
+    /// The quantity in the axis labels.
+    label: String,
+    unit: String,
+    analytic: &'a [Moments],
+    ensemble: &'a [Moments],
+    /// A filter's reported P̂.
+    reported: Option<&'a [Moments]>,
+    i: usize,
+    marks: Vec<(f64, bool)>,
+}
+
+/// The filters of `truthsim.filters`: name and design states, in order.
+fn filter_list(log: &RunLog) -> Vec<(String, Vec<String>)> {
+    log.metadata
+        .get(crate::log::metadata::FILTERS)
+        .and_then(|m| m.get("filters"))
+        .and_then(|t| serde_json::from_str::<Vec<serde_json::Value>>(t).ok())
+        .unwrap_or_default()
+        .iter()
+        .filter_map(|f| {
+            let name = f["name"].as_str()?.to_string();
+            let states = f["states"]
+                .as_array()?
+                .iter()
+                .filter_map(|s| s.as_str().map(str::to_string))
+                .collect();
+            Some((name, states))
+        })
+        .collect()
 }
 
 /// Renders the report and writes it to `path`.
@@ -679,6 +753,19 @@ impl<'a> Panel<'a> {
         }
         out.pop();
         out
+    }
+
+    /// A smooth series dashed (a filter's reported σ̂).
+    fn dashed(&self, svg: &mut String, s: &[(f64, f64)], color: &str, width: f64) {
+        if s.is_empty() {
+            return;
+        }
+        let s = stride(s, 2 * self.w as usize);
+        let _ = writeln!(
+            svg,
+            r#"<polyline points="{}" fill="none" stroke="{color}" stroke-width="{width}" stroke-dasharray="6 4" stroke-linejoin="round"/>"#,
+            self.points(&s)
+        );
     }
 
     fn line(&self, svg: &mut String, s: &[(f64, f64)], color: &str, width: f64, noisy: bool) {

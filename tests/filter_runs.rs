@@ -298,4 +298,89 @@ fn check_re_runs_both_filter_verdicts_from_the_log_and_inspect_lists_them() {
         "{}",
         inspect.stdout
     );
+    // The plot has a row per design state of each filter.
+    let plot = truthsim(&dir.0, &["plot", "f.mcap", "--out", "f.svg"]);
+    assert_eq!(plot.code, Some(0), "{}", plot.stderr);
+    let svg = std::fs::read_to_string(dir.join("f.svg")).expect("svg");
+    for title in ["matched e(zeta)", "reduced e(dp)", "reduced e(db_a)"] {
+        assert!(svg.contains(title), "no row {title}");
+    }
+    assert!(svg.contains("stroke-dasharray"), "no reported σ̂ line");
+}
+
+/// One seed of `text`: (the whole family accepted, each filter's verdict).
+fn verdicts_at(text: &str, seed: u64) -> (bool, Vec<&'static str>) {
+    let mut s = scenario(text);
+    s.ensemble.seed = seed;
+    let p = Prepared::new(s).expect("prepared");
+    let design = Design::of(&p.scenario);
+    let mut sink = Collect::new(p.n(), p.scenario.grid.steps());
+    let records = AnalyticRecords::default();
+    let st = p
+        .stream(
+            &design,
+            Execution::default(),
+            1,
+            &mut (),
+            &mut sink,
+            &records,
+        )
+        .expect("run");
+    let alpha = p.scenario.acceptance.alpha;
+    let filters = st.filters.clone();
+    let analytic = st.analytic;
+    let r = sink.into_result(st.ensemble);
+    let ev = truthsim::pipeline::Evidence::from_result(&r);
+    let input = p.acceptance_input_with(&ev, &design, &analytic);
+    let v = filter_verdicts(&p.scenario, &design, ev.runs, &filters, alpha);
+    let errors: Vec<ErrorSet> = v.iter().map(|f| f.errors.clone()).collect();
+    let report =
+        try_evaluate_family(&input, &errors, alpha, &AcceptanceConfig::default()).expect("valid");
+    (
+        report.accepted(),
+        v.iter().map(|f| f.consistency.verdict.as_str()).collect(),
+    )
+}
+
+/// Calibration of the whole family with the error tests (FWER ≤ α within the Clopper–Pearson
+/// interval) and of the matched filters' `consistent` (rate ≥ 1 − α within it), and the power
+/// of the reduced filter's `optimistic`, over `TRUTHSIM_FILTER_SEEDS` seeds (default 500;
+/// seeds 1000003·i + 17) at the scenarios' N and α = 0.01. Minutes: run with
+/// `cargo test --release --test main -- --ignored filter_family_calibration --nocapture`.
+/// Measured values: `docs/filters.md` §4.4.
+#[test]
+#[ignore]
+fn filter_family_calibration() {
+    let seeds: u64 = std::env::var("TRUTHSIM_FILTER_SEEDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(500);
+    let alpha = 0.01;
+    for (name, second) in [
+        ("ex4_18_filters", "optimistic"),
+        ("double_integrator_tracking", ""),
+    ] {
+        let text = builtin_text(name).expect("built-in");
+        let (mut rejected, mut consistent, mut second_hits) = (0u64, 0u64, 0u64);
+        for i in 1..=seeds {
+            let (accepted, v) = verdicts_at(text, 1_000_003 * i + 17);
+            rejected += u64::from(!accepted);
+            consistent += u64::from(v[0] == "consistent");
+            second_hits += u64::from(v[1] == second);
+        }
+        let (lo, hi) = truthsim::acceptance::clopper_pearson(rejected, seeds, 0.95);
+        let (clo, chi) = truthsim::acceptance::clopper_pearson(consistent, seeds, 0.95);
+        println!(
+            "{name}: FWER {rejected}/{seeds} (CP95 [{lo:.4}, {hi:.4}]); matched consistent \
+             {consistent}/{seeds} (CP95 [{clo:.4}, {chi:.4}]); second filter {second:?} {second_hits}/{seeds}"
+        );
+        assert!(lo <= alpha, "{name}: the family rejects too often");
+        assert!(
+            chi >= 1.0 - alpha,
+            "{name}: the matched filter is not consistent often enough"
+        );
+        if !second.is_empty() {
+            assert!(second_hits as f64 >= 0.99 * seeds as f64, "{name}: power");
+        }
+    }
 }

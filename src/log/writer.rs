@@ -959,7 +959,7 @@ impl LogWriter {
         r
     }
 
-    /// A message of a design filter's topic `/filter/<f>/…` (`docs/log-format.md` §8) at
+    /// A message of a design filter's topic `/filter/<f>/…` (`docs/log-format.md`, "Design filters") at
     /// `step`: `numbers` are checked finite first (JSON cannot hold NaN), then `msg` is written.
     ///
     /// # Errors

@@ -400,7 +400,7 @@ impl Prepared {
                 observer,
                 &mut sink,
                 &records,
-                &filter_records,
+                Some(&filter_records),
             );
             // The last segment's records, then close the queue.
             let flushed = sink.send();

@@ -224,7 +224,7 @@ pub fn write_acceptance(log: &mut LogWriter, report: &AcceptanceReport) -> Resul
 }
 
 /// `/filter/<f>/nees`, `/filter/<f>/nis` and `/filter/<f>/consistency` of every design filter,
-/// then the `truthsim.filters` metadata (`docs/log-format.md` §8).
+/// then the `truthsim.filters` metadata (`docs/log-format.md`, "Design filters").
 ///
 /// # Errors
 /// The log's I/O errors; a non-finite value.

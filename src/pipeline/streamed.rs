@@ -242,20 +242,12 @@ impl Prepared {
         sink: &mut dyn FilterTarget,
         records: &AnalyticRecords,
     ) -> Result<Streamed, Error> {
-        let filter_records = FilterRecords::default();
-        self.stream_with(
-            design,
-            execution,
-            keep_every,
-            observer,
-            sink,
-            records,
-            &filter_records,
-        )
+        self.stream_with(design, execution, keep_every, observer, sink, records, None)
     }
 
     /// [`stream`](Self::stream) with the design filters' analytic records (μ_e, P_e, P̂ at the
-    /// recorded epochs) going to `filter_records`, in step order, like `records`.
+    /// recorded epochs) going to `filter_records`, in step order, like `records` (None: not
+    /// recorded; the checkpoints' analysis is kept either way).
     ///
     /// # Errors
     /// As [`stream`](Self::stream); a shard of a scenario with filters is an input error.
@@ -268,10 +260,13 @@ impl Prepared {
         observer: &mut dyn Observer,
         sink: &mut dyn FilterTarget,
         records: &AnalyticRecords,
-        filter_records: &FilterRecords,
+        filter_records: Option<&FilterRecords>,
     ) -> Result<Streamed, Error> {
+        let unrecorded = FilterRecords::default();
+        let record = filter_records.is_some();
+        let filter_records = filter_records.unwrap_or(&unrecorded);
         let (exact, sim) = self.discretizers()?;
-        let (model, filters) = self.engine_model(design, filter_records)?;
+        let (model, filters) = self.engine_model(design, filter_records, record)?;
         let mut source = RunSource {
             prepared: self,
             exact,
@@ -337,11 +332,12 @@ impl Prepared {
     }
 
     /// The kernel form of the run: the truth alone, or with its design filters riding along
-    /// (their walks recording every `record_every` epochs into `filter_records`).
+    /// (their walks recording every `record_every` epochs into `filter_records` when `record`).
     fn engine_model<'p>(
         &'p self,
         design: &Design,
         filter_records: &'p FilterRecords,
+        record: bool,
     ) -> Result<(EngineModel, Option<Riding<'p>>), Error> {
         let s = &self.scenario;
         if s.filters.is_empty() {
@@ -361,7 +357,7 @@ impl Prepared {
             s.measurement_every,
             &s.filters,
             layout,
-            s.record_every.max(1),
+            if record { s.record_every.max(1) } else { 0 },
             &design.checkpoints,
             &design.joint,
         )?;
@@ -382,7 +378,7 @@ impl Prepared {
             joint: Vec::new(),
             normality: Vec::new(),
         };
-        let (model, filters) = self.engine_model(&design, &filter_records)?;
+        let (model, filters) = self.engine_model(&design, &filter_records, false)?;
         let (n, m) = (self.n(), self.scenario.model.m());
         let mut source = RunSource {
             prepared: self,
