@@ -620,8 +620,14 @@ fn replay(p: &Prepared, run: u64) -> Outcome {
         out.push(',');
         out.push_str(name);
     }
+    // Each design filter's estimate: `<filter>.<state>_hat`.
+    for d in &s.filters {
+        for st in d.state_names() {
+            out.push_str(&format!(",{}.{st}_hat", d.name));
+        }
+    }
     out.push('\n');
-    p.replay(run, &mut |k, x, y| {
+    p.replay_with_filters(run, &mut |k, x, y, x_hat| {
         out.push_str(&format!("{run},{k},{}", s.grid.time(k)));
         for v in x {
             out.push_str(&format!(",{v:e}"));
@@ -633,6 +639,9 @@ fn replay(p: &Prepared, run: u64) -> Outcome {
                 }
             }
             None => out.push_str(&",".repeat(meas.len())),
+        }
+        for v in x_hat {
+            out.push_str(&format!(",{v:e}"));
         }
         out.push('\n');
         // Stream the rows out as they come: a long run's replay does not build up in memory.

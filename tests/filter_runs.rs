@@ -384,3 +384,64 @@ fn filter_family_calibration() {
         }
     }
 }
+
+#[test]
+fn a_replayed_run_carries_estimates_an_independent_kalman_filter_reproduces() {
+    // The piecewise filter of double_integrator_tracking, written out here: Φ̂ = [[1, 1], [0, 1]],
+    // Q̂d = [[1/4, 1/2], [1/2, 1]], H = [1, 0], R̂ = 1, P̂0 = I, x̂0 = 0, updated at every step
+    // (step 0 included) on the replayed run's own y.
+    let dir = TempDir::new("filter-replay");
+    let o = truthsim(
+        &dir.0,
+        &["run", "double_integrator_tracking", "--replay-run", "7"],
+    );
+    assert_eq!(o.code, Some(0), "{}", o.stderr);
+    let mut lines = o.stdout.lines();
+    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).expect(name);
+    let (cy, cp, cv) = (col("y_p"), col("piecewise.p_hat"), col("piecewise.v_hat"));
+    let (mut x, mut p) = ([0.0f64; 2], [[1.0f64, 0.0], [0.0, 1.0]]);
+    let mut worst: f64 = 0.0;
+    for (k, line) in lines.enumerate() {
+        let f: Vec<f64> = line
+            .split(',')
+            .map(|v| v.parse().unwrap_or(f64::NAN))
+            .collect();
+        if k > 0 {
+            // Predict.
+            x = [x[0] + x[1], x[1]];
+            let fp = [[p[0][0] + p[1][0], p[0][1] + p[1][1]], [p[1][0], p[1][1]]];
+            p = [
+                [fp[0][0] + fp[0][1] + 0.25, fp[0][1] + 0.5],
+                [fp[1][0] + fp[1][1] + 0.5, fp[1][1] + 1.0],
+            ];
+        }
+        // Update with y (Joseph form; for the state update any form is the same).
+        let s = p[0][0] + 1.0;
+        let kg = [p[0][0] / s, p[1][0] / s];
+        let nu = f[cy] - x[0];
+        x = [x[0] + kg[0] * nu, x[1] + kg[1] * nu];
+        let a = [[1.0 - kg[0], 0.0], [-kg[1], 1.0]];
+        let ap = [
+            [a[0][0] * p[0][0], a[0][0] * p[0][1]],
+            [a[1][0] * p[0][0] + p[1][0], a[1][0] * p[0][1] + p[1][1]],
+        ];
+        p = [
+            [
+                ap[0][0] * a[0][0] + kg[0] * kg[0],
+                ap[0][0] * a[1][0] + ap[0][1] + kg[0] * kg[1],
+            ],
+            [
+                ap[1][0] * a[0][0] + kg[1] * kg[0],
+                ap[1][0] * a[1][0] + ap[1][1] + kg[1] * kg[1],
+            ],
+        ];
+        let scale = 1.0 + x[0].abs() + x[1].abs();
+        worst = worst.max((f[cp] - x[0]).abs() / scale);
+        worst = worst.max((f[cv] - x[1]).abs() / scale);
+    }
+    assert!(
+        worst < 1e-10,
+        "replayed estimates differ from the test's filter by {worst:e}"
+    );
+}

@@ -208,6 +208,11 @@ pub struct Streamed {
     pub filters: Vec<FilterRun>,
 }
 
+/// The callback of a replay with filters: `visit(k, x_k, y_k, x̂_k)`, y only at measurement
+/// epochs, x̂ of every design filter in scenario order.
+pub type FilterReplayVisitor<'a> =
+    dyn FnMut(usize, &[f64], Option<&[f64]>, &[f64]) -> Result<(), Error> + 'a;
+
 /// One design filter's part of a streamed run.
 #[derive(Debug, Clone)]
 pub struct FilterRun {
@@ -370,6 +375,21 @@ impl Prepared {
     /// # Errors
     /// A numerical failure of the discretization, `visit`'s errors.
     pub fn replay(&self, run: u64, visit: &mut EpochVisitor<'_>) -> Result<(), Error> {
+        self.replay_with_filters(run, &mut |k, x, y, _| visit(k, x, y))
+    }
+
+    /// [`replay`](Self::replay) with the design filters' estimates:
+    /// `visit(k, x_k, y_k, x̂_k)`, x̂ of every filter in scenario order (posterior at
+    /// measurement epochs; x̂ = T x − e of the run's own error e), bit for bit the run inside
+    /// the ensemble.
+    ///
+    /// # Errors
+    /// As [`replay`](Self::replay).
+    pub fn replay_with_filters(
+        &self,
+        run: u64,
+        visit: &mut FilterReplayVisitor<'_>,
+    ) -> Result<(), Error> {
         let (exact, sim) = self.discretizers()?;
         let records = AnalyticRecords::default();
         let filter_records = FilterRecords::default();
@@ -395,8 +415,20 @@ impl Prepared {
             filters,
         };
         let cfg = self.ensemble_settings(&[], Execution::Serial);
+        let designs = &self.scenario.filters;
+        let mut x_hat = Vec::new();
         replay_streamed_on(&model, &mut source, &cfg, run, &mut |k, x, y| {
-            visit(k, &x[..n], y.map(|y| &y[..m]))
+            x_hat.clear();
+            let mut at = n;
+            for d in designs {
+                let t = &d.t;
+                for a in 0..d.m_d() {
+                    let tx: f64 = (0..n).map(|j| t[(a, j)] * x[j]).sum();
+                    x_hat.push(tx - x[at + a]);
+                }
+                at += d.m_d();
+            }
+            visit(k, &x[..n], y.map(|y| &y[..m]), &x_hat)
         })
     }
 
