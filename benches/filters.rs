@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
 
+use truthsim::discrete::{Discretizer, QdMethod, Segment};
 use truthsim::filter::{FilterWalk, WalkSink};
 use truthsim::scenario::{Scenario, builtin_text};
 
@@ -40,13 +41,16 @@ fn process(arg: &Path, out: &PathBuf) -> f64 {
 struct Nothing;
 impl WalkSink for Nothing {}
 
-/// Every filter of `s` walked over the whole run, gains only or with the analysis.
-fn walks(s: &Scenario, analytic: bool) -> f64 {
+/// Every filter of `s` walked over the whole run, gains only or with the analysis, on the
+/// truth's exact steps `truth` (in a run they are the run's own segments: the walk does not
+/// discretize the truth again).
+fn walks(s: &Scenario, truth: &Segment, analytic: bool) -> f64 {
     let t = Instant::now();
     for d in &s.filters {
         let mut w = FilterWalk::new(&s.model, &s.grid, s.measurement_every, d, analytic, &[])
             .expect("walk");
-        w.advance(s.grid.steps(), &mut Nothing).expect("advance");
+        w.advance_on(s.grid.steps(), Some(truth), &mut Nothing)
+            .expect("advance");
         std::hint::black_box(w.summary());
     }
     t.elapsed().as_secs_f64()
@@ -69,13 +73,17 @@ fn main() {
     let cut = text.find("[[filter]]").expect("a filter table");
     std::fs::write(&without, &text[..cut]).expect("write");
     let s = Scenario::load(with.to_str().expect("utf-8")).expect("scenario");
+    let truth = Discretizer::new(&s.model, &s.grid, QdMethod::Exact)
+        .and_then(|d| d.segment(0, s.grid.steps()))
+        .expect("discretize")
+        .0;
     let out = dir.join("x.mcap");
     let (mut tw, mut to, mut tg, mut ta) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for _ in 0..reps {
         to.push(process(&without, &out));
         tw.push(process(&with, &out));
-        tg.push(walks(&s, false));
-        ta.push(walks(&s, true));
+        tg.push(walks(&s, &truth, false));
+        ta.push(walks(&s, &truth, true));
     }
     let (w, o, g, a) = (median(tw), median(to), median(tg), median(ta));
     println!(

@@ -275,11 +275,19 @@ pub trait FilterTarget: EnsembleSink {
     fn filter_innovation(&mut self, _f: usize, _m: &Moments) -> Result<(), Error> {
         Ok(())
     }
-    /// Kept run `run`'s error e = T x − x̂ of filter `f` at epoch `step`.
+    /// Kept run `run`'s error e = T x − x̂ of filter `f` at epoch `step`, with the run's truth
+    /// state x there.
     ///
     /// # Errors
     /// As [`filter_error`](Self::filter_error).
-    fn filter_run(&mut self, _f: usize, _run: u64, _step: usize, _e: &[f64]) -> Result<(), Error> {
+    fn filter_run(
+        &mut self,
+        _f: usize,
+        _run: u64,
+        _step: usize,
+        _x: &[f64],
+        _e: &[f64],
+    ) -> Result<(), Error> {
         Ok(())
     }
 }
@@ -379,7 +387,8 @@ impl EnsembleSink for SplitSink<'_> {
         let (n, m) = (self.layout.n, self.layout.m);
         self.inner.kept(run, step, &x[..n], y.map(|y| &y[..m]))?;
         for (f, s) in self.layout.filters.iter().enumerate() {
-            self.inner.filter_run(f, run, step, &x[s.state.clone()])?;
+            self.inner
+                .filter_run(f, run, step, &x[..n], &x[s.state.clone()])?;
         }
         Ok(())
     }

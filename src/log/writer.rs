@@ -971,18 +971,22 @@ impl LogWriter {
         msg: &T,
         numbers: &[&[f64]],
     ) -> Result<()> {
-        assert!(
-            schema::parse_filter_topic(topic).is_some() && schema::schema_of(topic).is_some(),
-            "{topic} is not a filter topic"
-        );
         for xs in numbers {
             finite(xs, "value", || format!("log {topic} at step {step}"))?;
         }
         to_json(&mut self.json, msg);
-        let mut channel = match self.named.get(topic) {
-            Some(c) => *c,
-            None => self.add_channel(topic)?,
-        };
+        if let Some(mut channel) = self.named.get(topic).copied() {
+            let r = self.emit(&mut channel, step);
+            if let Some(c) = self.named.get_mut(topic) {
+                *c = channel;
+            }
+            return r;
+        }
+        assert!(
+            schema::parse_filter_topic(topic).is_some() && schema::schema_of(topic).is_some(),
+            "{topic} is not a filter topic"
+        );
+        let mut channel = self.add_channel(topic)?;
         let r = self.emit(&mut channel, step);
         self.named.insert(topic.to_string(), channel);
         r

@@ -124,8 +124,7 @@ struct LogSink<'a> {
     /// The design filters: name and T (for x̂ = T x − e), and their analytic records.
     filters: Vec<(String, &'a faer::Mat<f64>)>,
     filter_records: &'a FilterRecords,
-    /// The last kept state (run, step, x), for the filters' estimates.
-    last_kept: Option<(u64, usize, Vec<f64>)>,
+
     tx: Option<SyncSender<Vec<Record>>>,
     batch: Vec<Record>,
     analytic: &'a AnalyticRecords,
@@ -263,9 +262,6 @@ impl EnsembleSink for LogSink<'_> {
     fn kept(&mut self, run: u64, step: usize, x: &[f64], y: Option<&[f64]>) -> Result<(), Error> {
         // Kept runs follow the moment topics' cadence, plus every measurement epoch.
         if step.is_multiple_of(self.record_every) || step == self.steps || y.is_some() {
-            if !self.filters.is_empty() {
-                self.last_kept = Some((run, step, x.to_vec()));
-            }
             self.batch.push(Record::Kept {
                 run,
                 step,
@@ -286,11 +282,16 @@ impl FilterTarget for LogSink<'_> {
         Ok(())
     }
 
-    fn filter_run(&mut self, f: usize, run: u64, step: usize, e: &[f64]) -> Result<(), Error> {
-        let Some((r, k, x)) = &self.last_kept else {
-            return Ok(());
-        };
-        if (*r, *k) != (run, step) {
+    fn filter_run(
+        &mut self,
+        f: usize,
+        run: u64,
+        step: usize,
+        x: &[f64],
+        e: &[f64],
+    ) -> Result<(), Error> {
+        // At the kept runs' cadence of the truth's records.
+        if !(step.is_multiple_of(self.record_every) || step == self.steps) {
             return Ok(());
         }
         let t = self.filters[f].1;
@@ -366,7 +367,6 @@ impl Prepared {
         let mut sink = LogSink {
             filters: s.filters.iter().map(|d| (d.name.clone(), &d.t)).collect(),
             filter_records: &filter_records,
-            last_kept: None,
             tx: Some(tx),
             batch: Vec::new(),
             analytic: &records,
