@@ -979,17 +979,27 @@ pub fn check(args: CheckArgs) -> Outcome {
             "verdict": report.verdict.as_str(),
             "alpha": report.alpha,
             "report": v,
-            "filters": filters.iter().zip(&checked.filters).map(|(f, d)| json!({
-                "name": d.name,
-                "states": d.state_names(),
-                "verdict": f.consistency.verdict.as_str(),
-                "nees": f.consistency.nees,
-                "nis": f.consistency.nis,
-                "max_sigma_ratio": f.max_sigma_ratio.iter().map(|&r| {
-                    if r.is_finite() { json!(r) } else { json!("inf") }
-                }).collect::<Vec<_>>(),
-            })).collect::<Vec<_>>(),
         });
+        // A scenario's design filters, when it has any (the key is absent otherwise, as before).
+        let mut v = v;
+        if !filters.is_empty() {
+            v["filters"] = json!(
+                filters
+                    .iter()
+                    .zip(&checked.filters)
+                    .map(|(f, d)| json!({
+                        "name": d.name,
+                        "states": d.state_names(),
+                        "verdict": f.consistency.verdict.as_str(),
+                        "nees": f.consistency.nees,
+                        "nis": f.consistency.nis,
+                        "max_sigma_ratio": f.max_sigma_ratio.iter().map(|&r| {
+                            if r.is_finite() { json!(r) } else { json!("inf") }
+                        }).collect::<Vec<_>>(),
+                    }))
+                    .collect::<Vec<_>>()
+            );
+        }
         emit(&format!("{v}\n"));
     } else {
         emit(&format!(
