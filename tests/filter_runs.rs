@@ -445,3 +445,50 @@ fn a_replayed_run_carries_estimates_an_independent_kalman_filter_reproduces() {
         "replayed estimates differ from the test's filter by {worst:e}"
     );
 }
+
+#[test]
+fn a_later_wave_keeps_the_first_waves_analysis() {
+    // A run of many waves whose segments are not kept walks the filters again from epoch 0 in
+    // each later wave (gains only): the analysis of the first wave must survive.
+    use truthsim::discrete::Discretizer;
+    use truthsim::filter::augment::engine_model;
+    use truthsim::filter::ride::{FilterRecords, FilterSide};
+    let s = scenario(builtin_text("double_integrator_tracking").expect("built-in"));
+    let design = Design::of(&s);
+    let steps = s.grid.steps();
+    let disc = Discretizer::new(&s.model, &s.grid, truthsim::discrete::QdMethod::Exact)
+        .expect("discretizer");
+    let walk = |waves: usize| {
+        let (_, layout) = engine_model(&s.model, &s.filters);
+        let mut side = FilterSide::new(
+            &s.model,
+            &s.grid,
+            s.measurement_every,
+            &s.filters,
+            layout,
+            0,
+            &design.checkpoints,
+            &design.joint,
+        )
+        .expect("side");
+        let records = FilterRecords::default();
+        for wave in 0..waves {
+            for k0 in (0..steps).step_by(64) {
+                let seg = disc.segment(k0, (k0 + 64).min(steps)).expect("segment").0;
+                side.segment(&seg, &seg, wave, &records).expect("walk");
+            }
+        }
+        side.finish()
+    };
+    let (one, three) = (walk(1), walk(3));
+    for (a, b) in one.iter().zip(&three) {
+        assert!(!a.crossed.is_empty());
+        assert_eq!(a.crossed.len(), b.crossed.len());
+        for (x, y) in a.crossed.iter().zip(&b.crossed) {
+            assert_eq!((x.from, x.to), (y.from, y.to));
+            assert_eq!(x.cov, y.cov);
+        }
+        assert_eq!(a.max_sigma_ratio, b.max_sigma_ratio);
+        assert_eq!(a.checkpoints.len(), b.checkpoints.len());
+    }
+}

@@ -59,6 +59,9 @@ pub struct FilterSide<'m> {
     joint: Vec<usize>,
     record_every: usize,
     kept: Vec<Vec<FilterMoments>>,
+    /// The analytic walks' cross-epoch covariances and σ ratios, kept when a later wave
+    /// replaces them by gains-only walks.
+    analytic_done: Option<Vec<(Vec<ErrorCross>, Vec<f64>)>>,
 }
 
 /// Collects one walk's design steps and gains over a segment, and its moments.
@@ -126,12 +129,21 @@ impl<'m> FilterSide<'m> {
             joint: joint.to_vec(),
             record_every,
             kept: vec![Vec::new(); designs.len()],
+            analytic_done: None,
         };
         side.restart(true)?;
         Ok(side)
     }
 
     fn restart(&mut self, analytic: bool) -> Result<(), Error> {
+        if self.analytic && !self.walks.is_empty() && self.analytic_done.is_none() {
+            self.analytic_done = Some(
+                self.walks
+                    .iter()
+                    .map(|w| (w.crossed().to_vec(), w.summary().max_sigma_ratio))
+                    .collect(),
+            );
+        }
         self.walks = self
             .designs
             .iter()
@@ -247,13 +259,20 @@ impl<'m> FilterSide<'m> {
 
     /// What the analytic walks kept, per filter.
     pub fn finish(self) -> Vec<FilterAnalytic> {
-        self.walks
-            .iter()
+        let done = match self.analytic_done {
+            Some(d) => d,
+            None => self
+                .walks
+                .iter()
+                .map(|w| (w.crossed().to_vec(), w.summary().max_sigma_ratio))
+                .collect(),
+        };
+        done.into_iter()
             .zip(self.kept)
-            .map(|(w, checkpoints)| FilterAnalytic {
+            .map(|((crossed, max_sigma_ratio), checkpoints)| FilterAnalytic {
                 checkpoints,
-                crossed: w.crossed().to_vec(),
-                max_sigma_ratio: w.summary().max_sigma_ratio,
+                crossed,
+                max_sigma_ratio,
             })
             .collect()
     }
