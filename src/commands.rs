@@ -259,18 +259,7 @@ fn analytic_json(
                 error_covariance: f.moments.iter().map(|m| mat_json(&m.error_cov)).collect(),
                 reported_covariance: f.moments.iter().map(|m| mat_json(&m.reported)).collect(),
                 // ∞ (P̂_ii = 0 < P_e,ii) is the string "inf": JSON has no infinity.
-                max_sigma_ratio: f
-                    .summary
-                    .max_sigma_ratio
-                    .iter()
-                    .map(|r| {
-                        if r.is_finite() {
-                            json!(r)
-                        } else {
-                            json!("inf")
-                        }
-                    })
-                    .collect(),
+                max_sigma_ratio: pipeline::sigma_ratios_json(&f.summary.max_sigma_ratio),
             })
             .collect(),
     };
@@ -993,9 +982,7 @@ pub fn check(args: CheckArgs) -> Outcome {
                         "verdict": f.consistency.verdict.as_str(),
                         "nees": f.consistency.nees,
                         "nis": f.consistency.nis,
-                        "max_sigma_ratio": f.max_sigma_ratio.iter().map(|&r| {
-                            if r.is_finite() { json!(r) } else { json!("inf") }
-                        }).collect::<Vec<_>>(),
+                        "max_sigma_ratio": pipeline::sigma_ratios_json(&f.max_sigma_ratio),
                     }))
                     .collect::<Vec<_>>()
             );

@@ -11,7 +11,7 @@ use truthsim::engine::{Collect, Execution};
 use truthsim::filter::analyze;
 use truthsim::log::RunLog;
 use truthsim::pipeline::{
-    AnalyticRecords, Design, FilterRun, Prepared, filter_verdicts, row_major,
+    AnalyticRecords, Design, FilterRun, Prepared, Streamed, filter_verdicts, row_major,
 };
 use truthsim::scenario::{Scenario, builtin_text};
 
@@ -26,20 +26,19 @@ fn scenario(text: &str) -> Scenario {
 fn stream(s: Scenario, threads: usize) -> (Vec<truthsim::moments::Moments>, Vec<FilterRun>) {
     let p = Prepared::new(s).expect("prepared");
     let design = Design::of(&p.scenario);
+    let (st, sink) = streamed(&p, &design, Execution::Parallel { threads });
+    let r = sink.into_result(st.ensemble);
+    (r.epochs, st.filters)
+}
+
+/// The streamed run of `p` under `design` into an in-memory sink.
+fn streamed(p: &Prepared, design: &Design, execution: Execution) -> (Streamed, Collect) {
     let mut sink = Collect::new(p.n(), p.scenario.grid.steps());
     let records = AnalyticRecords::default();
     let st = p
-        .stream(
-            &design,
-            Execution::Parallel { threads },
-            1,
-            &mut (),
-            &mut sink,
-            &records,
-        )
+        .stream(design, execution, 1, &mut (), &mut sink, &records)
         .expect("run");
-    let r = sink.into_result(st.ensemble);
-    (r.epochs, st.filters)
+    (st, sink)
 }
 
 /// `text` without its `[[filter]]` tables.
@@ -97,18 +96,7 @@ fn the_error_tests_reject_an_analysis_without_the_k_r_kt_term() {
     let p = Prepared::new(real.clone()).expect("prepared");
     let mut design = Design::of(&p.scenario);
     design.joint.clear();
-    let mut sink = Collect::new(p.n(), p.scenario.grid.steps());
-    let records = AnalyticRecords::default();
-    let st = p
-        .stream(
-            &design,
-            Execution::default(),
-            1,
-            &mut (),
-            &mut sink,
-            &records,
-        )
-        .expect("run");
+    let (st, _) = streamed(&p, &design, Execution::default());
     let alpha = real.acceptance.alpha;
     // The truth's own tests are not the point here: only its states.
     let input = truthsim::acceptance::AcceptanceInput {
@@ -314,18 +302,7 @@ fn verdicts_at(text: &str, seed: u64) -> (bool, Vec<&'static str>) {
     s.ensemble.seed = seed;
     let p = Prepared::new(s).expect("prepared");
     let design = Design::of(&p.scenario);
-    let mut sink = Collect::new(p.n(), p.scenario.grid.steps());
-    let records = AnalyticRecords::default();
-    let st = p
-        .stream(
-            &design,
-            Execution::default(),
-            1,
-            &mut (),
-            &mut sink,
-            &records,
-        )
-        .expect("run");
+    let (st, sink) = streamed(&p, &design, Execution::default());
     let alpha = p.scenario.acceptance.alpha;
     let filters = st.filters.clone();
     let analytic = st.analytic;

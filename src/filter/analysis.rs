@@ -103,6 +103,8 @@ impl<'m> Side<'m> {
 
 /// The design's dynamics step by step.
 pub(crate) enum DesignSide<'m> {
+    /// The matched filter's: the truth's own exact steps (`FilterWalk::truth_step`).
+    Truth,
     Continuous(Box<Side<'m>>),
     Discrete(Dense, Dense),
 }
@@ -110,6 +112,7 @@ pub(crate) enum DesignSide<'m> {
 impl DesignSide<'_> {
     fn step(&mut self, k: usize) -> Result<StepMats, Error> {
         match self {
+            DesignSide::Truth => unreachable!("the truth's steps come from FilterWalk::truth_step"),
             DesignSide::Continuous(s) => s.step(k),
             DesignSide::Discrete(phi, qd) => Ok(StepMats {
                 phi: phi.clone(),
@@ -405,9 +408,7 @@ impl<'m> FilterWalk<'m> {
     ) -> Result<Self, Error> {
         let design_side = match &design.dynamics {
             // The matched filter's steps are the truth's (`truth_step`).
-            _ if design.same_as_truth => {
-                DesignSide::Discrete(Dense::zeros(0, 0), Dense::zeros(0, 0))
-            }
+            _ if design.same_as_truth => DesignSide::Truth,
             DesignDynamics::Continuous(m) => DesignSide::Continuous(Box::new(Side::new(m, grid)?)),
             DesignDynamics::Discrete { phi, qd, .. } => DesignSide::Discrete(dense(phi), dense(qd)),
         };
@@ -684,10 +685,9 @@ impl<'m> FilterWalk<'m> {
             phi: phi_h,
             qd: qd_h,
             input: gu_h,
-        } = if self.design.same_as_truth {
-            self.truth_step(k, truth)?
-        } else {
-            self.design_side.step(k)?
+        } = match self.design_side {
+            DesignSide::Truth => self.truth_step(k, truth)?,
+            _ => self.design_side.step(k)?,
         };
         sink.design_step(k, &phi_h.to_mat(), gu_h.as_deref());
         let mut p_new = congruence(&phi_h, &self.p);

@@ -231,6 +231,21 @@ struct AcceptanceMsg {
     passed: bool,
 }
 
+impl From<AcceptanceMsg> for AcceptanceRecord {
+    fn from(v: AcceptanceMsg) -> Self {
+        AcceptanceRecord {
+            test: v.test,
+            state: v.state,
+            step: v.step,
+            statistic: v.statistic,
+            dof: v.dof,
+            p_value: v.p_value,
+            p_adjusted: v.p_adjusted,
+            passed: v.passed,
+        }
+    }
+}
+
 /// Parses one message body; `seq` names the message in the error.
 fn json<T: serde::de::DeserializeOwned>(
     topic: &str,
@@ -342,16 +357,7 @@ impl Collected {
             "consistency" => {
                 let v: AcceptanceMsg = json(topic, h.sequence, data)?;
                 epoch(cfg, topic, v.step, None, h)?;
-                f.consistency.push(AcceptanceRecord {
-                    test: v.test,
-                    state: v.state,
-                    step: v.step,
-                    statistic: v.statistic,
-                    dof: v.dof,
-                    p_value: v.p_value,
-                    p_adjusted: v.p_adjusted,
-                    passed: v.passed,
-                });
+                f.consistency.push(v.into());
             }
             // The error stack, the error sample and the kept runs' errors: listed, not read.
             _ => {}
@@ -446,16 +452,7 @@ impl Collected {
                         v.test, v.state
                     )));
                 }
-                self.acceptance.push(AcceptanceRecord {
-                    test: v.test,
-                    state: v.state,
-                    step: v.step,
-                    statistic: v.statistic,
-                    dof: v.dof,
-                    p_value: v.p_value,
-                    p_adjusted: v.p_adjusted,
-                    passed: v.passed,
-                });
+                self.acceptance.push(v.into());
             }
             _ if schema::parse_filter_topic(topic).is_some() => {
                 self.add_filter(cfg, topic, h, data)?;

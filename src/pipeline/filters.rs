@@ -61,6 +61,21 @@ pub fn analyze_filters(
         .collect()
 }
 
+/// The σ ratios of [`FilterVerdicts::max_sigma_ratio`] as JSON values: JSON cannot hold ∞, so
+/// an infinite ratio (P̂_ii = 0 < P_e,ii) is the string `"inf"`.
+pub fn sigma_ratios_json(ratios: &[f64]) -> Vec<serde_json::Value> {
+    ratios
+        .iter()
+        .map(|&r| {
+            if r.is_finite() {
+                serde_json::json!(r)
+            } else {
+                serde_json::json!("inf")
+            }
+        })
+        .collect()
+}
+
 /// What the acceptance tests and the consistency verdict look at for one filter of a run.
 #[derive(Debug, Clone)]
 pub struct FilterVerdicts {

@@ -266,18 +266,7 @@ pub fn write_filter_verdicts(
             });
             log.write_filter(&topic, t.step as u64, &rec, &[&[t.statistic, t.p_value]])?;
         }
-        // JSON cannot hold ∞: an infinite ratio (P̂_ii = 0 < P_e,ii) is the string "inf".
-        let ratios: Vec<serde_json::Value> = f
-            .max_sigma_ratio
-            .iter()
-            .map(|&r| {
-                if r.is_finite() {
-                    serde_json::json!(r)
-                } else {
-                    serde_json::json!("inf")
-                }
-            })
-            .collect();
+        let ratios = super::sigma_ratios_json(&f.max_sigma_ratio);
         list.push(serde_json::json!({
             "name": d.name,
             "states": d.state_names(),
