@@ -469,3 +469,36 @@ fn a_later_wave_keeps_the_first_waves_analysis() {
         assert_eq!(a.checkpoints.len(), b.checkpoints.len());
     }
 }
+
+#[test]
+fn a_logged_filter_record_of_the_wrong_size_is_an_input_error_naming_its_topic() {
+    let dir = TempDir::new("filter-bad-log");
+    let o = truthsim(
+        &dir.0,
+        &["run", "ex4_18_filters", "--out", "f.mcap", "--quiet"],
+    );
+    assert_eq!(o.code, Some(0), "{}", o.stderr);
+    let s = scenario(builtin_text("ex4_18_filters").expect("built-in"));
+    let design = Design::of(&s);
+    let log = RunLog::open(dir.join("f.mcap")).expect("log");
+    assert!(truthsim::pipeline::filter_runs_from_log(&s, &design, &log).is_ok());
+    for edit in [
+        |l: &mut RunLog| {
+            l.filters.get_mut("reduced").expect("reduced").samples[0]
+                .2
+                .pop();
+        },
+        |l: &mut RunLog| {
+            l.filters.get_mut("matched").expect("matched").checkpoints[1]
+                .mean
+                .push(0.0);
+        },
+    ] {
+        let mut bad = log.clone();
+        edit(&mut bad);
+        let e = truthsim::pipeline::filter_runs_from_log(&s, &design, &bad)
+            .expect_err("a wrong size must be refused")
+            .to_string();
+        assert!(e.contains("/filter/") && e.contains("f.mcap"), "{e}");
+    }
+}

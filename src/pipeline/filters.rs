@@ -11,11 +11,12 @@ use crate::acceptance::{
     split_checkpoint_sample,
 };
 use crate::engine::{CheckpointSample, StackedMoments};
-use crate::error::Error;
+use crate::error::{Error, InputError};
+use crate::filter::FilterDesign;
 use crate::filter::consistency::{ConsistencyReport, ConsistencySet, judge};
 use crate::filter::ride::FilterAnalytic;
 use crate::filter::{AnalysisSummary, FilterMoments, FilterWalk, WalkSink, analyze};
-use crate::log::RunLog;
+use crate::log::{LoggedFilter, RunLog};
 use crate::scenario::Scenario;
 
 /// One filter's analysis.
@@ -264,6 +265,7 @@ pub fn filter_runs_from_log(
             missing.push(d.name.clone());
             continue;
         };
+        check_logged_dims(lf, d).map_err(|e| e.in_file(&log.path))?;
         let mut walk = FilterWalk::new(
             &s.model,
             &s.grid,
@@ -319,6 +321,44 @@ pub fn filter_runs_from_log(
         });
     }
     Ok((runs, missing))
+}
+
+/// A logged filter's records against its design's dimensions: m_d per error, the channels per
+/// innovation, runs × m_d per sample message, (C·m_d)² for the stack — an input error naming the
+/// topic otherwise (a log edited by hand, checked with `--allow-missing-crc`).
+fn check_logged_dims(lf: &LoggedFilter, d: &FilterDesign) -> Result<(), InputError> {
+    let (md, c) = (d.m_d(), d.channels.len());
+    let topic = |what: &str| crate::log::schema::filter_topic(&d.name, what);
+    let bad = |what: &str, step: usize, got: usize, want: usize| {
+        InputError::at(
+            topic(what),
+            format!("at step {step} has {got} values, the filter's design needs {want}"),
+        )
+    };
+    for (what, list, dim) in [
+        ("checkpoints/moments", &lf.checkpoints, md),
+        ("checkpoints/innovations", &lf.innovations, c),
+    ] {
+        for m in list {
+            if m.mean.len() != dim || m.cov.len() != dim * dim {
+                return Err(bad(what, m.step, m.mean.len(), dim));
+            }
+        }
+    }
+    for (step, runs, x) in &lf.samples {
+        let want = (*runs as usize).saturating_mul(md);
+        if x.len() != want {
+            return Err(bad("checkpoints/samples", *step as usize, x.len(), want));
+        }
+    }
+    if let Some(j) = &lf.joint {
+        let dim = j.steps.len() * md;
+        if j.mean.len() != dim || j.cov.len() != dim * dim {
+            let last = j.steps.iter().copied().max().unwrap_or(0);
+            return Err(bad("checkpoints/joint", last, j.mean.len(), dim));
+        }
+    }
+    Ok(())
 }
 
 /// Keeps a walk's moments at the given (sorted) steps.
