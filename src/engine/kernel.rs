@@ -85,7 +85,8 @@ pub(crate) struct SparseRows {
     off: Vec<usize>,
     col: Vec<usize>,
     val: Vec<f64>,
-    /// The same matrix dense, row-major over the (renamed) columns.
+    /// The same matrix dense, row-major over the (renamed) columns, when the dense kernel reads
+    /// it ([`densify`](Self::densify); empty otherwise: a sparse step is not written twice).
     dense: Vec<f64>,
     ncols: usize,
 }
@@ -107,7 +108,6 @@ impl SparseRows {
         let ncols = col_map.map_or(cols, |map| map.iter().flatten().count());
         self.ncols = ncols;
         self.dense.clear();
-        self.dense.resize(rows * ncols, 0.0);
 
         for i in 0..rows {
             for j in 0..cols {
@@ -119,10 +119,36 @@ impl SparseRows {
                     };
                     self.col.push(c);
                     self.val.push(v);
-                    self.dense[i * ncols + c] = v;
                 }
             }
             self.off.push(self.col.len());
+        }
+    }
+
+    /// Fills [`dense`](Self::dense) from the entries.
+    fn densify(&mut self) {
+        let rows = self.off.len() - 1;
+        self.dense.clear();
+        self.dense.resize(rows * self.ncols, 0.0);
+        for i in 0..rows {
+            for e in self.off[i]..self.off[i + 1] {
+                self.dense[i * self.ncols + self.col[e]] = self.val[e];
+            }
+        }
+    }
+
+    /// Whether `rows` rows of `self` with `other` go through the dense kernel (see
+    /// [`affine`]): a choice made from the matrices alone.
+    fn dense_with(&self, other: &SparseRows, rows: usize) -> bool {
+        let terms = self.val.len() + other.val.len();
+        rows >= DENSE_ROWS && 2 * terms >= rows * (self.ncols + other.ncols)
+    }
+
+    /// Densifies `a` and `b` when [`affine`] will read them dense.
+    fn prepare_pair(a: &mut SparseRows, b: &mut SparseRows, rows: usize) {
+        if a.dense_with(b, rows) {
+            a.densify();
+            b.densify();
         }
     }
 
@@ -167,6 +193,7 @@ impl Factor {
     fn of(a: &Mat<f64>) -> Self {
         let mut f = Factor::default();
         f.fill_from(a.nrows(), |i, j| a[(i, j)]);
+        f.rows.densify();
         f
     }
 }
@@ -190,6 +217,7 @@ impl PackedStep {
     fn fill(&mut self, step: StepRef<'_>, n: usize) {
         self.phi.fill_from(n, n, |i, j| step.phi[i * n + j], None);
         self.factor.fill_from(n, |i, j| step.factor[i * n + j]);
+        SparseRows::prepare_pair(&mut self.phi, &mut self.factor.rows, n);
     }
 
     fn bytes(&self) -> usize {
@@ -397,6 +425,7 @@ impl ModelPlan {
             assert_eq!(h.ncols(), n);
             let mut hs = SparseRows::default();
             hs.fill_from(h.nrows(), n, |i, j| h[(i, j)], None);
+            hs.densify();
             MeasPlan {
                 h: hs,
                 r: Factor::of(r),
@@ -1057,8 +1086,8 @@ fn affine(
     offset: Option<&[f64]>,
 ) {
     // Mostly dense matrices go through the register-blocked kernel (same values, see there).
-    let terms = a.val.len() + b.val.len();
-    if rows >= DENSE_ROWS && 2 * terms >= rows * (a.ncols + b.ncols) {
+    if a.dense_with(b, rows) {
+        debug_assert!(a.dense.len() == rows * a.ncols && b.dense.len() == rows * b.ncols);
         affine_dense(out, rows, stride, a, xa, b, xb, offset);
         return;
     }
@@ -1210,6 +1239,7 @@ fn dense_affine_generic(
     a.fill_from(n, n, |i, j| phi[i * n + j], None);
     let mut b = SparseRows::default();
     b.fill_from(n, n, |i, j| l[i * n + j], None);
+    SparseRows::prepare_pair(&mut a, &mut b, n);
     affine(out, n, stride, &a, x, &b, z, None);
 }
 

@@ -11,6 +11,7 @@
 use faer::Mat;
 
 use super::design::{DesignDynamics, FilterDesign};
+use super::rowmap::RowMap;
 use crate::discrete::{Discretizer, QdMethod, Segment};
 use crate::error::{Error, NumericalError};
 use crate::linalg::Dense;
@@ -205,15 +206,6 @@ fn add(a: &mut Dense, b: &Dense) {
     a.axpy(1.0, b);
 }
 
-/// a ← a + bᵀ.
-fn add_t(a: &mut Dense, b: &Dense) {
-    for i in 0..a.rows() {
-        for j in 0..a.cols() {
-            a[(i, j)] += b[(j, i)];
-        }
-    }
-}
-
 /// The inverse of a symmetric positive definite matrix by Cholesky; `None` when it is not
 /// positive definite.
 pub fn spd_inverse(a: &Mat<f64>) -> Option<Mat<f64>> {
@@ -307,8 +299,9 @@ impl WalkSink for VisitMoments<'_, '_> {
 
 /// What a [`FilterWalk`] hands out as it goes; every method defaults to ignoring it.
 pub trait WalkSink {
-    /// The design's step k → k + 1: Φ̂_k and Γ̂_k û_k (None without a known input).
-    fn design_step(&mut self, _k: usize, _phi: &Mat<f64>, _input: Option<&[f64]>) {}
+    /// The design's step k → k + 1: Φ̂_k (m_d × m_d, row-major) and Γ̂_k û_k (None without a
+    /// known input).
+    fn design_step(&mut self, _k: usize, _phi: &[f64], _input: Option<&[f64]>) {}
     /// The gain K_k (m_d × channels) at measurement epoch k.
     fn gain(&mut self, _k: usize, _gain: &Mat<f64>) {}
     /// Whether the moments at epoch k are wanted (an analytic walk only).
@@ -351,8 +344,9 @@ pub struct ErrorCross {
 /// * predict: x' = Φx + Γu + w, e' = D x + Φ̂ e + TΓu − Γ̂û + T w with D = TΦ − Φ̂T:
 ///   C_xx ← ΦC_xxΦᵀ + Qd, C_xe ← ΦC_xxDᵀ + ΦC_xeΦ̂ᵀ + QdTᵀ,
 ///   C_ee ← DC_xxDᵀ + DC_xeΦ̂ᵀ + Φ̂C_exDᵀ + Φ̂C_eeΦ̂ᵀ + TQdTᵀ, P̂ ← Φ̂P̂Φ̂ᵀ + Q̂d.
-/// * cross-epoch: X = Cov(z_k, z_{k_i}) starts at C_{k_i} and is carried by the noise-free
-///   maps, [[Φ, 0], [D, Φ̂]] X at a prediction and [[I, 0], [E, A]] X at an update.
+/// * cross-epoch: X = Cov(z_k, e_{k_i}) starts at the e columns of C_{k_i} and is carried by
+///   the noise-free maps, [[Φ, 0], [D, Φ̂]] X at a prediction and [[I, 0], [E, A]] X at an
+///   update (the matched filter, D = 0 and E = 0, carries only its e rows).
 ///
 /// A matched filter has D = 0 and E = 0 exactly, so its C_ee follows the same operations as P̂.
 /// Every covariance is symmetrized after each step.
@@ -372,23 +366,34 @@ pub struct FilterWalk<'m> {
     r_true: Dense,
     g_meas: Dense,
     h_hat_t: Dense,
-    tt: Dense,
+    /// Whether the error depends on the truth's state (D or E can be nonzero). Not for the
+    /// matched filter (`same_as_truth`): T = I, Φ̂_k = Φ_k and Ĥ = H are the truth's own
+    /// numbers, so D = TΦ − Φ̂T and H − ĤT are exact zeros and e evolves on its own — its
+    /// moments need neither C_xx nor C_xe, and its cross-epoch covariances no truth rows.
+    couples: bool,
     updates: bool,
     measurement_every: usize,
     steps: usize,
-    mx: Vec<f64>,
-    me: Vec<f64>,
-    cxx: Dense,
-    cxe: Dense,
-    cee: Dense,
+    /// Truth states carried in z: n when the error couples to the truth, else 0 (z = e).
+    nx: usize,
+    /// E z, z = [x; e].
+    mean: Vec<f64>,
+    /// Cov z.
+    cov: Dense,
     p: Dense,
     ratio: Vec<f64>,
     /// The next epoch to process.
     next: usize,
     joint: Vec<usize>,
-    /// (k_i, Cov(z_k, z_{k_i})) for the joint steps passed.
+    /// (k_i, Cov(z_k, e_{k_i})) for the joint steps passed: the rows of z, the columns of
+    /// e_{k_i} only (the maps act on the rows, column by column, and only e's are asked for).
     cross: Vec<(usize, Dense)>,
     crossed: Vec<ErrorCross>,
+    /// The step's map of z and of the design's state (buffers reused step after step).
+    map: RowMap,
+    map_hat: RowMap,
+    scratch: Dense,
+    scratch2: Dense,
 }
 
 impl<'m> FilterWalk<'m> {
@@ -420,8 +425,11 @@ impl<'m> FilterWalk<'m> {
             g.axpy(-1.0, &mm(&h_hat, &tm));
             g
         };
-        let mx = truth.x0_mean().to_vec();
-        let me: Vec<f64> = mv(&tm, &mx)
+        let couples = !design.same_as_truth;
+        let (n, md) = (truth.n(), design.m_d());
+        let nx = if couples { n } else { 0 };
+        let mx = truth.x0_mean();
+        let me: Vec<f64> = mv(&tm, mx)
             .iter()
             .zip(design.x0_mean())
             .map(|(a, b)| a - b)
@@ -429,6 +437,19 @@ impl<'m> FilterWalk<'m> {
         let cxx = dense(truth.p0());
         let cxe = mm_t(&cxx, &tm);
         let cee = congruence(&tm, &cxx);
+        // z = [x; e]: μ = [μ0; Tμ0 − x̂0], C = [[P0, P0Tᵀ], [TP0, TP0Tᵀ]] (z = e alone: the
+        // last blocks).
+        let mean = if couples {
+            mx.iter().chain(&me).copied().collect()
+        } else {
+            me
+        };
+        let cov = Dense::from_fn(nx + md, nx + md, |i, j| match (i < nx, j < nx) {
+            (true, true) => cxx[(i, j)],
+            (true, false) => cxe[(i, j - nx)],
+            (false, true) => cxe[(j, i - nx)],
+            (false, false) => cee[(i - nx, j - nx)],
+        });
         let mut joint = joint.to_vec();
         joint.sort_unstable();
         joint.dedup();
@@ -448,7 +469,7 @@ impl<'m> FilterWalk<'m> {
             truth_side: None,
             design_side,
             h_hat_t: t(&h_hat),
-            tt: t(&tm),
+            couples,
             tm,
             h_hat,
             r_hat: dense(&design.r),
@@ -457,17 +478,19 @@ impl<'m> FilterWalk<'m> {
             updates: !design.channels.is_empty() && measurement_every > 0,
             measurement_every,
             steps: grid.steps(),
-            mx,
-            me,
-            cxx,
-            cxe,
-            cee,
+            nx,
+            mean,
+            cov,
             p: dense(design.p0()),
-            ratio: vec![0.0; design.m_d()],
+            ratio: vec![0.0; md],
             next: 0,
             joint,
             cross: Vec::new(),
             crossed: Vec::new(),
+            map: RowMap::default(),
+            map_hat: RowMap::default(),
+            scratch: Dense::zeros(0, 0),
+            scratch2: Dense::zeros(0, 0),
         })
     }
 
@@ -529,8 +552,13 @@ impl<'m> FilterWalk<'m> {
         sink: &mut dyn WalkSink,
     ) -> Result<(), Error> {
         let md = self.design.m_d();
+        let e0 = self.nx;
         for (i, r) in self.ratio.iter_mut().enumerate() {
-            let pe = if self.analytic { self.cee[(i, i)] } else { 0.0 };
+            let pe = if self.analytic {
+                self.cov[(e0 + i, e0 + i)]
+            } else {
+                0.0
+            };
             if !(pe.is_finite() && self.p[(i, i)].is_finite()) {
                 return Err(NumericalError::new(
                     format!("filter {:?} at step {k}", self.design.name),
@@ -552,27 +580,21 @@ impl<'m> FilterWalk<'m> {
             return Ok(());
         }
         if self.joint.binary_search(&k).is_ok() {
-            let n = self.cxx.rows();
             for (from, x) in &self.cross {
                 self.crossed.push(ErrorCross {
                     from: *from,
                     to: k,
-                    cov: Mat::from_fn(md, md, |i, j| x[(n + i, n + j)]),
+                    cov: Mat::from_fn(md, md, |i, j| x[(e0 + i, j)]),
                 });
             }
-            let c = Dense::from_fn(n + md, n + md, |i, j| match (i < n, j < n) {
-                (true, true) => self.cxx[(i, j)],
-                (true, false) => self.cxe[(i, j - n)],
-                (false, true) => self.cxe[(j, i - n)],
-                (false, false) => self.cee[(i - n, j - n)],
-            });
+            let c = Dense::from_fn(e0 + md, md, |i, j| self.cov[(i, e0 + j)]);
             self.cross.push((k, c));
         }
         if sink.wants_moments(k) {
             sink.moments(FilterMoments {
                 step: k,
-                error_mean: self.me.clone(),
-                error_cov: self.cee.to_mat(),
+                error_mean: self.mean[e0..].to_vec(),
+                error_cov: Mat::from_fn(md, md, |i, j| self.cov[(e0 + i, e0 + j)]),
                 reported: self.p.to_mat(),
                 innovation,
             });
@@ -609,52 +631,39 @@ impl<'m> FilterWalk<'m> {
         if !self.analytic {
             return Ok(None);
         }
-        // E = K(ĤT − H) = −K G.
-        let mut e_map = mm(&gain, &self.g_meas);
-        e_map.scale(-1.0);
-        // The innovation's actual moments, from the prior.
-        let nu_mean: Vec<f64> = mv(&self.g_meas, &self.mx)
-            .iter()
-            .zip(mv(h_hat, &self.me))
-            .map(|(a, b)| a + b)
-            .collect();
-        let cross = mm(&mm(&self.g_meas, &self.cxe), &self.h_hat_t);
-        let mut nu_cov = congruence(&self.g_meas, &self.cxx);
-        add(&mut nu_cov, &cross);
-        add_t(&mut nu_cov, &cross);
-        add(&mut nu_cov, &congruence(h_hat, &self.cee));
+        let (nx, nz) = (self.nx, self.nx + md);
+        // ν = G x + Ĥ e + v with G = H − ĤT (its moments from the prior): [G, Ĥ] over z; a
+        // z without x has G = 0 exactly.
+        let nu_map = Dense::from_fn(h_hat.rows(), nz, |i, j| {
+            if j < nx {
+                self.g_meas[(i, j)]
+            } else {
+                h_hat[(i, j - nx)]
+            }
+        });
+        let nu_mean = mv(&nu_map, &self.mean);
+        let mut nu_cov = congruence(&nu_map, &self.cov);
         add(&mut nu_cov, &self.r_true);
         nu_cov.symmetrize();
-        // The error.
-        self.me = mv(&e_map, &self.mx)
-            .iter()
-            .zip(mv(&a, &self.me))
-            .map(|(x, y)| x + y)
-            .collect();
-        let e_cxe_at = mm_t(&mm(&e_map, &self.cxe), &a);
-        let mut cee_new = congruence(&e_map, &self.cxx);
-        add(&mut cee_new, &e_cxe_at);
-        add_t(&mut cee_new, &e_cxe_at);
-        add(&mut cee_new, &congruence(&a, &self.cee));
-        add(&mut cee_new, &congruence(&gain, &self.r_true));
-        cee_new.symmetrize();
-        let mut cxe_new = mm_t(&self.cxx, &e_map);
-        add(&mut cxe_new, &mm_t(&self.cxe, &a));
-        self.cxe = cxe_new;
-        self.cee = cee_new;
-        let n = self.cxx.rows();
-        for (_, x) in &mut self.cross {
-            // Rows e of [[I, 0], [E, A]] X.
-            let w = x.cols();
-            let xs = Dense::from_fn(n, w, |i, j| x[(i, j)]);
-            let xe = Dense::from_fn(md, w, |i, j| x[(n + i, j)]);
-            let mut ye = mm(&e_map, &xs);
-            add(&mut ye, &mm(&a, &xe));
-            for i in 0..md {
-                for j in 0..w {
-                    x[(n + i, j)] = ye[(i, j)];
-                }
+        // e⁺ = E x + A e − K v, E = K(ĤT − H) = −K G: z ← [[I, 0], [E, A]] z.
+        let e_map = mm(&gain, &self.g_meas);
+        let u = Dense::from_fn(nz, nz, |i, j| match (i < nx, j < nx) {
+            (true, _) => f64::from(u8::from(i == j)),
+            (false, true) => -e_map[(i - nx, j)],
+            (false, false) => a[(i - nx, j - nx)],
+        });
+        self.mean = mv(&u, &self.mean);
+        let mut cov = congruence(&u, &self.cov);
+        let krk = congruence(&gain, &self.r_true);
+        for i in 0..md {
+            for j in 0..md {
+                cov[(nx + i, nx + j)] += krk[(i, j)];
             }
+        }
+        cov.symmetrize();
+        self.cov = cov;
+        for (_, x) in &mut self.cross {
+            *x = mm(&u, x);
         }
         Ok(Some(Innovation {
             reported: s.to_mat(),
@@ -689,24 +698,47 @@ impl<'m> FilterWalk<'m> {
             DesignSide::Truth => self.truth_step(k, truth)?,
             _ => self.design_side.step(k)?,
         };
-        sink.design_step(k, &phi_h.to_mat(), gu_h.as_deref());
-        let mut p_new = congruence(&phi_h, &self.p);
+        sink.design_step(k, phi_h.data(), gu_h.as_deref());
+        self.map_hat.fill(&phi_h);
+        let mut p_new = Dense::zeros(0, 0);
+        self.map_hat
+            .congruence(&self.p, &mut self.scratch, &mut p_new);
         add(&mut p_new, &qd_h);
         p_new.symmetrize();
         self.p = p_new;
         if !self.analytic {
             return Ok(());
         }
+        if !self.couples {
+            // z = e, the matched filter: Φ̂, Q̂d and Γ̂û are the truth's step, T = I, D = 0.
+            let mut mean = self.map_hat.apply(&self.mean);
+            if let Some(g) = &gu_h {
+                mean.iter_mut().zip(g).for_each(|(x, g)| *x += g);
+                mean.iter_mut().zip(g).for_each(|(x, g)| *x -= g);
+            }
+            self.mean = mean;
+            self.map_hat
+                .congruence(&self.cov, &mut self.scratch, &mut self.scratch2);
+            std::mem::swap(&mut self.cov, &mut self.scratch2);
+            add(&mut self.cov, &qd_h);
+            self.cov.symmetrize();
+            for (_, x) in &mut self.cross {
+                self.map_hat.left(x, &mut self.scratch);
+                std::mem::swap(x, &mut self.scratch);
+            }
+            return Ok(());
+        }
         let StepMats { phi, qd, input: gu } = self.truth_step(k, truth)?;
         let tm = &self.tm;
         let n = phi.rows();
         let md = self.design.m_d();
-        // T·A, A·Tᵀ, T·A·Tᵀ: copies of rows, columns, entries when T selects.
+        // T·A: copies of rows when T selects.
         let sel = self.select.as_deref();
         let t_rows = |a: &Dense| match sel {
             Some(sel) => Dense::from_fn(md, a.cols(), |i, j| a[(sel[i], j)]),
             None => mm(tm, a),
         };
+        // D = TΦ − Φ̂T.
         let d = {
             let mut d = t_rows(&phi);
             let pt = match sel {
@@ -724,79 +756,63 @@ impl<'m> FilterWalk<'m> {
             d.axpy(-1.0, &pt);
             d
         };
-        // D = 0 exactly (a matched filter): its terms are exact zeros, not computed.
-        let d_zero = d.data().iter().all(|&v| v == 0.0);
-        let mut me_new: Vec<f64> = if d_zero {
-            mv(&phi_h, &self.me)
-        } else {
-            mv(&d, &self.mx)
-                .iter()
-                .zip(mv(&phi_h, &self.me))
-                .map(|(a, b)| a + b)
-                .collect()
-        };
+        // z ← [[Φ, 0], [D, Φ̂]] z + [Γu; TΓu − Γ̂û] + [w; Tw].
+        let map = &mut self.map;
+        map.start(n + md);
+        for i in 0..n {
+            map.put(0, &phi.data()[i * n..(i + 1) * n]);
+            map.end_row();
+        }
+        for a in 0..md {
+            map.put(0, &d.data()[a * n..(a + 1) * n]);
+            map.put(n, &phi_h.data()[a * md..(a + 1) * md]);
+            map.end_row();
+        }
+        let mut mean = map.apply(&self.mean);
         if let Some(g) = &gu {
             let tg: Vec<f64> = match sel {
                 Some(sel) => sel.iter().map(|&j| g[j]).collect(),
                 None => mv(tm, g),
             };
-            me_new.iter_mut().zip(tg).for_each(|(x, g)| *x += g);
+            mean[..n].iter_mut().zip(g).for_each(|(x, g)| *x += g);
+            mean[n..].iter_mut().zip(tg).for_each(|(x, g)| *x += g);
         }
         if let Some(g) = &gu_h {
-            me_new.iter_mut().zip(g).for_each(|(x, g)| *x -= g);
+            mean[n..].iter_mut().zip(g).for_each(|(x, g)| *x -= g);
         }
-        self.me = me_new;
-        self.mx = mv(&phi, &self.mx);
-        if let Some(g) = &gu {
-            self.mx.iter_mut().zip(g).for_each(|(x, g)| *x += g);
+        self.mean = mean;
+        map.congruence(&self.cov, &mut self.scratch, &mut self.scratch2);
+        std::mem::swap(&mut self.cov, &mut self.scratch2);
+        // + Cov [w; Tw] = [[Qd, QdTᵀ], [TQd, TQdTᵀ]].
+        let cov = &mut self.cov;
+        match sel {
+            Some(sel) => {
+                let src = |i: usize| if i < n { i } else { sel[i - n] };
+                for i in 0..n + md {
+                    for j in 0..n + md {
+                        cov[(i, j)] += qd[(src(i), src(j))];
+                    }
+                }
+            }
+            None => {
+                let tq = mm(tm, &qd);
+                let tqt = mm_t(&tq, tm);
+                for i in 0..n + md {
+                    for j in 0..n + md {
+                        cov[(i, j)] += match (i < n, j < n) {
+                            (true, true) => qd[(i, j)],
+                            (true, false) => tq[(j - n, i)],
+                            (false, true) => tq[(i - n, j)],
+                            (false, false) => tqt[(i - n, j - n)],
+                        };
+                    }
+                }
+            }
         }
-        let (cxx, cxe, cee) = (&self.cxx, &self.cxe, &self.cee);
-        let tqt = match sel {
-            Some(sel) => Dense::from_fn(md, md, |a, b| qd[(sel[a], sel[b])]),
-            None => congruence(tm, &qd),
-        };
-        let qtt = match sel {
-            Some(sel) => Dense::from_fn(n, md, |i, b| qd[(i, sel[b])]),
-            None => mm(&qd, &self.tt),
-        };
-        let mut cee_new = Dense::zeros(md, md);
-        let mut cxe_new = Dense::zeros(n, md);
-        if !d_zero {
-            let d_cxe_pht = mm_t(&mm(&d, cxe), &phi_h);
-            cee_new = congruence(&d, cxx);
-            add(&mut cee_new, &d_cxe_pht);
-            add_t(&mut cee_new, &d_cxe_pht);
-            cxe_new = mm_t(&mm(&phi, cxx), &d);
-        }
-        add(&mut cee_new, &congruence(&phi_h, cee));
-        add(&mut cee_new, &tqt);
-        cee_new.symmetrize();
-        add(&mut cxe_new, &mm_t(&mm(&phi, cxe), &phi_h));
-        add(&mut cxe_new, &qtt);
-        let mut cxx_new = congruence(&phi, cxx);
-        add(&mut cxx_new, &qd);
-        cxx_new.symmetrize();
-        self.cxx = cxx_new;
-        self.cxe = cxe_new;
-        self.cee = cee_new;
+        cov.symmetrize();
         for (_, x) in &mut self.cross {
-            // [[Φ, 0], [D, Φ̂]] X.
-            let w = x.cols();
-            let xs = Dense::from_fn(n, w, |i, j| x[(i, j)]);
-            let xe = Dense::from_fn(md, w, |i, j| x[(n + i, j)]);
-            let ys = mm(&phi, &xs);
-            let mut ye = mm(&phi_h, &xe);
-            if !d_zero {
-                add(&mut ye, &mm(&d, &xs));
-            }
-            for j in 0..w {
-                for i in 0..n {
-                    x[(i, j)] = ys[(i, j)];
-                }
-                for i in 0..md {
-                    x[(n + i, j)] = ye[(i, j)];
-                }
-            }
+            map.left(x, &mut self.scratch);
+            std::mem::swap(x, &mut self.scratch);
         }
         Ok(())
     }

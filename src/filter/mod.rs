@@ -17,6 +17,7 @@ pub mod augment;
 pub mod consistency;
 pub mod design;
 pub mod ride;
+mod rowmap;
 
 pub use analysis::{
     AnalysisSummary, ErrorCross, FilterMoments, FilterWalk, Innovation, WalkSink, analyze,

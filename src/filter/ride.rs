@@ -75,12 +75,9 @@ struct Collector<'a> {
 }
 
 impl WalkSink for Collector<'_> {
-    fn design_step(&mut self, _k: usize, phi: &Mat<f64>, input: Option<&[f64]>) {
-        for i in 0..self.md {
-            for j in 0..self.md {
-                self.phi.push(phi[(i, j)]);
-            }
-        }
+    fn design_step(&mut self, _k: usize, phi: &[f64], input: Option<&[f64]>) {
+        debug_assert_eq!(phi.len(), self.md * self.md);
+        self.phi.extend_from_slice(phi);
         if let Some(g) = input {
             self.input.get_or_insert_with(Vec::new).extend_from_slice(g);
         }
