@@ -452,7 +452,8 @@ fn a_later_wave_keeps_the_first_waves_analysis() {
         for wave in 0..waves {
             for k0 in (0..steps).step_by(64) {
                 let seg = disc.segment(k0, (k0 + 64).min(steps)).expect("segment").0;
-                side.segment(&seg, &seg, wave, &records).expect("walk");
+                side.segment(&seg, &seg, wave, &records, None)
+                    .expect("walk");
             }
         }
         side.finish()

@@ -110,31 +110,6 @@ impl Segment {
         }
     }
 
-    /// A segment whose steps carry Φ and L but no Qd (what the simulator reads: the augmented
-    /// steps of design filters, `crate::filter`): `step(k).qd` is empty.
-    pub(crate) fn without_qd(
-        k0: usize,
-        len: usize,
-        n: usize,
-        lti: Option<Arc<StepData>>,
-        steps: (Vec<f64>, Vec<f64>),
-        input: Option<Vec<f64>>,
-    ) -> Segment {
-        let (phi, factor) = steps;
-        assert!(lti.is_some() || (phi.len() == len * n * n && factor.len() == phi.len()));
-        assert!(input.as_ref().is_none_or(|g| g.len() == len * n));
-        Segment {
-            k0,
-            len,
-            n,
-            lti,
-            phi,
-            qd: Vec::new(),
-            factor,
-            input,
-        }
-    }
-
     /// The first step k0.
     pub fn k0(&self) -> usize {
         self.k0

@@ -125,6 +125,30 @@ impl SparseRows {
         }
     }
 
+    /// Starts an empty matrix of `ncols` columns, reusing the buffers; rows are added by
+    /// [`put`](Self::put) and [`end_row`](Self::end_row).
+    fn start(&mut self, ncols: usize) {
+        self.off.clear();
+        self.off.push(0);
+        self.col.clear();
+        self.val.clear();
+        self.dense.clear();
+        self.ncols = ncols;
+    }
+
+    /// Adds entry (row being built, `col`) when it is nonzero.
+    #[inline]
+    fn put(&mut self, col: usize, v: f64) {
+        if v != 0.0 {
+            self.col.push(col);
+            self.val.push(v);
+        }
+    }
+
+    fn end_row(&mut self) {
+        self.off.push(self.col.len());
+    }
+
     /// Fills [`dense`](Self::dense) from the entries.
     fn densify(&mut self) {
         let rows = self.off.len() - 1;
@@ -218,6 +242,63 @@ impl PackedStep {
         self.phi.fill_from(n, n, |i, j| step.phi[i * n + j], None);
         self.factor.fill_from(n, |i, j| step.factor[i * n + j]);
         SparseRows::prepare_pair(&mut self.phi, &mut self.factor.rows, n);
+    }
+
+    /// Packs the block-diagonal step diag(`step`, B_1, …): `step` over the first n states
+    /// with its noise factor, then each block's Φ (`dim` × `dim`, row-major) over the next
+    /// states, noise-free; `total` states in all.
+    fn fill_blocks(
+        &mut self,
+        step: StepRef<'_>,
+        n: usize,
+        blocks: &[(&[f64], usize)],
+        total: usize,
+    ) {
+        let phi = &mut self.phi;
+        phi.start(total);
+        for i in 0..n {
+            for j in 0..n {
+                phi.put(j, step.phi[i * n + j]);
+            }
+            phi.end_row();
+        }
+        let mut at = n;
+        for &(b, dim) in blocks {
+            debug_assert_eq!(b.len(), dim * dim);
+            for i in 0..dim {
+                for j in 0..dim {
+                    phi.put(at + j, b[i * dim + j]);
+                }
+                phi.end_row();
+            }
+            at += dim;
+        }
+        debug_assert_eq!(at, total);
+        // The factor: the step's nonzero columns, no entries in the blocks' rows.
+        let f = &mut self.factor;
+        f.map.clear();
+        let mut dim = 0;
+        for j in 0..total {
+            if j < n && (0..n).any(|i| step.factor[i * n + j] != 0.0) {
+                f.map.push(Some(dim));
+                dim += 1;
+            } else {
+                f.map.push(None);
+            }
+        }
+        f.dim = dim;
+        f.rows.start(dim);
+        for i in 0..total {
+            if i < n {
+                for j in 0..n {
+                    if let Some(c) = f.map[j] {
+                        f.rows.put(c, step.factor[i * n + j]);
+                    }
+                }
+            }
+            f.rows.end_row();
+        }
+        SparseRows::prepare_pair(&mut self.phi, &mut self.factor.rows, total);
     }
 
     fn bytes(&self) -> usize {
@@ -342,6 +423,10 @@ pub struct EngineModel {
     pub measurement: Option<(Mat<f64>, Mat<f64>)>,
     /// Corrections at every measurement epoch, in order.
     pub corrections: Vec<Correction>,
+    /// What is recorded at an epoch (moments, checkpoints, kept runs): r = M s of the state
+    /// s (n × n), or s itself (None). The design filters' augmented state is [x; x̂] and its
+    /// recorded form [x; e], e = T x − x̂.
+    pub recorded: Option<Mat<f64>>,
 }
 
 impl EngineModel {
@@ -356,6 +441,7 @@ impl EngineModel {
                 _ => None,
             },
             corrections: Vec::new(),
+            recorded: None,
         }
     }
 
@@ -398,6 +484,8 @@ pub(crate) struct ModelPlan {
     pub meas: Option<MeasPlan>,
     /// Applied at every measurement epoch, in order, after y (see [`Correction`]).
     corrections: Vec<Correction>,
+    /// M of [`EngineModel::recorded`], and rows without terms (the noise side of the map).
+    recorded: Option<(SparseRows, SparseRows)>,
     pub seed: u64,
     /// Process-noise draws turned uniform (a must-fail mutant), see [`NoiseDistribution`].
     uniform_process: bool,
@@ -438,6 +526,13 @@ impl ModelPlan {
             p0: Factor::of(&model.p0_factor),
             meas,
             corrections: model.corrections.clone(),
+            recorded: model.recorded.as_ref().map(|m| {
+                assert_eq!((m.nrows(), m.ncols()), (n, n));
+                let mut rows = SparseRows::default();
+                rows.fill_from(n, n, |i, j| m[(i, j)], None);
+                rows.densify();
+                (rows, SparseRows::empty(n))
+            }),
             seed,
             uniform_process: distribution == NoiseDistribution::Uniform,
             meas_every,
@@ -450,6 +545,21 @@ impl ModelPlan {
     pub(crate) fn m(&self) -> usize {
         self.meas.as_ref().map_or(0, |p| p.m)
     }
+}
+
+/// A noise-free block on the diagonal of a segment's steps
+/// ([`PackedSegment::refill_with_blocks`]).
+#[derive(Debug, Clone, Copy)]
+pub struct DiagonalBlock<'a> {
+    /// Its states.
+    pub dim: usize,
+    /// Its Φ of each step of the segment (dim² each, row-major), or of every step when
+    /// `constant`.
+    pub phi: &'a [f64],
+    /// Whether `phi` holds one step for all.
+    pub constant: bool,
+    /// Its known input of each step (dim each), if any.
+    pub input: Option<&'a [f64]>,
 }
 
 /// The steps k0 … k1 − 1 in kernel form: Φ_k and L_k packed, Γ_k u_k as it is.
@@ -553,6 +663,85 @@ impl PackedSegment {
                 input.extend_from_slice(g);
                 input
             }),
+            gain_epochs: Vec::new(),
+            gains,
+        }
+    }
+
+    /// `seg` in kernel form with noise-free blocks appended on the diagonal of every step:
+    /// states 0 … n − 1 are `seg`'s, then each block's (`docs/filters.md` §4: the design
+    /// filters' estimates x̂ ride along this way, coupled to the truth only through the
+    /// measurement rows and the corrections). Reuses the buffers of `old`.
+    pub fn refill_with_blocks(
+        old: Option<PackedSegment>,
+        seg: &Segment,
+        blocks: &[DiagonalBlock<'_>],
+    ) -> PackedSegment {
+        let n = seg.n();
+        let total = n + blocks.iter().map(|b| b.dim).sum::<usize>();
+        let (mut spare, mut input, mut gains) = match old {
+            Some(o) => (o.steps, o.input.unwrap_or_default(), o.gains),
+            None => (Vec::new(), Vec::new(), Vec::new()),
+        };
+        gains.clear();
+        fn block_step<'a>(b: &DiagonalBlock<'a>, i: usize) -> (&'a [f64], usize) {
+            let d2 = b.dim * b.dim;
+            let at = if b.constant { 0 } else { i * d2 };
+            (&b.phi[at..at + d2], b.dim)
+        }
+        let mut parts: Vec<(&[f64], usize)> = Vec::with_capacity(blocks.len());
+        let constant = seg.is_constant() && blocks.iter().all(|b| b.constant);
+        let count = if constant { 1 } else { seg.len() };
+        spare.truncate(count);
+        for i in 0..count {
+            parts.clear();
+            parts.extend(blocks.iter().map(|b| block_step(b, i)));
+            let step = if constant {
+                seg.lti_step().expect("an LTI segment has its step")
+            } else {
+                seg.step(seg.k0() + i)
+            };
+            match spare.get_mut(i) {
+                Some(p) => p.fill_blocks(step, n, &parts, total),
+                None => {
+                    let mut p = PackedStep::default();
+                    p.fill_blocks(step, n, &parts, total);
+                    spare.push(p);
+                }
+            }
+        }
+        let has_input = seg.inputs().is_some() || blocks.iter().any(|b| b.input.is_some());
+        let input = has_input.then(|| {
+            input.clear();
+            for (i, k) in (seg.k0()..seg.k1()).enumerate() {
+                match seg.step(k).input {
+                    Some(g) => input.extend_from_slice(g),
+                    None => input.extend(std::iter::repeat_n(0.0, n)),
+                }
+                for b in blocks {
+                    match b.input {
+                        Some(g) => input.extend_from_slice(&g[i * b.dim..(i + 1) * b.dim]),
+                        None => input.extend(std::iter::repeat_n(0.0, b.dim)),
+                    }
+                }
+            }
+            input
+        });
+        let (lti, steps) = if constant {
+            (
+                Some(std::sync::Arc::new(spare.pop().expect("the one step"))),
+                Vec::new(),
+            )
+        } else {
+            (None, spare)
+        };
+        PackedSegment {
+            k0: seg.k0(),
+            k1: seg.k1(),
+            n: total,
+            lti,
+            steps,
+            input,
             gain_epochs: Vec::new(),
             gains,
         }
@@ -694,6 +883,8 @@ impl BlockState {
 #[derive(Debug, Clone, Default)]
 pub(crate) struct Scratch {
     xn: Vec<f64>,
+    /// The recorded form of the state (when the model has one).
+    rec: Vec<f64>,
     dev: Vec<f64>,
     y: Vec<f64>,
     v: Vec<f64>,
@@ -834,12 +1025,23 @@ fn observe(
             off += c.len();
         }
     }
+    let kept_epoch = k.is_multiple_of(plan.keep_every) || k == plan.steps || meas_epoch;
+    let stats_epoch =
+        st.req.stats && (rec.epoch_slot[i] != NO_SLOT || rec.checkpoint_slot[i] != NO_SLOT);
+    let x: &[f64] = match &plan.recorded {
+        Some((m, none)) if stats_epoch || (keep > 0 && kept_epoch) => {
+            sc.rec.resize(n * stride, 0.0);
+            affine(&mut sc.rec, n, stride, m, &st.x, none, &[], None);
+            &sc.rec
+        }
+        _ => &st.x,
+    };
     if st.req.stats {
         let s = rec.epoch_slot[i];
         if s != NO_SLOT {
             let s = s as usize;
             block_moments(
-                &st.x,
+                x,
                 n,
                 stride,
                 &st.mask,
@@ -853,16 +1055,16 @@ fn observe(
         let c = rec.checkpoint_slot[i];
         if c != NO_SLOT {
             let c = c as usize;
-            st.ck[c * n * stride..(c + 1) * n * stride].copy_from_slice(&st.x);
+            st.ck[c * n * stride..(c + 1) * n * stride].copy_from_slice(x);
         }
     }
     let first_kept = out.kept.len();
-    if k.is_multiple_of(plan.keep_every) || k == plan.steps || meas_epoch {
+    if kept_epoch {
         for l in 0..keep {
             out.kept.push(KeptState {
                 lane: l,
                 step: k,
-                x: (0..n).map(|r| st.x[r * stride + l]).collect(),
+                x: (0..n).map(|r| x[r * stride + l]).collect(),
                 y: None,
             });
         }

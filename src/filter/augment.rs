@@ -1,29 +1,33 @@
-//! The design filters inside the simulator: the truth and every filter's estimation error
-//! simulated together as one augmented state [x; e_1; …; e_F] (`docs/filters.md` §4).
+//! The design filters inside the simulator: the truth and every filter's estimate simulated
+//! together as one augmented state [x; x̂_1; …; x̂_F], recorded as [x; e_1; …; e_F]
+//! (`docs/filters.md` §4).
 //!
 //! Owns the [`Layout`] of the augmented state and measurement vectors, the kernel form of the
 //! augmented model ([`engine_model`]: its initial state, its measurement rows — y, then each
-//! filter's innovation ν_f — and the corrections e_f ← e_f − K_f ν_f) and the augmented steps
-//! ([`augment_segment`]). It draws nothing: the augmented model consumes exactly the normals of
-//! the truth (one per nonzero column of L0, L_k and L_R), so the truth's runs are the runs
-//! without filters, and a filter's error is that of a Kalman filter run on each run's own y.
+//! filter's innovation ν_f —, the corrections x̂_f ← x̂_f + K_f ν_f and the recorded map
+//! e_f = T_f x − x̂_f) and the augmented steps ([`augment_segment`]). It draws nothing: the
+//! augmented model consumes exactly the normals of the truth (one per nonzero column of L0,
+//! L_k and L_R), so the truth's runs are the runs without filters, and a filter's estimate is
+//! that of a Kalman filter run on each run's own y.
 //!
 //! # Algorithm
-//! With e = T x − x̂ (SPEC §1.6, `analysis` for the moments):
-//! * start: x_0 = μ0 + L0 z, e_0 = T x_0 − x̂_0, so the factor is [L0; T L0], the mean
-//!   [μ0; T μ0 − x̂_0];
-//! * predict: e_{k+1} = D_k x_k + Φ̂_k e_k + T L_k z_k + T Γ_k u_k − Γ̂_k û_k, D_k = TΦ_k − Φ̂_k T;
+//! Per run, with the gains K_k shared by every run (`analysis`):
+//! * start: x_0 = μ0 + L0 z, x̂_0 = x̂0 (the filter's initial estimate: no draw);
+//! * predict: x_{k+1} = Φ_k x_k + L_k z_k + Γ_k u_k, x̂_{k+1} = Φ̂_k x̂_k + Γ̂_k û_k — the steps
+//!   are block-diagonal and the estimate's block is noise-free;
 //! * at a measurement epoch, on the same measurement normals v as y:
-//!   ν = y_c − Ĥ x̂⁻ = (H_c − Ĥ T) x + Ĥ e⁻ + (L_R v)_c, then e = e⁻ − K ν (the Joseph form is
-//!   the covariance's; the state update is the same for any form).
+//!   ν = y_c − Ĥ x̂⁻ = H_c x + (L_R v)_c − Ĥ x̂⁻, then x̂ = x̂⁻ + K ν (the Joseph form is the
+//!   covariance's; the state update is the same for any form);
+//! * recorded: e = T x − x̂ (moments, checkpoints, kept runs).
 
 use std::ops::Range;
 
 use faer::Mat;
 
 use super::design::FilterDesign;
-use crate::discrete::{Segment, StepData};
-use crate::engine::{Correction, EngineModel};
+use crate::discrete::Segment;
+use crate::engine::kernel::PackedSegment;
+use crate::engine::{Correction, DiagonalBlock, EngineModel};
 use crate::linalg::cholesky_semidefinite;
 use crate::model::LinearModel;
 
@@ -93,21 +97,25 @@ pub fn engine_model(truth: &LinearModel, designs: &[FilterDesign]) -> (EngineMod
     let layout = Layout::of(n, m, designs);
     let (na, ma) = (layout.n_aug(), layout.m_aug());
     let l0 = cholesky_semidefinite(truth.p0());
-    let mu0 = truth.x0_mean();
-    let mut x0 = mu0.to_vec();
+    let mut x0 = truth.x0_mean().to_vec();
     let mut p0 = Mat::<f64>::zeros(na, na);
     for i in 0..n {
         for j in 0..n {
             p0[(i, j)] = l0[(i, j)];
         }
     }
+    // Recorded: x itself, then e_f = T_f x − x̂_f.
+    let mut recorded = Mat::<f64>::zeros(na, na);
+    for i in 0..n {
+        recorded[(i, i)] = 1.0;
+    }
     for (d, s) in designs.iter().zip(&layout.filters) {
-        let t = &d.t;
+        x0.extend_from_slice(d.x0_mean());
         for (a, r) in s.state.clone().enumerate() {
-            x0.push(dot_row(t, a, mu0) - d.x0_mean()[a]);
             for j in 0..n {
-                p0[(r, j)] = (0..n).map(|l| t[(a, l)] * l0[(l, j)]).sum();
+                recorded[(r, j)] = d.t[(a, j)];
             }
+            recorded[(r, r)] = -1.0;
         }
     }
     let measurement = match (truth.h(), truth.r()) {
@@ -126,13 +134,12 @@ pub fn engine_model(truth: &LinearModel, designs: &[FilterDesign]) -> (EngineMod
             for (d, s) in designs.iter().zip(&layout.filters) {
                 for (c, row) in s.innovation.clone().enumerate() {
                     let ch = d.channels[c];
-                    // (H_c − Ĥ T) over the truth, Ĥ over e_f.
+                    // ν = H_c x + (L_R v)_c − Ĥ x̂.
                     for j in 0..n {
-                        let ht: f64 = (0..d.m_d()).map(|a| d.h[(c, a)] * d.t[(a, j)]).sum();
-                        ha[(row, j)] = h[(ch, j)] - ht;
+                        ha[(row, j)] = h[(ch, j)];
                     }
                     for (a, col) in s.state.clone().enumerate() {
-                        ha[(row, col)] = d.h[(c, a)];
+                        ha[(row, col)] = -d.h[(c, a)];
                     }
                     for j in 0..m {
                         la[(row, j)] = lr[(ch, j)];
@@ -159,13 +166,10 @@ pub fn engine_model(truth: &LinearModel, designs: &[FilterDesign]) -> (EngineMod
             p0_factor: p0,
             measurement,
             corrections,
+            recorded: Some(recorded),
         },
         layout,
     )
-}
-
-fn dot_row(a: &Mat<f64>, i: usize, v: &[f64]) -> f64 {
-    (0..a.ncols()).map(|j| a[(i, j)] * v[j]).sum()
 }
 
 /// One design's steps over a segment: Φ̂_k (m_d × m_d, row-major) and Γ̂_k û_k per step, or
@@ -181,86 +185,24 @@ pub struct DesignSteps {
 }
 
 /// The augmented steps of the truth segment `truth` (the simulated side's) with each design's
-/// steps (`designs[f]`, the same k0 … k1).
+/// steps (`designs[f]`, the same k0 … k1) in kernel form: diag(Φ_k, Φ̂_1k, …), the truth's
+/// noise factor, the inputs [Γu; Γ̂_1û_1; …]. `old`: a packed segment whose buffers to reuse.
 pub fn augment_segment(
+    old: Option<PackedSegment>,
     truth: &Segment,
     layout: &Layout,
-    t: &[&Mat<f64>],
     designs: &[DesignSteps],
-) -> Segment {
-    let (n, na) = (layout.n, layout.n_aug());
-    let constant = truth.is_constant() && designs.iter().all(|d| d.constant);
-    let step_of = |st: crate::discrete::StepRef<'_>, i: usize| -> StepData {
-        let mut phi = vec![0.0; na * na];
-        let mut factor = vec![0.0; na * na];
-        for r in 0..n {
-            phi[r * na..r * na + n].copy_from_slice(&st.phi[r * n..(r + 1) * n]);
-            factor[r * na..r * na + n].copy_from_slice(&st.factor[r * n..(r + 1) * n]);
-        }
-        for ((s, d), tm) in layout.filters.iter().zip(designs).zip(t) {
-            let md = s.m_d();
-            let ph = if d.constant {
-                &d.phi[..md * md]
-            } else {
-                &d.phi[i * md * md..(i + 1) * md * md]
-            };
-            for (a, r) in s.state.clone().enumerate() {
-                let row = &mut phi[r * na..(r + 1) * na];
-                // D = TΦ − Φ̂T.
-                for j in 0..n {
-                    let tp: f64 = (0..n).map(|l| tm[(a, l)] * st.phi[l * n + j]).sum();
-                    let pt: f64 = (0..md).map(|b| ph[a * md + b] * tm[(b, j)]).sum();
-                    row[j] = tp - pt;
-                }
-                row[s.state.start..s.state.end].copy_from_slice(&ph[a * md..(a + 1) * md]);
-                let frow = &mut factor[r * na..(r + 1) * na];
-                for (j, v) in frow[..n].iter_mut().enumerate() {
-                    *v = (0..n).map(|l| tm[(a, l)] * st.factor[l * n + j]).sum();
-                }
-            }
-        }
-        StepData {
-            phi,
-            qd: Vec::new(),
-            factor,
-        }
-    };
-    let has_input = truth.inputs().is_some() || designs.iter().any(|d| d.input.is_some());
-    let input = has_input.then(|| {
-        let mut g = Vec::with_capacity(truth.len() * na);
-        for (i, k) in (truth.k0()..truth.k1()).enumerate() {
-            let gu = truth.step(k).input;
-            for r in 0..n {
-                g.push(gu.map_or(0.0, |v| v[r]));
-            }
-            for ((s, d), tm) in layout.filters.iter().zip(designs).zip(t) {
-                let md = s.m_d();
-                for a in 0..md {
-                    let tg: f64 = gu.map_or(0.0, |v| (0..n).map(|l| tm[(a, l)] * v[l]).sum());
-                    let gh = d.input.as_ref().map_or(0.0, |v| v[i * md + a]);
-                    g.push(tg - gh);
-                }
-            }
-        }
-        g
-    });
-    if constant {
-        let lti = step_of(truth.lti_step().expect("an LTI segment"), 0);
-        return Segment::without_qd(
-            truth.k0(),
-            truth.len(),
-            na,
-            Some(std::sync::Arc::new(lti)),
-            (Vec::new(), Vec::new()),
-            input,
-        );
-    }
-    let mut phi = Vec::with_capacity(truth.len() * na * na);
-    let mut factor = Vec::with_capacity(truth.len() * na * na);
-    for (i, k) in (truth.k0()..truth.k1()).enumerate() {
-        let s = step_of(truth.step(k), i);
-        phi.extend(s.phi);
-        factor.extend(s.factor);
-    }
-    Segment::without_qd(truth.k0(), truth.len(), na, None, (phi, factor), input)
+) -> PackedSegment {
+    let blocks: Vec<DiagonalBlock<'_>> = layout
+        .filters
+        .iter()
+        .zip(designs)
+        .map(|(s, d)| DiagonalBlock {
+            dim: s.m_d(),
+            phi: &d.phi,
+            constant: d.constant,
+            input: d.input.as_deref(),
+        })
+        .collect();
+    PackedSegment::refill_with_blocks(old, truth, &blocks)
 }

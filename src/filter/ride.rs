@@ -23,6 +23,7 @@ use super::analysis::{ErrorCross, FilterMoments, FilterWalk, WalkSink};
 use super::augment::{DesignSteps, Layout, augment_segment};
 use super::design::{DesignDynamics, FilterDesign};
 use crate::discrete::Segment;
+use crate::engine::kernel::PackedSegment;
 use crate::engine::{
     BlockSegment, BlockTotals, CheckpointSample, EnsembleResult, EnsembleSink, Moments,
     StackedMoments,
@@ -165,9 +166,10 @@ impl<'m> FilterSide<'m> {
     }
 
     /// The augmented steps of the simulated truth segment `seg` (steps k0 … k1 − 1; `exact`:
-    /// the same steps of the exact truth, for the analysis) for wave `wave`, with the gains at the measurement epochs the segment observes (epochs, and every
-    /// correction's K_k in order, row-major); in wave 0 the analytic moments of the recorded
-    /// epochs go to `records`.
+    /// the same steps of the exact truth, for the analysis) for wave `wave`, packed for the
+    /// kernel (into the buffers of `spare`) with the gains at the measurement epochs the
+    /// segment observes; in wave 0 the analytic moments of the recorded epochs go to
+    /// `records`.
     ///
     /// # Errors
     /// As [`FilterWalk::advance`].
@@ -177,7 +179,8 @@ impl<'m> FilterSide<'m> {
         exact: &Segment,
         wave: usize,
         records: &FilterRecords,
-    ) -> Result<(Segment, Vec<usize>, Vec<f64>), Error> {
+        spare: Option<PackedSegment>,
+    ) -> Result<PackedSegment, Error> {
         let (k0, k1) = (seg.k0(), seg.k1());
         let first = if k0 == 0 { 0 } else { k0 + 1 };
         if self.walks.first().is_some_and(|w| w.next_epoch() != first) {
@@ -236,9 +239,9 @@ impl<'m> FilterSide<'m> {
                 .unwrap_or_else(std::sync::PoisonError::into_inner);
             q.make_contiguous().sort_by_key(|(f, m)| (m.step, *f));
         }
-        let t: Vec<&Mat<f64>> = self.designs.iter().map(|d| &d.t).collect();
-        let aug = augment_segment(seg, &self.layout, &t, &designs);
-        // Per epoch, every filter with channels in order.
+        let mut aug = augment_segment(spare, seg, &self.layout, &designs);
+        // Per epoch, every filter with channels in order; the kernel's correction is
+        // x̂ ← x̂ − G ν, so G = −K.
         let mut epochs: Vec<usize> = Vec::new();
         let mut flat = Vec::new();
         let with: Vec<&Vec<(usize, Vec<f64>)>> = gains.iter().filter(|g| !g.is_empty()).collect();
@@ -247,11 +250,12 @@ impl<'m> FilterSide<'m> {
                 epochs.push(*k);
                 for g in &with {
                     assert_eq!(g[e].0, *k, "the filters update at the same epochs");
-                    flat.extend_from_slice(&g[e].1);
+                    flat.extend(g[e].1.iter().map(|v| -v));
                 }
             }
         }
-        Ok((aug, epochs, flat))
+        aug.set_gains(&epochs, flat);
+        Ok(aug)
     }
 
     /// What the analytic walks kept, per filter.

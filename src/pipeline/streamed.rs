@@ -155,26 +155,21 @@ impl SegmentSource for RunSource<'_> {
             }
             None => (exact, None),
         };
-        let (aug, gains) = match &mut self.filters {
+        let packed = Arc::new(match &mut self.filters {
             Some((side, records)) => {
                 let truth = exact.as_ref().unwrap_or(&seg);
-                let (aug, epochs, gains) = side.segment(&seg, truth, wave, records)?;
-                (Some(aug), Some((epochs, gains)))
+                side.segment(&seg, truth, wave, records, self.spare.take())?
             }
-            None => (None, None),
-        };
-        let packing = aug.as_ref().unwrap_or(&seg);
-        let mut packed = PackedSegment::refill(self.spare.take(), packing, self.lti.as_ref());
-        if let Some((epochs, gains)) = gains {
-            packed.set_gains(&epochs, gains);
-        }
-        let packed = Arc::new(packed);
-        if packing.is_constant() && self.lti.is_none() {
-            self.lti = Some(Arc::new(PackedStep::of(
-                packing.lti_step().expect("an LTI segment has its step"),
-                packing.n(),
-            )));
-        }
+            None => {
+                if seg.is_constant() && self.lti.is_none() {
+                    self.lti = Some(Arc::new(PackedStep::of(
+                        seg.lti_step().expect("an LTI segment has its step"),
+                        seg.n(),
+                    )));
+                }
+                PackedSegment::refill(self.spare.take(), &seg, self.lti.as_ref())
+            }
+        });
         if let Some(cache) = &mut self.cache {
             cache.push(packed.clone());
         }
