@@ -423,6 +423,10 @@ pub struct EngineModel {
     pub measurement: Option<(Mat<f64>, Mat<f64>)>,
     /// Corrections at every measurement epoch, in order.
     pub corrections: Vec<Correction>,
+    /// Diagonal blocks of the recorded vector whose moments are all that is asked for at the
+    /// recorded epochs (the first row of each row's block; the epoch moments' entries across
+    /// blocks are then 0), or None: every entry. The design filters': the truth, each e_f.
+    pub moment_blocks: Option<Vec<usize>>,
     /// What is recorded at an epoch (moments, checkpoints, kept runs): r = M s of the state
     /// s (n × n), or s itself (None). The design filters' augmented state is [x; x̂] and its
     /// recorded form [x; e], e = T x − x̂.
@@ -441,6 +445,7 @@ impl EngineModel {
                 _ => None,
             },
             corrections: Vec::new(),
+            moment_blocks: None,
             recorded: None,
         }
     }
@@ -484,6 +489,8 @@ pub(crate) struct ModelPlan {
     pub meas: Option<MeasPlan>,
     /// Applied at every measurement epoch, in order, after y (see [`Correction`]).
     corrections: Vec<Correction>,
+    /// [`EngineModel::moment_blocks`].
+    moment_blocks: Option<Vec<usize>>,
     /// M of [`EngineModel::recorded`], and rows without terms (the noise side of the map).
     recorded: Option<(SparseRows, SparseRows)>,
     pub seed: u64,
@@ -526,6 +533,7 @@ impl ModelPlan {
             p0: Factor::of(&model.p0_factor),
             meas,
             corrections: model.corrections.clone(),
+            moment_blocks: model.moment_blocks.clone(),
             recorded: model.recorded.as_ref().map(|m| {
                 assert_eq!((m.nrows(), m.ncols()), (n, n));
                 let mut rows = SparseRows::default();
@@ -1050,6 +1058,7 @@ fn observe(
                 &mut out.epoch_m2[s * np..(s + 1) * np],
                 &mut sc.dev,
                 path,
+                plan.moment_blocks.as_deref(),
             );
         }
         let c = rec.checkpoint_slot[i];
@@ -1081,6 +1090,7 @@ fn observe(
                 &mut out.meas_m2[s * mp..(s + 1) * mp],
                 &mut sc.dev,
                 path,
+                None,
             );
         }
         for (l, ks) in out.kept[first_kept..].iter_mut().enumerate() {
@@ -1215,6 +1225,7 @@ fn finish_block_generic(
         &mut out.joint_m2,
         &mut dev,
         path,
+        None,
     );
     out.sample.reserve(st.req.sample * cn);
     for l in 0..st.req.sample {

@@ -206,7 +206,9 @@ pub(crate) fn dot_lanes(path: SimdPath, a: &[f64], b: &[f64]) -> f64 {
 
 /// Two-pass block moments of `rows` vectors laid out row-major over `stride` lanes
 /// (`x[i·stride + l]` = component i of lane l), counting lanes where `mask` is 1.
-/// Writes the mean (rows) and packed scatter; `dev` is scratch of rows·stride.
+/// Writes the mean (rows) and packed scatter; `dev` is scratch of rows·stride. With `first`,
+/// row i's scatter is computed against rows `first[i]..=i` only (its diagonal block: the
+/// entries across blocks are written 0, nothing asks for them).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn block_moments(
@@ -219,6 +221,7 @@ pub(crate) fn block_moments(
     m2: &mut [f64],
     dev: &mut [f64],
     path: SimdPath,
+    first: Option<&[usize]>,
 ) {
     debug_assert!(stride.is_multiple_of(SUM_LANES));
     let inv = 1.0 / active as f64;
@@ -233,7 +236,11 @@ pub(crate) fn block_moments(
     }
     for i in 0..rows {
         let di = &dev[i * stride..(i + 1) * stride];
-        for j in 0..=i {
+        let j0 = first.map_or(0, |f| f[i]);
+        for j in 0..j0 {
+            m2[tri(i, j)] = 0.0;
+        }
+        for j in j0..=i {
             let dj = &dev[j * stride..(j + 1) * stride];
             m2[tri(i, j)] = dot_lanes(path, di, dj);
         }
@@ -350,11 +357,56 @@ mod tests {
             &mut m2,
             &mut dev,
             SimdPath::detect(),
+            None,
         );
         let (nm, nc) = naive(&xs[..active]);
         close(&mean, &nm, 1e-13);
         let m = MomentAccumulator::from_parts(active as u64, mean, m2);
         close(&m.covariance(), &nc, 1e-12);
+    }
+
+    #[test]
+    fn block_limited_moments_are_the_full_ones_within_blocks_and_zero_across() {
+        let (dim, stride, active) = (5, 2 * SUM_LANES, 2 * SUM_LANES - 3);
+        let xs = data(stride, dim);
+        let mut x = vec![0.0; dim * stride];
+        for (l, v) in xs.iter().enumerate() {
+            for i in 0..dim {
+                x[i * stride + l] = v[i];
+            }
+        }
+        let mask: Vec<f64> = (0..stride)
+            .map(|l| if l < active { 1.0 } else { 0.0 })
+            .collect();
+        let run = |first: Option<&[usize]>| {
+            let mut mean = vec![0.0; dim];
+            let mut m2 = vec![7.0; dim * (dim + 1) / 2];
+            let mut dev = vec![0.0; dim * stride];
+            block_moments(
+                &x,
+                dim,
+                stride,
+                &mask,
+                active,
+                &mut mean,
+                &mut m2,
+                &mut dev,
+                SimdPath::detect(),
+                first,
+            );
+            (mean, m2)
+        };
+        let (mean, full) = run(None);
+        // Blocks {0, 1}, {2, 3, 4}.
+        let first = [0, 0, 2, 2, 2];
+        let (mean_b, part) = run(Some(&first));
+        assert_eq!(mean, mean_b);
+        for i in 0..dim {
+            for j in 0..=i {
+                let want = if j >= first[i] { full[tri(i, j)] } else { 0.0 };
+                assert_eq!(part[tri(i, j)], want, "entry ({i}, {j})");
+            }
+        }
     }
 
     #[test]

@@ -166,6 +166,18 @@ pub fn engine_model(truth: &LinearModel, designs: &[FilterDesign]) -> (EngineMod
             p0_factor: p0,
             measurement,
             corrections,
+            // Only the truth's and each filter's own error moments are asked for.
+            moment_blocks: Some(
+                (0..layout.n_aug())
+                    .map(|i| {
+                        layout
+                            .filters
+                            .iter()
+                            .find(|s| s.state.contains(&i))
+                            .map_or(0, |s| s.state.start)
+                    })
+                    .collect(),
+            ),
             recorded: Some(recorded),
         },
         layout,

@@ -974,9 +974,49 @@ impl LogWriter {
         for xs in numbers {
             finite(xs, "value", || format!("log {topic} at step {step}"))?;
         }
-        to_json(&mut self.json, msg);
+        let mut json = std::mem::take(&mut self.json);
+        to_json(&mut json, msg);
+        let r = self.emit_filter(topic, step, &json);
+        self.json = json;
+        r
+    }
+
+    /// Many [`write_filter`](Self::write_filter) messages, `(topic, step, message, its
+    /// numbers)` in order: the same bytes as writing them one by one, the JSON encoded on the
+    /// ambient rayon pool (the checkpoint samples of the filters are large); a non-finite
+    /// number writes nothing.
+    ///
+    /// # Errors
+    /// As [`write_filter`](Self::write_filter).
+    pub fn write_filter_all<T: Serialize + Sync>(
+        &mut self,
+        msgs: &[(String, u64, T, Vec<&[f64]>)],
+    ) -> Result<()> {
+        use rayon::prelude::*;
+        for (topic, step, _, numbers) in msgs {
+            for xs in numbers {
+                finite(xs, "value", || format!("log {topic} at step {step}"))?;
+            }
+        }
+        let encoded: Vec<Vec<u8>> = msgs
+            .par_iter()
+            .map(|(_, _, m, _)| {
+                let mut json = Vec::new();
+                to_json(&mut json, m);
+                json
+            })
+            .collect();
+        for ((topic, step, _, _), json) in msgs.iter().zip(&encoded) {
+            self.emit_filter(topic, *step, json)?;
+        }
+        Ok(())
+    }
+
+    /// Emits the encoded message `json` on the filter topic `topic` (its channel made on first
+    /// use).
+    fn emit_filter(&mut self, topic: &str, step: u64, json: &[u8]) -> Result<()> {
         if let Some(mut channel) = self.named.get(topic).copied() {
-            let r = self.emit(&mut channel, step);
+            let r = self.emit_bytes(&mut channel, step, json);
             if let Some(c) = self.named.get_mut(topic) {
                 *c = channel;
             }
@@ -987,7 +1027,7 @@ impl LogWriter {
             "{topic} is not a filter topic"
         );
         let mut channel = self.add_channel(topic)?;
-        let r = self.emit(&mut channel, step);
+        let r = self.emit_bytes(&mut channel, step, json);
         self.named.insert(topic.to_string(), channel);
         r
     }

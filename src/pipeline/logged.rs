@@ -454,9 +454,12 @@ impl Prepared {
         let run = run?;
         timing::mark("ensemble records logged");
         write_checkpoints(log, &run.evidence)?;
+        timing::mark("checkpoints logged");
         if let Some(report) = &run.report {
             write_filter_checkpoints(log, &self.scenario, &run.filter_runs)?;
+            timing::mark("filter checkpoints logged");
             write_filter_verdicts(log, &self.scenario, &run.filters)?;
+            timing::mark("filter verdicts logged");
             write_acceptance(log, report)?;
         }
         timing::mark("acceptance logged");

@@ -282,6 +282,27 @@ pub fn write_filter_verdicts(
     log.write_metadata(crate::log::metadata::FILTERS, map)
 }
 
+/// `/filter/<f>/checkpoints/joint` (keys in the order the log has always had them).
+#[derive(serde::Serialize)]
+struct FilterJointMsg<'a> {
+    cov: &'a [f64],
+    mean: &'a [f64],
+    runs: u64,
+    step: u64,
+    steps: &'a [usize],
+    t: f64,
+}
+
+/// `/filter/<f>/checkpoints/samples` at one checkpoint.
+#[derive(serde::Serialize)]
+struct FilterSamplesMsg {
+    first_run: u64,
+    runs: usize,
+    step: usize,
+    t: f64,
+    x: Vec<f64>,
+}
+
 /// What `check` needs to re-run a design filter's two verdicts from the log alone
 /// (`docs/filters.md` §4.3): per filter `/filter/<f>/checkpoints/moments` (its error moments at
 /// every checkpoint), `/filter/<f>/checkpoints/innovations` (its innovation moments at the
@@ -297,6 +318,7 @@ pub fn write_filter_checkpoints(
     runs: &[super::FilterRun],
 ) -> Result<(), Error> {
     use crate::log::schema::filter_topic;
+    let mut samples: Vec<(String, u64, FilterSamplesMsg)> = Vec::new();
     for (d, f) in s.filters.iter().zip(runs) {
         for (what, list) in [
             ("checkpoints/moments", &f.errors),
@@ -310,14 +332,14 @@ pub fn write_filter_checkpoints(
         let j = &f.joint;
         if j.runs >= 2 && !j.steps.is_empty() && !j.mean.is_empty() {
             let last = *j.steps.iter().max().expect("steps") as u64;
-            let msg = serde_json::json!({
-                "t": log.config().time(last),
-                "step": last,
-                "runs": j.runs,
-                "steps": j.steps,
-                "mean": j.mean,
-                "cov": j.cov,
-            });
+            let msg = FilterJointMsg {
+                cov: &j.cov,
+                mean: &j.mean,
+                runs: j.runs,
+                step: last,
+                steps: &j.steps,
+                t: log.config().time(last),
+            };
             let topic = filter_topic(&d.name, "checkpoints/joint");
             log.write_filter(&topic, last, &msg, &[&j.mean, &j.cov])?;
         }
@@ -325,23 +347,29 @@ pub fn write_filter_checkpoints(
         let c = j.steps.len();
         if f.sample.runs > 0 && c > 0 && f.sample.states.len() == f.sample.runs * c * md {
             let topic = filter_topic(&d.name, "checkpoints/samples");
-            for (b, &k) in j.steps.iter().enumerate() {
+            samples.extend(j.steps.iter().enumerate().map(|(b, &k)| {
                 let x: Vec<f64> = (0..f.sample.runs)
                     .flat_map(|r| {
                         let at = (r * c + b) * md;
                         f.sample.states[at..at + md].iter().copied()
                     })
                     .collect();
-                let msg = serde_json::json!({
-                    "t": log.config().time(k as u64),
-                    "step": k,
-                    "first_run": 0,
-                    "runs": f.sample.runs,
-                    "x": x,
-                });
-                log.write_filter(&topic, k as u64, &msg, &[&x])?;
-            }
+                let msg = FilterSamplesMsg {
+                    first_run: 0,
+                    runs: f.sample.runs,
+                    step: k,
+                    t: log.config().time(k as u64),
+                    x,
+                };
+                (topic.clone(), k as u64, msg)
+            }));
         }
     }
+    // The samples are most of the numbers: encoded in parallel, written in order.
+    let msgs: Vec<_> = samples
+        .iter()
+        .map(|(topic, k, msg)| (topic.clone(), *k, msg, vec![msg.x.as_slice()]))
+        .collect();
+    log.write_filter_all(&msgs)?;
     Ok(())
 }
