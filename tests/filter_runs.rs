@@ -364,14 +364,35 @@ fn filter_family_calibration() {
 
 #[test]
 fn a_replayed_run_carries_estimates_an_independent_kalman_filter_reproduces() {
-    // The piecewise filter of double_integrator_tracking, written out here: Φ̂ = [[1, 1], [0, 1]],
-    // Q̂d = [[1/4, 1/2], [1/2, 1]], H = [1, 0], R̂ = 1, P̂0 = I, x̂0 = 0, updated at every step
-    // (step 0 included) on the replayed run's own y.
+    replayed_estimates_match_an_independent_filter(None);
+}
+
+#[test]
+fn replayed_estimates_between_sparse_measurements_match_an_independent_filter() {
+    // Measurements every 7 steps over 20 000 steps: the moments are recorded every 20 steps,
+    // so the estimates are advanced at their anchors (measurements, records, checkpoints) by
+    // composed steps, and the replay (every step) sees them from the last anchor in between.
+    let dir = TempDir::new("filter-replay-sparse");
+    let text = truthsim::scenario::builtin_text("double_integrator_tracking")
+        .expect("built-in")
+        .replace("duration_s = 200.0", "duration_s = 20000.0")
+        .replace("every_steps = 1", "every_steps = 7");
+    let path = dir.0.join("sparse.toml");
+    std::fs::write(&path, text).expect("write");
+    replayed_estimates_match_an_independent_filter(Some((&path, 7)));
+}
+
+/// Replays run 7 of `double_integrator_tracking` (or of `scenario`, measured every `every`
+/// steps) and runs its piecewise filter, written out here: Φ̂ = [[1, 1], [0, 1]],
+/// Q̂d = [[1/4, 1/2], [1/2, 1]], H = [1, 0], R̂ = 1, P̂0 = I, x̂0 = 0, predicted every step and
+/// updated at every measurement epoch (step 0 included) on the replayed run's own y.
+fn replayed_estimates_match_an_independent_filter(scenario: Option<(&std::path::Path, usize)>) {
     let dir = TempDir::new("filter-replay");
-    let o = truthsim(
-        &dir.0,
-        &["run", "double_integrator_tracking", "--replay-run", "7"],
-    );
+    let (arg, every) = match scenario {
+        Some((p, e)) => (p.to_str().expect("utf-8").to_string(), e),
+        None => ("double_integrator_tracking".to_string(), 1),
+    };
+    let o = truthsim(&dir.0, &["run", &arg, "--replay-run", "7"]);
     assert_eq!(o.code, Some(0), "{}", o.stderr);
     let mut lines = o.stdout.lines();
     let header: Vec<&str> = lines.next().expect("header").split(',').collect();
@@ -392,6 +413,13 @@ fn a_replayed_run_carries_estimates_an_independent_kalman_filter_reproduces() {
                 [fp[0][0] + fp[0][1] + 0.25, fp[0][1] + 0.5],
                 [fp[1][0] + fp[1][1] + 0.5, fp[1][1] + 1.0],
             ];
+        }
+        if k % every != 0 {
+            assert!(f[cy].is_nan(), "a measurement at step {k}");
+            let scale = 1.0 + x[0].abs() + x[1].abs();
+            worst = worst.max((f[cp] - x[0]).abs() / scale);
+            worst = worst.max((f[cv] - x[1]).abs() / scale);
+            continue;
         }
         // Update with y (Joseph form; for the state update any form is the same).
         let s = p[0][0] + 1.0;

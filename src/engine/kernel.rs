@@ -244,63 +244,6 @@ impl PackedStep {
         SparseRows::prepare_pair(&mut self.phi, &mut self.factor.rows, n);
     }
 
-    /// Packs the block-diagonal step diag(`step`, B_1, …): `step` over the first n states
-    /// with its noise factor, then each block's Φ (`dim` × `dim`, row-major) over the next
-    /// states, noise-free; `total` states in all.
-    fn fill_blocks(
-        &mut self,
-        step: StepRef<'_>,
-        n: usize,
-        blocks: &[(&[f64], usize)],
-        total: usize,
-    ) {
-        let phi = &mut self.phi;
-        phi.start(total);
-        for i in 0..n {
-            for j in 0..n {
-                phi.put(j, step.phi[i * n + j]);
-            }
-            phi.end_row();
-        }
-        let mut at = n;
-        for &(b, dim) in blocks {
-            debug_assert_eq!(b.len(), dim * dim);
-            for i in 0..dim {
-                for j in 0..dim {
-                    phi.put(at + j, b[i * dim + j]);
-                }
-                phi.end_row();
-            }
-            at += dim;
-        }
-        debug_assert_eq!(at, total);
-        // The factor: the step's nonzero columns, no entries in the blocks' rows.
-        let f = &mut self.factor;
-        f.map.clear();
-        let mut dim = 0;
-        for j in 0..total {
-            if j < n && (0..n).any(|i| step.factor[i * n + j] != 0.0) {
-                f.map.push(Some(dim));
-                dim += 1;
-            } else {
-                f.map.push(None);
-            }
-        }
-        f.dim = dim;
-        f.rows.start(dim);
-        for i in 0..total {
-            if i < n {
-                for j in 0..n {
-                    if let Some(c) = f.map[j] {
-                        f.rows.put(c, step.factor[i * n + j]);
-                    }
-                }
-            }
-            f.rows.end_row();
-        }
-        SparseRows::prepare_pair(&mut self.phi, &mut self.factor.rows, total);
-    }
-
     fn bytes(&self) -> usize {
         let rows = |r: &SparseRows| 8 * (r.off.len() + r.col.len() + r.val.len() + r.dense.len());
         rows(&self.phi) + rows(&self.factor.rows) + 8 * self.factor.map.len()
@@ -555,19 +498,36 @@ impl ModelPlan {
     }
 }
 
-/// A noise-free block on the diagonal of a segment's steps
-/// ([`PackedSegment::refill_with_blocks`]).
+/// Noise-free states riding along a segment's simulated ones, advanced only at their anchor
+/// epochs ([`PackedSegment::refill_riding`]; `docs/filters.md` §4: the design filters'
+/// estimates). Between two anchors j < k the riding state r moves by the composed map
+/// r_k = Ψ_k r_j + c_k; it is coupled to the simulated states only through the measurement
+/// rows and the corrections, which act at anchors.
 #[derive(Debug, Clone, Copy)]
-pub struct DiagonalBlock<'a> {
-    /// Its states.
-    pub dim: usize,
-    /// Its Φ of each step of the segment (dim² each, row-major), or of every step when
-    /// `constant`.
-    pub phi: &'a [f64],
-    /// Whether `phi` holds one step for all.
-    pub constant: bool,
-    /// Its known input of each step (dim each), if any.
-    pub input: Option<&'a [f64]>,
+pub struct RidingSteps<'a> {
+    /// The riding states, in independent blocks of these sizes (dim = their sum).
+    pub blocks: &'a [usize],
+    /// Per step i of the segment (epoch k0 + i → k0 + i + 1), each block's Ψ_{k0+i+1}
+    /// (its size squared, row-major) in turn: the map from the last anchor ≤ k0 + i to epoch
+    /// k0 + i + 1.
+    pub jumps: &'a [f64],
+    /// Per step: c_{k0+i+1} (dim), the inputs composed since that anchor; None: all zero.
+    pub offsets: Option<&'a [f64]>,
+    /// Per step: whether epoch k0 + i + 1 is an anchor (the riding state is stored there).
+    /// Every epoch with a measurement must be one.
+    pub anchors: &'a [bool],
+}
+
+/// The riding states of a packed segment (see [`RidingSteps`]).
+#[derive(Debug, Clone, Default)]
+struct Riding {
+    /// Simulated states (the riding ones are n … n + dim − 1).
+    n: usize,
+    dim: usize,
+    jumps: Vec<SparseRows>,
+    offsets: Option<Vec<f64>>,
+    anchors: Vec<bool>,
+    none: SparseRows,
 }
 
 /// The steps k0 … k1 − 1 in kernel form: Φ_k and L_k packed, Γ_k u_k as it is.
@@ -578,7 +538,10 @@ pub struct PackedSegment {
     n: usize,
     lti: Option<std::sync::Arc<PackedStep>>,
     steps: Vec<PackedStep>,
+    /// Γ_k u_k of the simulated states (all n of them, or `riding.n`).
     input: Option<Vec<f64>>,
+    /// States riding along (None: every state is simulated step by step).
+    riding: Option<Riding>,
     /// The corrections' gains at the measurement epochs the segment observes: epoch and offset
     /// into `gains` (every correction's G_k, in order, row-major).
     gain_epochs: Vec<(usize, usize)>,
@@ -651,6 +614,7 @@ impl PackedSegment {
                 }),
                 gain_epochs: Vec::new(),
                 gains,
+                riding: None,
             };
         }
         spare.truncate(seg.len());
@@ -673,86 +637,59 @@ impl PackedSegment {
             }),
             gain_epochs: Vec::new(),
             gains,
+            riding: None,
         }
     }
 
-    /// `seg` in kernel form with noise-free blocks appended on the diagonal of every step:
-    /// states 0 … n − 1 are `seg`'s, then each block's (`docs/filters.md` §4: the design
-    /// filters' estimates x̂ ride along this way, coupled to the truth only through the
-    /// measurement rows and the corrections). Reuses the buffers of `old`.
-    pub fn refill_with_blocks(
+    /// `seg` in kernel form with `riding` states after its own (`docs/filters.md` §4: the
+    /// design filters' estimates x̂, coupled to the truth only through the measurement rows
+    /// and the corrections). Reuses the buffers of `old`.
+    pub fn refill_riding(
         old: Option<PackedSegment>,
         seg: &Segment,
-        blocks: &[DiagonalBlock<'_>],
+        riding: &RidingSteps<'_>,
     ) -> PackedSegment {
         let n = seg.n();
-        let total = n + blocks.iter().map(|b| b.dim).sum::<usize>();
-        let (mut spare, mut input, mut gains) = match old {
-            Some(o) => (o.steps, o.input.unwrap_or_default(), o.gains),
-            None => (Vec::new(), Vec::new(), Vec::new()),
-        };
-        gains.clear();
-        fn block_step<'a>(b: &DiagonalBlock<'a>, i: usize) -> (&'a [f64], usize) {
-            let d2 = b.dim * b.dim;
-            let at = if b.constant { 0 } else { i * d2 };
-            (&b.phi[at..at + d2], b.dim)
-        }
-        let mut parts: Vec<(&[f64], usize)> = Vec::with_capacity(blocks.len());
-        let constant = seg.is_constant() && blocks.iter().all(|b| b.constant);
-        let count = if constant { 1 } else { seg.len() };
-        spare.truncate(count);
-        for i in 0..count {
-            parts.clear();
-            parts.extend(blocks.iter().map(|b| block_step(b, i)));
-            let step = if constant {
-                seg.lti_step().expect("an LTI segment has its step")
-            } else {
-                seg.step(seg.k0() + i)
-            };
-            match spare.get_mut(i) {
-                Some(p) => p.fill_blocks(step, n, &parts, total),
-                None => {
-                    let mut p = PackedStep::default();
-                    p.fill_blocks(step, n, &parts, total);
-                    spare.push(p);
-                }
-            }
-        }
-        let has_input = seg.inputs().is_some() || blocks.iter().any(|b| b.input.is_some());
-        let input = has_input.then(|| {
-            input.clear();
-            for (i, k) in (seg.k0()..seg.k1()).enumerate() {
-                match seg.step(k).input {
-                    Some(g) => input.extend_from_slice(g),
-                    None => input.extend(std::iter::repeat_n(0.0, n)),
-                }
-                for b in blocks {
-                    match b.input {
-                        Some(g) => input.extend_from_slice(&g[i * b.dim..(i + 1) * b.dim]),
-                        None => input.extend(std::iter::repeat_n(0.0, b.dim)),
-                    }
-                }
-            }
-            input
+        let len = seg.len();
+        let d: usize = riding.blocks.iter().sum();
+        let per: usize = riding.blocks.iter().map(|b| b * b).sum();
+        assert_eq!(riding.jumps.len(), len * per, "one jump per step");
+        assert_eq!(riding.anchors.len(), len, "one anchor flag per step");
+        assert!(riding.offsets.is_none_or(|c| c.len() == len * d));
+        let mut reuse = None;
+        let old = old.map(|mut o| {
+            reuse = o.riding.take();
+            o
         });
-        let (lti, steps) = if constant {
-            (
-                Some(std::sync::Arc::new(spare.pop().expect("the one step"))),
-                Vec::new(),
-            )
-        } else {
-            (None, spare)
-        };
-        PackedSegment {
-            k0: seg.k0(),
-            k1: seg.k1(),
-            n: total,
-            lti,
-            steps,
-            input,
-            gain_epochs: Vec::new(),
-            gains,
+        let mut packed = PackedSegment::refill(old, seg, None);
+        let mut r = reuse.unwrap_or_default();
+        r.n = n;
+        r.dim = d;
+        r.none = SparseRows::empty(d);
+        r.jumps.resize_with(len, SparseRows::default);
+        for (i, m) in r.jumps.iter_mut().enumerate() {
+            // Block-diagonal over the riding states.
+            let mut psi = &riding.jumps[i * per..(i + 1) * per];
+            m.start(d);
+            let mut at = 0;
+            for &b in riding.blocks {
+                for a in 0..b {
+                    for c in 0..b {
+                        m.put(at + c, psi[a * b + c]);
+                    }
+                    m.end_row();
+                }
+                psi = &psi[b * b..];
+                at += b;
+            }
+            SparseRows::prepare_pair(m, &mut r.none, d);
         }
+        r.offsets = riding.offsets.map(<[f64]>::to_vec);
+        r.anchors.clear();
+        r.anchors.extend_from_slice(riding.anchors);
+        packed.n = n + d;
+        packed.riding = Some(r);
+        packed
     }
 
     /// The first step.
@@ -780,7 +717,7 @@ impl PackedSegment {
 
     #[inline(always)]
     fn input(&self, k: usize) -> Option<&[f64]> {
-        let n = self.n;
+        let n = self.riding.as_ref().map_or(self.n, |r| r.n);
         self.input
             .as_ref()
             .map(|g| &g[(k - self.k0) * n..(k - self.k0 + 1) * n])
@@ -893,6 +830,10 @@ pub(crate) struct Scratch {
     xn: Vec<f64>,
     /// The recorded form of the state (when the model has one).
     rec: Vec<f64>,
+    /// The riding rows advanced to an epoch, and the whole state seen at a recorded epoch
+    /// between their anchors.
+    jump: Vec<f64>,
+    view: Vec<f64>,
     dev: Vec<f64>,
     y: Vec<f64>,
     v: Vec<f64>,
@@ -980,12 +921,17 @@ fn observe(
     sc: &mut Scratch,
     out: &mut SegmentOut,
     k: usize,
+    view: bool,
 ) {
     let (n, m, stride, runs) = (plan.n, plan.m(), st.stride, st.req.runs);
     let (np, mp) = (n * (n + 1) / 2, m * (m + 1) / 2);
     let i = k - rec.first;
     let keep = st.req.keep;
     let meas_epoch = plan.meas.is_some() && k.is_multiple_of(plan.meas_every);
+    assert!(
+        !(view && meas_epoch),
+        "epoch {k} has a measurement but is not an anchor of the riding states"
+    );
     // y at a measurement epoch, when anything needs it.
     let mut y_slot = None;
     let mut have_y = false;
@@ -1032,17 +978,24 @@ fn observe(
             }
             off += c.len();
         }
+        // The other buffer holds the riding rows too (`advance_block_generic`).
+        if let Some(r) = &seg.riding {
+            let ns = r.n * stride;
+            sc.xn[ns..].copy_from_slice(&st.x[ns..]);
+        }
     }
-    let kept_epoch = k.is_multiple_of(plan.keep_every) || k == plan.steps || meas_epoch;
+    let kept_epoch = kept_epoch(plan, k);
     let stats_epoch =
         st.req.stats && (rec.epoch_slot[i] != NO_SLOT || rec.checkpoint_slot[i] != NO_SLOT);
+    // The state as of epoch k: the riding rows seen from their last anchor (`view`).
+    let state: &[f64] = if view { &sc.view } else { &st.x };
     let x: &[f64] = match &plan.recorded {
         Some((m, none)) if stats_epoch || (keep > 0 && kept_epoch) => {
             sc.rec.resize(n * stride, 0.0);
-            affine(&mut sc.rec, n, stride, m, &st.x, none, &[], None);
+            affine(&mut sc.rec, n, stride, m, state, none, &[], None);
             &sc.rec
         }
-        _ => &st.x,
+        _ => state,
     };
     if st.req.stats {
         let s = rec.epoch_slot[i];
@@ -1099,6 +1052,22 @@ fn observe(
     }
 }
 
+/// Whether the kept runs' states are recorded at epoch k.
+#[inline(always)]
+fn kept_epoch(plan: &ModelPlan, k: usize) -> bool {
+    k.is_multiple_of(plan.keep_every)
+        || k == plan.steps
+        || (plan.meas.is_some() && k.is_multiple_of(plan.meas_every))
+}
+
+/// Whether `observe` records the block's state at epoch k (moments, checkpoints, kept runs).
+#[inline(always)]
+fn records_state(plan: &ModelPlan, rec: &SegmentRecording, st: &BlockState, k: usize) -> bool {
+    let i = k - rec.first;
+    (st.req.stats && (rec.epoch_slot[i] != NO_SLOT || rec.checkpoint_slot[i] != NO_SLOT))
+        || (st.req.keep > 0 && kept_epoch(plan, k))
+}
+
 /// Advances the block through the steps of `seg` (from its epoch to `seg.k1()`), recording into
 /// `out`; false when `stop` was raised first (the state is then unusable).
 #[inline(always)]
@@ -1136,9 +1105,14 @@ fn advance_block_generic(
     fit(&mut sc.z, batch * n.max(1) * stride);
     sc.offsets.resize(batch, 0);
     out.sized(st.req.runs, rec, n, m, st.req.stats);
+    if let Some(r) = &seg.riding {
+        // The riding rows move only at anchors: both buffers hold them.
+        let ns = r.n * stride;
+        sc.xn[ns..].copy_from_slice(&st.x[ns..]);
+    }
     if !st.started {
         debug_assert_eq!((st.k, rec.first), (0, 0));
-        observe(path, plan, seg, rec, st, sc, out, 0);
+        observe(path, plan, seg, rec, st, sc, out, 0, false);
         st.started = true;
     }
     assert_eq!(
@@ -1174,20 +1148,66 @@ fn advance_block_generic(
         for s in 0..count {
             let step = seg.step(k);
             let zs = &sc.z[sc.offsets[s] * stride..];
-            affine(
-                &mut sc.xn,
-                n,
-                stride,
-                &step.phi,
-                &st.x,
-                &step.factor.rows,
-                zs,
-                seg.input(k),
-            );
-            std::mem::swap(&mut st.x, &mut sc.xn);
+            let mut view = false;
+            match &seg.riding {
+                None => {
+                    affine(
+                        &mut sc.xn,
+                        n,
+                        stride,
+                        &step.phi,
+                        &st.x,
+                        &step.factor.rows,
+                        zs,
+                        seg.input(k),
+                    );
+                    std::mem::swap(&mut st.x, &mut sc.xn);
+                }
+                Some(r) => {
+                    // The simulated rows step by step; the riding ones at their anchors, or
+                    // seen from the last anchor where the epoch is recorded in between.
+                    let ns = r.n * stride;
+                    affine(
+                        &mut sc.xn[..ns],
+                        r.n,
+                        stride,
+                        &step.phi,
+                        &st.x[..ns],
+                        &step.factor.rows,
+                        zs,
+                        seg.input(k),
+                    );
+                    // Both buffers hold the riding rows (as of their anchor).
+                    std::mem::swap(&mut st.x, &mut sc.xn);
+                    let i = k - seg.k0;
+                    let anchor = r.anchors[i];
+                    if anchor || records_state(plan, rec, st, k + 1) {
+                        sc.jump.resize(r.dim * stride, 0.0);
+                        affine(
+                            &mut sc.jump,
+                            r.dim,
+                            stride,
+                            &r.jumps[i],
+                            &st.x[ns..],
+                            &r.none,
+                            &[],
+                            r.offsets.as_ref().map(|c| &c[i * r.dim..(i + 1) * r.dim]),
+                        );
+                        if anchor {
+                            st.x[ns..].copy_from_slice(&sc.jump);
+                            sc.xn[ns..].copy_from_slice(&sc.jump);
+                        } else {
+                            sc.view.resize(n * stride, 0.0);
+                            sc.view[..ns].copy_from_slice(&st.x[..ns]);
+                            sc.view[ns..].copy_from_slice(&sc.jump);
+                            view = true;
+                        }
+                    }
+                }
+            }
             k += 1;
             st.k = k;
-            observe(path, plan, seg, rec, st, sc, out, k);
+            observe(path, plan, seg, rec, st, sc, out, k, view);
         }
     }
     true

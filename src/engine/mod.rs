@@ -34,7 +34,7 @@ mod simd;
 pub mod stats;
 
 pub use fold::{BlockSegment, BlockTotals, EpochAccumulators, TotalsFold};
-pub use kernel::{Correction, DiagonalBlock, EngineModel, KeptRun, NoiseDistribution};
+pub use kernel::{Correction, EngineModel, KeptRun, NoiseDistribution, RidingSteps};
 pub use runner::{
     Collect, DEFAULT_SAMPLE_CAP, EnsembleResult, EnsembleSettings, EnsembleSink, EpochVisitor,
     Execution, Flow, Observer, SegmentSource, replay_run, replay_streamed, replay_streamed_on,

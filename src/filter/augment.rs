@@ -13,8 +13,11 @@
 //! # Algorithm
 //! Per run, with the gains K_k shared by every run (`analysis`):
 //! * start: x_0 = μ0 + L0 z, x̂_0 = x̂0 (the filter's initial estimate: no draw);
-//! * predict: x_{k+1} = Φ_k x_k + L_k z_k + Γ_k u_k, x̂_{k+1} = Φ̂_k x̂_k + Γ̂_k û_k — the steps
-//!   are block-diagonal and the estimate's block is noise-free;
+//! * predict: x_{k+1} = Φ_k x_k + L_k z_k + Γ_k u_k, x̂_{k+1} = Φ̂_k x̂_k + Γ̂_k û_k — the
+//!   estimate is noise-free and moves on its own between measurements, so the kernel advances
+//!   it only at anchor epochs (a measurement, recorded moments, a checkpoint) by the steps
+//!   composed since the last one ([`Composed`]), and sees it from there where a kept run is
+//!   recorded in between;
 //! * at a measurement epoch, on the same measurement normals v as y:
 //!   ν = y_c − Ĥ x̂⁻ = H_c x + (L_R v)_c − Ĥ x̂⁻, then x̂ = x̂⁻ + K ν (the Joseph form is the
 //!   covariance's; the state update is the same for any form);
@@ -27,7 +30,7 @@ use faer::Mat;
 use super::design::FilterDesign;
 use crate::discrete::Segment;
 use crate::engine::kernel::PackedSegment;
-use crate::engine::{Correction, DiagonalBlock, EngineModel};
+use crate::engine::{Correction, EngineModel, RidingSteps};
 use crate::linalg::cholesky_semidefinite;
 use crate::model::LinearModel;
 
@@ -196,25 +199,108 @@ pub struct DesignSteps {
     pub constant: bool,
 }
 
-/// The augmented steps of the truth segment `truth` (the simulated side's) with each design's
-/// steps (`designs[f]`, the same k0 … k1) in kernel form: diag(Φ_k, Φ̂_1k, …), the truth's
-/// noise factor, the inputs [Γu; Γ̂_1û_1; …]. `old`: a packed segment whose buffers to reuse.
+/// The estimates' steps composed since their last anchor epoch, carried from one segment to
+/// the next: per filter Ψ = Φ̂_{k−1} ⋯ Φ̂_j and c = Σ_i Φ̂_{k−1} ⋯ Φ̂_{i+1} Γ̂_i û_i, so that
+/// x̂_k = Ψ x̂_j + c between measurements (the kernel advances x̂ only at anchors: the epochs
+/// with a measurement or recorded moments, and sees it from the last one where a kept run is
+/// recorded in between).
+#[derive(Debug, Clone, Default)]
+pub struct Composed {
+    psi: Vec<Vec<f64>>,
+    c: Vec<Vec<f64>>,
+    /// At an anchor: Ψ = I, c = 0 (the next step's map is its own).
+    fresh: bool,
+}
+
+impl Composed {
+    /// At epoch 0 (an anchor).
+    pub fn start() -> Self {
+        Composed {
+            psi: Vec::new(),
+            c: Vec::new(),
+            fresh: true,
+        }
+    }
+}
+
+/// The augmented segment of the truth segment `truth` (the simulated side's) with each
+/// design's steps (`designs[f]`, the same k0 … k1) in kernel form: the truth step by step, the
+/// estimates x̂_f riding along by their composed steps (`composed`, carried in from the
+/// previous segment and out to the next), anchored where `anchor(k)`. `old`: a packed segment
+/// whose buffers to reuse.
 pub fn augment_segment(
     old: Option<PackedSegment>,
     truth: &Segment,
     layout: &Layout,
     designs: &[DesignSteps],
+    composed: &mut Composed,
+    anchor: &dyn Fn(usize) -> bool,
 ) -> PackedSegment {
-    let blocks: Vec<DiagonalBlock<'_>> = layout
-        .filters
-        .iter()
-        .zip(designs)
-        .map(|(s, d)| DiagonalBlock {
-            dim: s.m_d(),
-            phi: &d.phi,
-            constant: d.constant,
-            input: d.input.as_deref(),
-        })
-        .collect();
-    PackedSegment::refill_with_blocks(old, truth, &blocks)
+    let dims: Vec<usize> = layout.filters.iter().map(Slot::m_d).collect();
+    let total: usize = dims.iter().sum();
+    let per: usize = dims.iter().map(|d| d * d).sum();
+    let len = truth.len();
+    let has_input = designs.iter().any(|d| d.input.is_some());
+    if composed.psi.len() != dims.len() {
+        composed.psi = dims.iter().map(|d| vec![0.0; d * d]).collect();
+        composed.c = dims.iter().map(|d| vec![0.0; *d]).collect();
+    }
+    let mut jumps = Vec::with_capacity(len * per);
+    let mut offsets = has_input.then(|| Vec::with_capacity(len * total));
+    let mut anchors = Vec::with_capacity(len);
+    let mut next = Vec::new();
+    for (i, k) in (truth.k0()..truth.k1()).enumerate() {
+        for (f, (d, &md)) in designs.iter().zip(&dims).enumerate() {
+            let at = if d.constant { 0 } else { i * md * md };
+            let phi = &d.phi[at..at + md * md];
+            let g = d.input.as_ref().map(|g| &g[i * md..(i + 1) * md]);
+            let (psi, c) = (&mut composed.psi[f], &mut composed.c[f]);
+            if composed.fresh {
+                psi.copy_from_slice(phi);
+                match g {
+                    Some(g) => c.copy_from_slice(g),
+                    None => c.fill(0.0),
+                }
+            } else {
+                // Ψ ← Φ̂ Ψ, c ← Φ̂ c + Γ̂û.
+                next.clear();
+                next.resize(md * md, 0.0);
+                for a in 0..md {
+                    for b in 0..md {
+                        let p = phi[a * md + b];
+                        if p != 0.0 {
+                            for j in 0..md {
+                                next[a * md + j] += p * psi[b * md + j];
+                            }
+                        }
+                    }
+                }
+                psi.copy_from_slice(&next);
+                let cn: Vec<f64> = (0..md)
+                    .map(|a| {
+                        let s: f64 = (0..md).map(|b| phi[a * md + b] * c[b]).sum();
+                        s + g.map_or(0.0, |g| g[a])
+                    })
+                    .collect();
+                c.copy_from_slice(&cn);
+            }
+            jumps.extend_from_slice(psi);
+            if let Some(o) = offsets.as_mut() {
+                o.extend_from_slice(c);
+            }
+        }
+        let a = anchor(k + 1);
+        anchors.push(a);
+        composed.fresh = a;
+    }
+    PackedSegment::refill_riding(
+        old,
+        truth,
+        &RidingSteps {
+            blocks: &dims,
+            jumps: &jumps,
+            offsets: offsets.as_deref(),
+            anchors: &anchors,
+        },
+    )
 }

@@ -20,7 +20,7 @@ use std::sync::Mutex;
 use faer::Mat;
 
 use super::analysis::{ErrorCross, FilterMoments, FilterWalk, WalkSink};
-use super::augment::{DesignSteps, Layout, augment_segment};
+use super::augment::{Composed, DesignSteps, Layout, augment_segment};
 use super::design::{DesignDynamics, FilterDesign};
 use crate::discrete::Segment;
 use crate::engine::kernel::PackedSegment;
@@ -63,6 +63,8 @@ pub struct FilterSide<'m> {
     /// The analytic walks' cross-epoch covariances and σ ratios, kept when a later wave
     /// replaces them by gains-only walks.
     analytic_done: Option<Vec<(Vec<ErrorCross>, Vec<f64>)>>,
+    /// The estimates' steps composed since their last anchor (carried across segments).
+    composed: Composed,
 }
 
 /// Collects one walk's design steps and gains over a segment, and its moments.
@@ -128,6 +130,7 @@ impl<'m> FilterSide<'m> {
             record_every,
             kept: vec![Vec::new(); designs.len()],
             analytic_done: None,
+            composed: Composed::start(),
         };
         side.restart(true)?;
         Ok(side)
@@ -157,6 +160,7 @@ impl<'m> FilterSide<'m> {
             })
             .collect::<Result<_, _>>()?;
         self.analytic = analytic;
+        self.composed = Composed::start();
         Ok(())
     }
 
@@ -239,7 +243,22 @@ impl<'m> FilterSide<'m> {
                 .unwrap_or_else(std::sync::PoisonError::into_inner);
             q.make_contiguous().sort_by_key(|(f, m)| (m.step, *f));
         }
-        let mut aug = augment_segment(spare, seg, &self.layout, &designs);
+        // The estimates are advanced (anchored) wherever they are measured or recorded.
+        let meas = self.measurement_every;
+        let anchor = |k: usize| {
+            k == steps
+                || (every > 0 && k.is_multiple_of(every))
+                || (meas > 0 && k.is_multiple_of(meas))
+                || checkpoints.binary_search(&k).is_ok()
+        };
+        let mut aug = augment_segment(
+            spare,
+            seg,
+            &self.layout,
+            &designs,
+            &mut self.composed,
+            &anchor,
+        );
         // Per epoch, every filter with channels in order; the kernel's correction is
         // x̂ ← x̂ − G ν, so G = −K.
         let mut epochs: Vec<usize> = Vec::new();
