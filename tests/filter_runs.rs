@@ -531,3 +531,73 @@ fn a_logged_filter_record_of_the_wrong_size_is_an_input_error_naming_its_topic()
         assert!(e.contains("/filter/") && e.contains("f.mcap"), "{e}");
     }
 }
+
+#[test]
+fn a_replayed_runs_estimates_are_its_ensemble_twins_bit_for_bit() {
+    // ex4_18_filters measures every 100 steps and records every 10: the estimates are anchored
+    // on the recorded epochs in the ensemble and in the replay alike, so the replay's x̂ equals
+    // the kept run's logged x̂ exactly (the CSV prints shortest round-trip numbers).
+    let dir = TempDir::new("filter-replay-twin");
+    let out = dir.0.join("f.mcap");
+    let o = truthsim(
+        &dir.0,
+        &[
+            "run",
+            "ex4_18_filters",
+            "--runs",
+            "64",
+            "--quiet",
+            "--out",
+            out.to_str().expect("utf-8"),
+        ],
+    );
+    assert!(o.code == Some(0) || o.code == Some(1), "{}", o.stderr);
+    let r = truthsim(
+        &dir.0,
+        &["run", "ex4_18_filters", "--runs", "64", "--replay-run", "2"],
+    );
+    assert_eq!(r.code, Some(0), "{}", r.stderr);
+    let mut lines = r.stdout.lines();
+    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| {
+            l.split(',')
+                .map(|v| v.parse().unwrap_or(f64::NAN))
+                .collect()
+        })
+        .collect();
+    let bytes = std::fs::read(&out).expect("log");
+    let mut compared = 0;
+    for m in mcap::MessageStream::new(&bytes).expect("mcap") {
+        let m = m.expect("message");
+        let Some(name) = m
+            .channel
+            .topic
+            .strip_prefix("/filter/")
+            .and_then(|t| t.strip_suffix("/runs/2/error"))
+        else {
+            continue;
+        };
+        let v: serde_json::Value = serde_json::from_slice(&m.data).expect("json");
+        let k = v["step"].as_u64().expect("step") as usize;
+        let hats = v["x_hat"].as_array().expect("x_hat");
+        let cols: Vec<usize> = header
+            .iter()
+            .enumerate()
+            .filter(|(_, h)| h.starts_with(&format!("{name}.")) && h.ends_with("_hat"))
+            .map(|(i, _)| i)
+            .collect();
+        assert_eq!(cols.len(), hats.len(), "{name}: columns");
+        for (c, h) in cols.iter().zip(hats) {
+            let logged = h.as_f64().expect("number");
+            assert_eq!(
+                rows[k][*c].to_bits(),
+                logged.to_bits(),
+                "{name} at step {k}: replay {} vs logged {logged}",
+                rows[k][*c]
+            );
+            compared += 1;
+        }
+    }
+    assert!(compared > 1000, "only {compared} estimates compared");
+}

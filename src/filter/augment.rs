@@ -15,8 +15,8 @@
 //! * start: x_0 = μ0 + L0 z, x̂_0 = x̂0 (the filter's initial estimate: no draw);
 //! * predict: x_{k+1} = Φ_k x_k + L_k z_k + Γ_k u_k, x̂_{k+1} = Φ̂_k x̂_k + Γ̂_k û_k — the
 //!   estimate is noise-free and moves on its own between measurements, so the kernel advances
-//!   it only at anchor epochs (a measurement, recorded moments, a checkpoint) by the steps
-//!   composed since the last one ([`Composed`]), and sees it from there where a kept run is
+//!   it only at anchor epochs (a measurement, recorded moments) by the steps composed since
+//!   the last one ([`Composed`]), and sees it from there where a checkpoint or a kept run is
 //!   recorded in between;
 //! * at a measurement epoch, on the same measurement normals v as y:
 //!   ν = y_c − Ĥ x̂⁻ = H_c x + (L_R v)_c − Ĥ x̂⁻, then x̂ = x̂⁻ + K ν (the Joseph form is the

@@ -59,6 +59,9 @@ pub struct FilterSide<'m> {
     checkpoints: Vec<usize>,
     joint: Vec<usize>,
     record_every: usize,
+    /// Whether the analytic moments of the recorded epochs are handed out (`without_records`
+    /// turns it off; the estimates' anchors stay on the recorded epochs either way).
+    records: bool,
     kept: Vec<Vec<FilterMoments>>,
     /// The analytic walks' cross-epoch covariances and σ ratios, kept when a later wave
     /// replaces them by gains-only walks.
@@ -128,6 +131,7 @@ impl<'m> FilterSide<'m> {
             checkpoints: checkpoints.to_vec(),
             joint: joint.to_vec(),
             record_every,
+            records: true,
             kept: vec![Vec::new(); designs.len()],
             analytic_done: None,
             composed: Composed::start(),
@@ -164,6 +168,14 @@ impl<'m> FilterSide<'m> {
         Ok(())
     }
 
+    /// The same filters without the analytic records (a replay): the estimates are still
+    /// anchored on the recorded epochs, so a replayed run's estimates are its ensemble twin's
+    /// bit for bit.
+    pub fn without_records(mut self) -> Self {
+        self.records = false;
+        self
+    }
+
     /// The layout of the augmented vectors.
     pub fn layout(&self) -> &Layout {
         &self.layout
@@ -193,12 +205,13 @@ impl<'m> FilterSide<'m> {
             self.restart(wave == 0)?;
         }
         let analytic = self.analytic && wave == 0;
+        let recording = self.records;
         let every = self.record_every;
         let steps = self.grid.steps();
         let checkpoints = &self.checkpoints;
         let wants_last = |k: usize| {
             analytic
-                && ((every > 0 && (k.is_multiple_of(every) || k == steps))
+                && ((recording && every > 0 && (k.is_multiple_of(every) || k == steps))
                     || checkpoints.binary_search(&k).is_ok())
         };
         let mut designs = Vec::with_capacity(self.walks.len());
@@ -243,13 +256,15 @@ impl<'m> FilterSide<'m> {
                 .unwrap_or_else(std::sync::PoisonError::into_inner);
             q.make_contiguous().sort_by_key(|(f, m)| (m.step, *f));
         }
-        // The estimates are advanced (anchored) wherever they are measured or recorded.
+        // The estimates are advanced (anchored) where they are measured or their moments
+        // recorded — epochs of the scenario alone, not of the run's checkpoints or kept runs,
+        // so that a replay anchors them where the ensemble did. A checkpoint in between sees
+        // them from the last anchor.
         let meas = self.measurement_every;
         let anchor = |k: usize| {
             k == steps
                 || (every > 0 && k.is_multiple_of(every))
                 || (meas > 0 && k.is_multiple_of(meas))
-                || checkpoints.binary_search(&k).is_ok()
         };
         let mut aug = augment_segment(
             spare,

@@ -357,10 +357,11 @@ impl Prepared {
             s.measurement_every,
             &s.filters,
             layout,
-            if record { s.record_every.max(1) } else { 0 },
+            s.record_every.max(1),
             &design.checkpoints,
             &design.joint,
         )?;
+        let side = if record { side } else { side.without_records() };
         Ok((model, Some((side, filter_records))))
     }
 
