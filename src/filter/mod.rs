@@ -5,12 +5,16 @@
 //!
 //! ```text
 //! FilterDesign (T, Φ̂/F̂, Q̂, P̂0, x̂0, channels, Ĥ, R̂)                    (design)
-//!   + truth LinearModel, grid ──analyze──▶ per step: μ_e, P_e, P̂, S     (analysis)
+//!   + truth LinearModel, grid ──FilterWalk──▶ per step: K, P̂, μ_e, P_e, S (analysis, rowmap)
+//!   + the run's truth segments ──FilterSide──▶ augmented [x; x̂] segments  (augment, ride)
+//!        with the shared gains, for the engine; its results split per filter
+//!   + the ensemble's e, ν moments, NEES/NIS ──judge──▶ consistent | …     (consistency)
 //! ```
 //!
 //! `analysis` is the exact answer (covariance analysis of the augmented [x; x̂]); it needs no
-//! Monte Carlo. It does not parse scenarios (`crate::scenario` builds designs from `[[filter]]`
-//! tables) and draws no random number.
+//! Monte Carlo. The module does not parse scenarios (`crate::scenario` builds designs from
+//! `[[filter]]` tables) and draws no random number: the engine simulates the augmented model
+//! on the truth's own normals.
 
 pub mod analysis;
 pub mod augment;

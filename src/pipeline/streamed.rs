@@ -231,7 +231,7 @@ impl Prepared {
     /// segment is done.
     ///
     /// # Errors
-    /// As [`run_streamed`]: invalid settings, a numerical failure of a segment's
+    /// As [`run_streamed`](crate::engine::run_streamed): invalid settings, a numerical failure of a segment's
     /// discretization, the sink's errors.
     pub fn stream(
         &self,
