@@ -972,20 +972,7 @@ pub fn check(args: CheckArgs) -> Outcome {
         // A scenario's design filters, when it has any (the key is absent otherwise, as before).
         let mut v = v;
         if !filters.is_empty() {
-            v["filters"] = json!(
-                filters
-                    .iter()
-                    .zip(&checked.filters)
-                    .map(|(f, d)| json!({
-                        "name": d.name,
-                        "states": d.state_names(),
-                        "verdict": f.consistency.verdict.as_str(),
-                        "nees": f.consistency.nees,
-                        "nis": f.consistency.nis,
-                        "max_sigma_ratio": pipeline::sigma_ratios_json(&f.max_sigma_ratio),
-                    }))
-                    .collect::<Vec<_>>()
-            );
+            v["filters"] = pipeline::filters_json(&checked.filters, &filters);
         }
         emit(&format!("{v}\n"));
     } else {

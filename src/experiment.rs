@@ -19,12 +19,14 @@
 //! # Ok::<(), truthsim::Error>(())
 //! ```
 
-use crate::acceptance::{AcceptanceConfig, AcceptanceReport, try_evaluate_with};
+use crate::acceptance::{
+    AcceptanceConfig, AcceptanceReport, try_evaluate_family, try_evaluate_with,
+};
 use crate::engine::runner::check_runs;
 use crate::engine::{EnsembleResult, Execution, Observer};
 use crate::error::{Error, InputError};
 use crate::model::{LinearModel, TimeGrid};
-use crate::pipeline::{Design, Evidence, Prepared, check_alpha};
+use crate::pipeline::{Design, Evidence, FilterVerdicts, Prepared, check_alpha, filter_verdicts};
 use crate::scenario::Scenario;
 
 /// A prepared experiment: scenario, discretization and analytic side, acceptance design, test
@@ -42,8 +44,11 @@ pub struct Experiment {
 pub struct RunOutcome {
     /// The ensemble's moments, checkpoints, sample and kept runs.
     pub ensemble: EnsembleResult,
-    /// The acceptance report over it.
+    /// The acceptance report over it (with the design filters' error tests in its family,
+    /// as `truthsim run` has them).
     pub report: AcceptanceReport,
+    /// Each design filter's verdicts, in scenario order (empty without `[[filter]]`).
+    pub filters: Vec<FilterVerdicts>,
 }
 
 impl Experiment {
@@ -203,14 +208,27 @@ impl Experiment {
     /// numerical failure of the discretization.
     pub fn run_with(&self, observer: &mut dyn Observer) -> Result<RunOutcome, Error> {
         crate::pipeline::check_kept_memory(&self.prepared.scenario, false)?;
-        let (ensemble, side) = self
-            .prepared
-            .simulate(&self.design, self.execution, observer)?;
+        let (ensemble, side, runs) =
+            self.prepared
+                .simulate_with_filters(&self.design, self.execution, observer)?;
         if ensemble.interrupted {
             return Err(Error::Interrupted);
         }
-        let report = self.check_against(&Evidence::from_result(&ensemble), &side)?;
-        Ok(RunOutcome { ensemble, report })
+        let s = &self.prepared.scenario;
+        let evidence = Evidence::from_result(&ensemble);
+        evidence.validate(s.model.n(), s.model.m(), s.grid.steps())?;
+        let input = self
+            .prepared
+            .acceptance_input_with(&evidence, &self.design, &side);
+        let alpha = s.acceptance.alpha;
+        let filters = filter_verdicts(s, &self.design, evidence.runs, &runs, alpha);
+        let errors: Vec<_> = filters.iter().map(|f| f.errors.clone()).collect();
+        let report = try_evaluate_family(&input, &errors, alpha, &self.tests)?;
+        Ok(RunOutcome {
+            ensemble,
+            report,
+            filters,
+        })
     }
 
     /// Simulates the ensemble at the design's checkpoints (streamed through time; the recorded

@@ -537,21 +537,7 @@ fn a_replayed_runs_estimates_are_its_ensemble_twins_bit_for_bit() {
     // ex4_18_filters measures every 100 steps and records every 10: the estimates are anchored
     // on the recorded epochs in the ensemble and in the replay alike, so the replay's x̂ equals
     // the kept run's logged x̂ exactly (the CSV prints shortest round-trip numbers).
-    let dir = TempDir::new("filter-replay-twin");
-    let out = dir.0.join("f.mcap");
-    let o = truthsim(
-        &dir.0,
-        &[
-            "run",
-            "ex4_18_filters",
-            "--runs",
-            "64",
-            "--quiet",
-            "--out",
-            out.to_str().expect("utf-8"),
-        ],
-    );
-    assert!(o.code == Some(0) || o.code == Some(1), "{}", o.stderr);
+    let (dir, out) = logged_ex4_18_filters("filter-replay-twin", 64);
     let r = truthsim(
         &dir.0,
         &["run", "ex4_18_filters", "--runs", "64", "--replay-run", "2"],
@@ -600,4 +586,59 @@ fn a_replayed_runs_estimates_are_its_ensemble_twins_bit_for_bit() {
         }
     }
     assert!(compared > 1000, "only {compared} estimates compared");
+}
+
+#[test]
+fn the_library_experiment_judges_the_filters_as_truthsim_run_does() {
+    // `Experiment::run` (what Python's in-memory `run()` uses) has the filters' error tests in
+    // its family and their consistency verdicts, as the CLI's logged run.
+    let (_dir, out) = logged_ex4_18_filters("filter-experiment", 200);
+    let mut s = truthsim::scenario::Scenario::load("ex4_18_filters").expect("built-in");
+    s.ensemble.runs = 200;
+    let outcome = truthsim::experiment::Experiment::new(s)
+        .expect("experiment")
+        .run_with(&mut ())
+        .expect("run");
+    let log = RunLog::open(&out).expect("log");
+    let logged = log.acceptance_summary.as_ref().expect("summary");
+    assert_eq!(outcome.report.tests.len() as u64, logged.tests);
+    assert!(
+        outcome
+            .report
+            .tests
+            .iter()
+            .any(|t| t.test.starts_with("e_reduced_")),
+        "the filters' error tests are in the family"
+    );
+    let verdicts: Vec<&str> = outcome
+        .filters
+        .iter()
+        .map(|f| f.consistency.verdict.as_str())
+        .collect();
+    assert_eq!(verdicts, ["consistent", "optimistic"]);
+    assert_eq!(log.filters.len(), 2);
+    let rejected = outcome.report.tests.iter().filter(|t| !t.passed).count() as u64;
+    assert_eq!(rejected, logged.rejected);
+}
+
+/// `truthsim run ex4_18_filters --runs RUNS` logged into a fresh temporary folder: the folder
+/// and the log's path.
+fn logged_ex4_18_filters(name: &str, runs: u64) -> (TempDir, std::path::PathBuf) {
+    let dir = TempDir::new(name);
+    let out = dir.0.join("f.mcap");
+    let runs = runs.to_string();
+    let o = truthsim(
+        &dir.0,
+        &[
+            "run",
+            "ex4_18_filters",
+            "--runs",
+            &runs,
+            "--quiet",
+            "--out",
+            out.to_str().expect("utf-8"),
+        ],
+    );
+    assert!(o.code == Some(0) || o.code == Some(1), "{}", o.stderr);
+    (dir, out)
 }

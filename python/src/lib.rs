@@ -352,6 +352,19 @@ struct PyRunResult {
     log: Option<String>,
     /// The kept runs' states (keep, K + 1, n) of a run without a log, else None.
     kept: Option<Py<PyAny>>,
+    /// The design filters' verdicts, as `check --json`'s `"filters"` (empty without
+    /// `[[filter]]`).
+    filters: Py<PyAny>,
+}
+
+/// The filters' verdicts as Python data (the JSON of `check --json`'s `"filters"`).
+fn filters_object(
+    py: Python<'_>,
+    s: &Scenario,
+    verdicts: &[pipeline::FilterVerdicts],
+) -> PyResult<Py<PyAny>> {
+    let text = pipeline::filters_json(&s.filters, verdicts).to_string();
+    Ok(py.import("json")?.call_method1("loads", (text,))?.unbind())
 }
 
 #[pymethods]
@@ -655,6 +668,7 @@ fn run_in_memory(
         seed: s.ensemble.seed,
         log: None,
         kept,
+        filters: filters_object(py, s, &outcome.filters)?,
     })
 }
 
@@ -718,6 +732,7 @@ fn run_logged(
         seed: s.ensemble.seed,
         log: Some(written.display().to_string()),
         kept: None,
+        filters: filters_object(py, s, &run.filters)?,
     })
 }
 

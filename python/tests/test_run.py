@@ -72,3 +72,17 @@ def test_gil_is_released_while_running():
         stop.set()
         t.join()
     assert during > 10, f"the counting thread ran {during} times during the run"
+
+
+def test_design_filters_are_judged_as_by_the_cli(cli, tmp_path):
+    # In memory and with a log: the filters' error tests are in the report's family and their
+    # verdicts are `check --json`'s "filters", for the same seed.
+    cli_log = tmp_path / "cli.mcap"
+    run_cli(cli, "run", "ex4_18_filters", "--runs", "200", "--quiet", "--out", str(cli_log))
+    doc = cli_json(cli, "check", str(cli_log), "--json")
+    s = truthsim.Scenario.load("ex4_18_filters")
+    for r in (s.run(runs=200), s.run(runs=200, out=tmp_path / "py.mcap")):
+        assert r.report == doc["report"]
+        assert r.filters == doc["filters"]
+        assert [f["verdict"] for f in r.filters] == ["consistent", "optimistic"]
+    assert truthsim.Scenario.load("gauss_markov").run(runs=64).filters == []

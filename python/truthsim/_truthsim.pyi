@@ -1,7 +1,7 @@
 """Type stubs of the extension module truthsim._truthsim (re-exported by truthsim)."""
 
 import os
-from typing import Dict, List, Optional, Sequence, Union
+from typing import Any, Dict, List, Optional, Sequence, Union
 
 import numpy as np
 import numpy.typing as npt
@@ -71,6 +71,10 @@ class RunResult:
     #: The kept runs' states (keep_runs, K + 1, n) of a run without ``out``; None with a log
     #: (the kept runs are in it: ``read_log(r.log)["/runs/0/state"]``).
     kept: Optional[npt.NDArray[np.float64]]
+    #: The design filters' verdicts (empty without ``[[filter]]``), as ``check --json``'s
+    #: ``"filters"``: per filter a dict with ``name``, ``states``, ``verdict`` (consistent,
+    #: optimistic or pessimistic), ``nees``, ``nis`` and ``max_sigma_ratio``.
+    filters: List[Dict[str, Any]]
 
 class Scenario:
     """A validated scenario: the model, its time grid, the ensemble and acceptance settings."""

@@ -88,6 +88,27 @@ pub struct FilterVerdicts {
     pub max_sigma_ratio: Vec<f64>,
 }
 
+/// The filters' verdicts as `check --json` has them (`docs/cli.md`): per filter its name,
+/// design states, consistency verdict, NEES and NIS tests and largest σ ratios.
+pub fn filters_json(designs: &[FilterDesign], verdicts: &[FilterVerdicts]) -> serde_json::Value {
+    serde_json::Value::Array(
+        verdicts
+            .iter()
+            .zip(designs)
+            .map(|(f, d)| {
+                serde_json::json!({
+                    "name": d.name,
+                    "states": d.state_names(),
+                    "verdict": f.consistency.verdict.as_str(),
+                    "nees": f.consistency.nees,
+                    "nis": f.consistency.nis,
+                    "max_sigma_ratio": sigma_ratios_json(&f.max_sigma_ratio),
+                })
+            })
+            .collect(),
+    )
+}
+
 /// The error tests and the consistency verdict of every filter of a run under `design` at
 /// level `alpha` (`docs/filters.md` §5): the ensemble's error moments at the checkpoints, its
 /// error stack over the joint steps and its early samples against the covariance analysis; its

@@ -34,7 +34,7 @@ pub use design::Design;
 pub use evidence::{Evidence, RowSource};
 pub use filters::{
     FilterAnalysis, FilterVerdicts, analyze_filters, filter_runs_from_log, filter_verdicts,
-    sigma_ratios_json,
+    filters_json, sigma_ratios_json,
 };
 pub use inputs::row_major;
 pub use limits::{

@@ -439,10 +439,25 @@ impl Prepared {
         execution: Execution,
         observer: &mut dyn Observer,
     ) -> Result<(EnsembleResult, AnalyticSide), Error> {
+        let (ensemble, analytic, _) = self.simulate_with_filters(design, execution, observer)?;
+        Ok((ensemble, analytic))
+    }
+
+    /// [`simulate`](Self::simulate) with the design filters' part of the run (empty without
+    /// `[[filter]]`), for their verdicts ([`filter_verdicts`](super::filter_verdicts)).
+    ///
+    /// # Errors
+    /// As [`stream`](Self::stream).
+    pub fn simulate_with_filters(
+        &self,
+        design: &Design,
+        execution: Execution,
+        observer: &mut dyn Observer,
+    ) -> Result<(EnsembleResult, AnalyticSide, Vec<FilterRun>), Error> {
         let mut sink = Collect::new(self.n(), self.scenario.grid.steps());
         let records = AnalyticRecords::default();
         let s = self.stream(design, execution, 1, observer, &mut sink, &records)?;
-        Ok((sink.into_result(s.ensemble), s.analytic))
+        Ok((sink.into_result(s.ensemble), s.analytic, s.filters))
     }
 
     /// The analytic side alone (for `check`), one segment at a time, calling
