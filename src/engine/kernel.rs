@@ -984,13 +984,10 @@ fn observe(
             sc.xn[ns..].copy_from_slice(&st.x[ns..]);
         }
     }
-    let kept_epoch = kept_epoch(plan, k);
-    let stats_epoch =
-        st.req.stats && (rec.epoch_slot[i] != NO_SLOT || rec.checkpoint_slot[i] != NO_SLOT);
     // The state as of epoch k: the riding rows seen from their last anchor (`view`).
     let state: &[f64] = if view { &sc.view } else { &st.x };
     let x: &[f64] = match &plan.recorded {
-        Some((m, none)) if stats_epoch || (keep > 0 && kept_epoch) => {
+        Some((m, none)) if records_state(plan, rec, st, k) => {
             sc.rec.resize(n * stride, 0.0);
             affine(&mut sc.rec, n, stride, m, state, none, &[], None);
             &sc.rec
@@ -1021,7 +1018,7 @@ fn observe(
         }
     }
     let first_kept = out.kept.len();
-    if kept_epoch {
+    if kept_epoch(plan, k) {
         for l in 0..keep {
             out.kept.push(KeptState {
                 lane: l,

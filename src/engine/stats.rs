@@ -329,36 +329,54 @@ mod tests {
         }
     }
 
-    #[test]
-    fn block_kernel_matches_naive_with_mask() {
-        let dim = 4;
-        let stride = 64;
-        let active = 37;
-        let xs = data(stride, dim);
+    /// `xs` laid out over `stride` lanes (the kernel's layout) and the mask of its first
+    /// `active` lanes.
+    fn lanes(xs: &[Vec<f64>], dim: usize, stride: usize, active: usize) -> (Vec<f64>, Vec<f64>) {
         let mut x = vec![0.0; dim * stride];
         for (l, v) in xs.iter().enumerate() {
             for i in 0..dim {
                 x[i * stride + l] = v[i];
             }
         }
-        let mask: Vec<f64> = (0..stride)
+        let mask = (0..stride)
             .map(|l| if l < active { 1.0 } else { 0.0 })
             .collect();
+        (x, mask)
+    }
+
+    /// [`block_moments`] of those lanes (`m2` starts as garbage, 7.0: every entry is written).
+    fn moments_of(
+        x: &[f64],
+        mask: &[f64],
+        dim: usize,
+        active: usize,
+        first: Option<&[usize]>,
+    ) -> (Vec<f64>, Vec<f64>) {
+        let stride = mask.len();
         let mut mean = vec![0.0; dim];
-        let mut m2 = vec![0.0; dim * (dim + 1) / 2];
+        let mut m2 = vec![7.0; dim * (dim + 1) / 2];
         let mut dev = vec![0.0; dim * stride];
         block_moments(
-            &x,
+            x,
             dim,
             stride,
-            &mask,
+            mask,
             active,
             &mut mean,
             &mut m2,
             &mut dev,
             SimdPath::detect(),
-            None,
+            first,
         );
+        (mean, m2)
+    }
+
+    #[test]
+    fn block_kernel_matches_naive_with_mask() {
+        let (dim, stride, active) = (4, 64, 37);
+        let xs = data(stride, dim);
+        let (x, mask) = lanes(&xs, dim, stride, active);
+        let (mean, m2) = moments_of(&x, &mask, dim, active, None);
         let (nm, nc) = naive(&xs[..active]);
         close(&mean, &nm, 1e-13);
         let m = MomentAccumulator::from_parts(active as u64, mean, m2);
@@ -369,37 +387,11 @@ mod tests {
     fn block_limited_moments_are_the_full_ones_within_blocks_and_zero_across() {
         let (dim, stride, active) = (5, 2 * SUM_LANES, 2 * SUM_LANES - 3);
         let xs = data(stride, dim);
-        let mut x = vec![0.0; dim * stride];
-        for (l, v) in xs.iter().enumerate() {
-            for i in 0..dim {
-                x[i * stride + l] = v[i];
-            }
-        }
-        let mask: Vec<f64> = (0..stride)
-            .map(|l| if l < active { 1.0 } else { 0.0 })
-            .collect();
-        let run = |first: Option<&[usize]>| {
-            let mut mean = vec![0.0; dim];
-            let mut m2 = vec![7.0; dim * (dim + 1) / 2];
-            let mut dev = vec![0.0; dim * stride];
-            block_moments(
-                &x,
-                dim,
-                stride,
-                &mask,
-                active,
-                &mut mean,
-                &mut m2,
-                &mut dev,
-                SimdPath::detect(),
-                first,
-            );
-            (mean, m2)
-        };
-        let (mean, full) = run(None);
+        let (x, mask) = lanes(&xs, dim, stride, active);
+        let (mean, full) = moments_of(&x, &mask, dim, active, None);
         // Blocks {0, 1}, {2, 3, 4}.
         let first = [0, 0, 2, 2, 2];
-        let (mean_b, part) = run(Some(&first));
+        let (mean_b, part) = moments_of(&x, &mask, dim, active, Some(&first));
         assert_eq!(mean, mean_b);
         for i in 0..dim {
             for j in 0..=i {

@@ -394,6 +394,7 @@ pub struct FilterWalk<'m> {
     map_hat: RowMap,
     scratch: Dense,
     scratch2: Dense,
+    scratch_p: Dense,
 }
 
 impl<'m> FilterWalk<'m> {
@@ -491,6 +492,7 @@ impl<'m> FilterWalk<'m> {
             map_hat: RowMap::default(),
             scratch: Dense::zeros(0, 0),
             scratch2: Dense::zeros(0, 0),
+            scratch_p: Dense::zeros(0, 0),
         })
     }
 
@@ -700,18 +702,19 @@ impl<'m> FilterWalk<'m> {
         };
         sink.design_step(k, phi_h.data(), gu_h.as_deref());
         self.map_hat.fill(&phi_h);
-        let mut p_new = Dense::zeros(0, 0);
         self.map_hat
-            .congruence(&self.p, &mut self.scratch, &mut p_new);
-        add(&mut p_new, &qd_h);
-        p_new.symmetrize();
-        self.p = p_new;
+            .congruence(&self.p, &mut self.scratch, &mut self.scratch_p);
+        std::mem::swap(&mut self.p, &mut self.scratch_p);
+        add(&mut self.p, &qd_h);
+        self.p.symmetrize();
         if !self.analytic {
             return Ok(());
         }
         if !self.couples {
             // z = e, the matched filter: Φ̂, Q̂d and Γ̂û are the truth's step, T = I, D = 0.
             let mut mean = self.map_hat.apply(&self.mean);
+            // + TΓu − Γ̂û: the same input added and taken away, in the coupled walk's order of
+            // operations (zero but for rounding; kept so that μ_e rounds as it always has).
             if let Some(g) = &gu_h {
                 mean.iter_mut().zip(g).for_each(|(x, g)| *x += g);
                 mean.iter_mut().zip(g).for_each(|(x, g)| *x -= g);

@@ -202,9 +202,9 @@ pub struct DesignSteps {
 /// The estimates' steps composed since their last anchor epoch, carried from one segment to
 /// the next: per filter Ψ = Φ̂_{k−1} ⋯ Φ̂_j and c = Σ_i Φ̂_{k−1} ⋯ Φ̂_{i+1} Γ̂_i û_i, so that
 /// x̂_k = Ψ x̂_j + c between measurements (the kernel advances x̂ only at anchors: the epochs
-/// with a measurement or recorded moments, and sees it from the last one where a kept run is
-/// recorded in between).
-#[derive(Debug, Clone, Default)]
+/// with a measurement or recorded moments, and sees it from the last one where a checkpoint or
+/// a kept run is recorded in between).
+#[derive(Debug, Clone)]
 pub struct Composed {
     psi: Vec<Vec<f64>>,
     c: Vec<Vec<f64>>,
